@@ -1,0 +1,103 @@
+"""The observation a truck feeds its actor: one encoder for training and onboard.
+
+Layout version 1, for truck ``i`` of ``N`` on a site with ``C`` cells. The
+trucks are listed from the observer's point of view: itself first, then its
+partners in the order ``i+1, i+2, ... (mod N)``. For each listed truck ``j``::
+
+    [ one-hot of j's cell (C) | loaded (1) | in service (1) ]
+
+followed by one global feature::
+
+    [ loads remaining / target_loads (1) ]
+
+so ``obs_dim = N * (C + 2) + 1`` floats (float32). "Cell" is the place on the
+flow-line graph (a node, or a unit along an edge; see :mod:`onboard.site`);
+"loaded" is 1 when the truck carries soil; "in service" is 1 while it is being
+loaded at the excavator or is dumping. Everything here is what a truck knows
+onboard: its own map-matched place and load, its peers' broadcast state, and
+the loads remaining (from the dump count peers broadcast).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from onboard.site import Site
+
+LAYOUT_VERSION = 1
+PER_TRUCK_EXTRA = 2  # loaded, in service
+
+
+def obs_dim(n_cells: int, n_trucks: int) -> int:
+    return n_trucks * (n_cells + PER_TRUCK_EXTRA) + 1
+
+
+def site_obs_dim(site: Site) -> int:
+    return obs_dim(site.graph.n_cells, site.n_trucks)
+
+
+def encode(
+    cells: np.ndarray,
+    loaded: np.ndarray,
+    in_service: np.ndarray,
+    loads_remaining: np.ndarray,
+    target_loads: int,
+    n_cells: int,
+) -> np.ndarray:
+    """Observations of every truck, truck-major, batched over any shape ``S``.
+
+    ``cells``, ``loaded``, ``in_service``: ``(N,) + S`` (row ``j`` is truck
+    ``j``); ``loads_remaining``: ``S``. Returns ``(N,) + S + (obs_dim,)``
+    float32, row ``i`` being truck ``i``'s observation. Truck-major keeps every
+    inner loop over the contiguous batch axis.
+    """
+    cells = np.asarray(cells)
+    n = cells.shape[0]
+    lead = cells.shape[1:]
+    m = int(np.prod(lead, dtype=np.int64))
+    width = n_cells + PER_TRUCK_EXTRA
+    dim = n * width + 1
+    cells = cells.reshape(n, m)
+    loaded = np.asarray(loaded, dtype=np.float32).reshape(n, m)
+    in_service = np.asarray(in_service, dtype=np.float32).reshape(n, m)
+    out = np.zeros((n, m, dim), dtype=np.float32)
+    row_start = np.arange(m, dtype=np.int64) * dim
+    for i in range(n):  # observer
+        flat = out[i].reshape(-1)
+        for j in range(n):  # j-th truck in observer i's list
+            src = (i + j) % n
+            flat[row_start + (j * width + cells[src])] = 1.0
+            out[i, :, j * width + n_cells] = loaded[src]
+            out[i, :, j * width + n_cells + 1] = in_service[src]
+        out[i, :, -1] = np.asarray(loads_remaining, dtype=np.float32).reshape(m) / np.float32(target_loads)
+    return out.reshape(n, *lead, dim)
+
+
+def encode_for_truck(
+    truck: int,
+    cells: np.ndarray,
+    loaded: np.ndarray,
+    in_service: np.ndarray,
+    loads_remaining: int,
+    site: Site,
+) -> np.ndarray:
+    """One truck's observation ``(obs_dim,)``, as the onboard runtime builds it.
+
+    ``cells``, ``loaded``, ``in_service``: ``(N,)`` in truck-id order.
+    """
+    obs = encode(
+        np.asarray(cells), np.asarray(loaded), np.asarray(in_service),
+        np.asarray(loads_remaining), site.task.target_loads, site.graph.n_cells,
+    )
+    return obs[truck]
+
+
+def describe(site: Site) -> list[str]:
+    """Names of every observation feature, in order (for docs and model metadata)."""
+    g = site.graph
+    names = []
+    for j in range(site.n_trucks):
+        who = "self" if j == 0 else f"partner{j}"
+        names += [f"{who}.cell={g.cell_name(site, c)}" for c in range(g.n_cells)]
+        names += [f"{who}.loaded", f"{who}.in_service"]
+    return names + ["loads_remaining_frac"]
