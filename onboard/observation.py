@@ -92,6 +92,21 @@ def encode_for_truck(
     return obs[truck]
 
 
+def decode(obs: np.ndarray, n_cells: int, n_trucks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Invert :func:`encode` for one observer: ``obs`` is ``S + (obs_dim,)``.
+
+    Returns ``cells, loaded, in_service`` as ``(N,) + S`` in the observer's
+    order (itself first, then partners i+1, i+2, ...) and ``loads_remaining_frac`` ``S``.
+    """
+    obs = np.asarray(obs)
+    width = n_cells + PER_TRUCK_EXTRA
+    blocks = obs[..., : n_trucks * width].reshape(*obs.shape[:-1], n_trucks, width)
+    cells = np.moveaxis(blocks[..., :n_cells].argmax(axis=-1), -1, 0)
+    loaded = np.moveaxis(blocks[..., n_cells] > 0.5, -1, 0)
+    in_service = np.moveaxis(blocks[..., n_cells + 1] > 0.5, -1, 0)
+    return cells, loaded, in_service, obs[..., -1]
+
+
 def describe(site: Site) -> list[str]:
     """Names of every observation feature, in order (for docs and model metadata)."""
     g = site.graph

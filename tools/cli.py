@@ -1,0 +1,47 @@
+"""The ``coophaul`` command line: one entry point, a module per subcommand.
+
+Each subcommand module in :mod:`tools.commands` exposes ``register(subparsers)``
+which adds its parser and sets ``func``. User errors (:class:`CoophaulError`)
+print one line and exit 2; success exits 0.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import os
+import sys
+
+from onboard.errors import CoophaulError
+
+COMMANDS = ("site", "bench")  # modules in tools.commands, in --help order
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="coophaul",
+        description="Autonomous RC dump trucks that learn to cooperate (game-theoretic MA-DDPG), "
+        "with no central coordinator.",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for name in COMMANDS:
+        importlib.import_module(f"tools.commands.{name}").register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except CoophaulError as exc:
+        print(f"coophaul {args.command}: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"coophaul {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())
