@@ -115,4 +115,4 @@ def describe(site: Site) -> list[str]:
         who = "self" if j == 0 else f"partner{j}"
         names += [f"{who}.cell={g.cell_name(site, c)}" for c in range(g.n_cells)]
         names += [f"{who}.loaded", f"{who}.in_service"]
-    return names + ["loads_remaining_frac"]
+    return [*names, "loads_remaining_frac"]

@@ -20,6 +20,7 @@ from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property
 from importlib import resources
+from itertools import pairwise
 from pathlib import Path
 from typing import Any
 
@@ -163,7 +164,7 @@ class CellGraph:
                 progress.append(k)
             chain.append(b)
             edge_cells.append(tuple(chain))
-            links += [(c1, c2, e.single_lane) for c1, c2 in zip(chain, chain[1:])]
+            links += [(c1, c2, e.single_lane) for c1, c2 in pairwise(chain)]
         c_total = len(xy)
         adj: list[list[int]] = [[] for _ in range(c_total)]
         single = np.zeros((c_total, c_total), dtype=bool)

@@ -31,6 +31,11 @@ def run_episodes(
     return steps
 
 
+def episode_score(steps: int | None, limit: int = 200) -> int | None:
+    """Study eq. 12: ``limit - TS`` (or ``10000 - TL``) for a finished episode; ``None`` if it did not finish."""
+    return None if steps is None or steps < 0 else int(limit - steps)
+
+
 def scores(steps: np.ndarray, limit: int) -> list[int | None]:
-    """Study eq. 12 per episode: ``limit - steps`` if it finished, else ``None``."""
-    return [None if s < 0 else int(limit - s) for s in np.asarray(steps)]
+    """:func:`episode_score` of each episode (``-1`` marks an unfinished one)."""
+    return [episode_score(int(s), limit) for s in np.asarray(steps)]

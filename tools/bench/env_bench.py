@@ -38,7 +38,7 @@ def _pettingzoo_rate(config: TaskConfig, seconds: float, seed: int) -> float:
     while (elapsed := time.perf_counter() - start) < seconds:
         if not env.agents:
             env.reset()
-        acts = {a: int(x) for a, x in zip(env.agents, rng.integers(0, n_actions, len(env.agents)))}
+        acts = {a: int(x) for a, x in zip(env.agents, rng.integers(0, n_actions, len(env.agents)), strict=True)}
         env.step(acts)
         agent_steps += len(acts)
     return agent_steps / elapsed

@@ -22,6 +22,7 @@ id), exactly as it would onboard.
 from __future__ import annotations
 
 from collections.abc import Callable
+from itertools import pairwise
 
 import numpy as np
 
@@ -58,7 +59,7 @@ class RouteTables:
         self.link_edge = np.full((c_total, ext.shape[1]), -1, dtype=np.int64)
         self.far_end = np.full((c_total, ext.shape[1]), -1, dtype=np.int64)
         for e, chain in enumerate(g.edge_cells):
-            for k, (c1, c2) in enumerate(zip(chain, chain[1:])):
+            for k, (c1, c2) in enumerate(pairwise(chain)):
                 for src, dst, end in ((c1, c2, chain[-1]), (c2, c1, chain[0])):
                     a = 1 + int(np.flatnonzero(nbr[src] == dst)[0])
                     self.link_edge[src, a] = e

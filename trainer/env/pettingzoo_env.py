@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import functools
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from gymnasium import spaces
@@ -11,13 +11,13 @@ from pettingzoo import ParallelEnv
 
 from onboard.actions import action_names
 from trainer.env.task import TaskConfig
-from trainer.env.vector import VectorEnv
+from trainer.env.vector import EnvState, VectorEnv
 
 
 class BorrowPitParallelEnv(ParallelEnv):
     """The borrow-pit task as a PettingZoo parallel environment (agents ``truck_<id>``)."""
 
-    metadata = {"name": "coophaul_borrow_pit_v1", "render_modes": ["ansi"]}
+    metadata: ClassVar[dict[str, Any]] = {"name": "coophaul_borrow_pit_v1", "render_modes": ["ansi"]}
 
     def __init__(self, config: TaskConfig | None = None, render_mode: str | None = None) -> None:
         self._env = VectorEnv(config or TaskConfig(), batch=1)
@@ -27,11 +27,11 @@ class BorrowPitParallelEnv(ParallelEnv):
         self.render_mode = render_mode
         self.action_names = action_names(self.site)
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019 - PettingZoo asks for the same space object each call
+    @functools.cache  # noqa: B019 - PettingZoo asks for the same space object each call
     def observation_space(self, agent: str) -> spaces.Box:
         return spaces.Box(0.0, 1.0, shape=(self._env.obs_dim,), dtype=np.float32)
 
-    @functools.lru_cache(maxsize=None)  # noqa: B019
+    @functools.cache  # noqa: B019
     def action_space(self, agent: str) -> spaces.Discrete:
         return spaces.Discrete(self._env.n_actions)
 
@@ -72,10 +72,10 @@ class BorrowPitParallelEnv(ParallelEnv):
             self.agents = []
         return result
 
-    def clone_state(self):  # noqa: ANN201 - returns the VectorEnv's EnvState
+    def clone_state(self) -> EnvState:
         return self._env.clone_state()
 
-    def restore_state(self, state) -> None:  # noqa: ANN001
+    def restore_state(self, state: EnvState) -> None:
         self._env.restore_state(state)
 
     def render(self) -> str:

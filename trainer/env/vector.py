@@ -221,8 +221,3 @@ class VectorEnv:
             self.state.put(idx, fresh)
             obs[:, idx] = self.observe(fresh)
         return obs, rewards, terminated, truncated, info
-
-
-def test_score(steps: int | None, limit: int = 200) -> int | None:
-    """Study eq. 12: ``limit - TS`` for a finished episode, ``None`` for an unfinished one."""
-    return None if steps is None else limit - steps

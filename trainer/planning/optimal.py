@@ -184,7 +184,9 @@ def _expand(
     return np.concatenate(succs), np.concatenate(parents), np.concatenate(actions)
 
 
-def _backtrack(layers: list[tuple[np.ndarray, np.ndarray, np.ndarray]], index: int, joint: np.ndarray) -> list[list[int]]:
+def _backtrack(
+    layers: list[tuple[np.ndarray, np.ndarray, np.ndarray]], index: int, joint: np.ndarray
+) -> list[list[int]]:
     plan = []
     for _, parent, action in reversed(layers):
         plan.append([int(x) for x in joint[:, action[index]]])

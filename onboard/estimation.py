@@ -1,0 +1,457 @@
+"""State estimation onboard: the truck's own pose and its peers' tracks.
+
+Own pose — :class:`PoseFilter`, a filterpy ``ExtendedKalmanFilter`` over the
+unicycle state ``[x, y, heading, speed]`` (metres, map frame; the reference
+point is the rear-axle centre, where the fix antenna sits and the bicycle
+model of :mod:`onboard.control` turns about). Why an EKF and not a UKF: the
+motion model is nonlinear only through the heading, and at the 50 Hz control
+rate a step moves the truck a centimetre or so, so the first-order
+linearisation error is far below the fix noise; the fix is linear in the state,
+so the EKF update *is* the exact Kalman update. A UKF would propagate 2n+1 = 9
+sigma points per step, several times the cost, for no gain we could measure,
+and the whole decision (filter, observation, actor, safety) has a 200 µs budget.
+
+Wheel odometry (signed speed, yaw rate) drives the prediction, sample-and-hold
+between samples. When odometry stops for longer than its staleness, the filter
+coasts on a constant-velocity model whose process noise grows with the outage,
+so confidence decays instead of a dead-reckoned guess being trusted. Position
+fixes are gated by their Mahalanobis distance (chi-square, 2 d.o.f.); a long
+run of rejections means the estimate, not the fixes, is wrong, so the filter
+re-initialises on the fix rather than rejecting the truth forever.
+
+Peers — :class:`PeerTracker`, one small linear filterpy ``KalmanFilter`` per
+peer (constant velocity, ``[x, y, vx, vy]``) fed by broadcast
+:class:`~onboard.messages.TruckState`; between messages it predicts, so a late
+or lost message widens the peer's covariance, and the peer turns stale after
+:func:`~onboard.messages.stale_after_s` of ``TruckState``.
+
+Nothing reads a clock: every method takes ``now`` (seconds, any monotonic base).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
+
+from onboard.messages import FirmwareStatus, PositionFix, TruckState, stale_after_s
+
+def wrap_angle(a: float) -> float:
+    """``a`` wrapped into ``[-pi, pi)``."""
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def chi2_gate_2dof(probability: float) -> float:
+    """Chi-square quantile for 2 d.o.f.: closed form, so no scipy.stats at import."""
+    return -2.0 * math.log(1.0 - probability)
+
+
+def _max_sigma_2x2(a: float, b: float, c: float) -> float:
+    """Square root of the larger eigenvalue of ``[[a, b], [b, c]]``: the worst-axis 1-sigma."""
+    half_tr = 0.5 * (a + c)
+    disc = math.sqrt(max(0.25 * (a - c) ** 2 + b * b, 0.0))
+    return math.sqrt(max(half_tr + disc, 0.0))
+
+
+@dataclass(frozen=True)
+class PoseFilterConfig:
+    """Noise model and timeouts of :class:`PoseFilter` (SI units)."""
+
+    odo_speed_sigma_mps: float = 0.05
+    """Wheel-speed noise per odometry sample (slip, encoder quantisation)."""
+    odo_yaw_rate_sigma_rps: float = 0.05
+    """Yaw-rate noise per odometry sample (gyro noise)."""
+    q_xy_m2ps: float = 0.03**2
+    """Position random walk (m²/s) on top of odometry: wheel slip, uneven ground. It is why
+    the covariance keeps growing while fixes are missing, even at a standstill."""
+    q_heading_rad2ps: float = 0.02**2
+    """Heading random walk (rad²/s) on top of the gyro."""
+    odo_timeout_s: float = stale_after_s(FirmwareStatus)
+    """Odometry older than this is not used; the filter coasts instead."""
+    coast_q_speed_m2ps3: float = 0.5**2
+    """Speed random walk (m²/s³) while coasting without odometry."""
+    coast_q_heading_rad2ps: float = 0.3**2
+    """Heading random walk (rad²/s) while coasting without odometry."""
+    coast_growth_s: float = 0.5
+    """While coasting, process noise is scaled by ``1 + outage / coast_growth_s``."""
+    gate_probability: float = 0.999
+    """A fix whose squared Mahalanobis distance exceeds the chi-square (2 d.o.f.) quantile
+    at this probability is rejected as an outlier."""
+    reinit_after_rejections: int = 20
+    """This many rejections in a row (2 s at 10 Hz) re-initialise the position on the fix."""
+    min_fix_sigma_m: float = 0.005
+    """Floor on a fix's reported sigma, so a zero sigma cannot make the filter singular."""
+    init_heading_sigma_rad: float = math.pi
+    """Heading sigma when a fix initialises the filter without a known heading."""
+    init_speed_sigma_mps: float = 0.5
+    """Speed sigma at initialisation."""
+
+
+class _UnicycleEKF(ExtendedKalmanFilter):
+    """filterpy's EKF with the unicycle as its nonlinear state propagation.
+
+    ``predict(u)`` with ``u = (speed, yaw_rate, dt, coast)``; the caller has set
+    ``F`` (the Jacobian) and ``Q`` in place for this step beforehand.
+
+    :meth:`update_position` is filterpy's ``update`` (same Joseph-form equations,
+    same ``y``/``S``/``SI``/``K`` left behind for its ``mahalanobis`` and
+    ``log_likelihood``) specialised to ``H = [I2 0]``, ``R = r I2``: the 2x2
+    inverse in closed form instead of a scipy dispatch, and no deepcopy of ``z``.
+    It costs about a third of the generic call, which is most of the fix budget.
+    """
+
+    def update_position(self, zx: float, zy: float, r: float) -> None:
+        P = self.P
+        a, b, d = P[0, 0] + r, P[0, 1], P[1, 1] + r
+        inv_det = 1.0 / (a * d - b * b)
+        S, SI, y = self.S, self.SI, self.y
+        S[0, 0], S[0, 1], S[1, 0], S[1, 1] = a, b, b, d
+        SI[0, 0], SI[0, 1], SI[1, 0], SI[1, 1] = d * inv_det, -b * inv_det, -b * inv_det, a * inv_det
+        y[0, 0] = zx - self.x[0, 0]
+        y[1, 0] = zy - self.x[1, 0]
+        K = P[:, :2] @ SI  # P H^T SI
+        self.K = K
+        self.x = self.x + K @ y
+        I_KH = self._I.copy()
+        I_KH[:, :2] -= K
+        self.P = I_KH @ P @ I_KH.T + r * (K @ K.T)
+        self._log_likelihood = None
+        self._likelihood = None
+        self._mahalanobis = None
+        self.x_post = self.x.copy()  # predict_x works on x in place
+        self.P_post = self.P
+
+    def predict_x(self, u: Any = 0) -> None:
+        v_odo, w, dt, coast = u
+        x = self.x
+        if coast:
+            v = x[3, 0]
+            h = x[2, 0]
+            x[0, 0] += v * math.cos(h) * dt
+            x[1, 0] += v * math.sin(h) * dt
+        else:
+            hm = x[2, 0] + 0.5 * w * dt  # midpoint heading: second-order accurate on arcs
+            x[0, 0] += v_odo * math.cos(hm) * dt
+            x[1, 0] += v_odo * math.sin(hm) * dt
+            x[2, 0] += w * dt
+            x[3, 0] = v_odo
+        x[2, 0] = wrap_angle(x[2, 0])
+
+
+class PoseFilter:
+    """The truck's own pose estimate: predict from odometry, update from gated fixes.
+
+    Call :meth:`on_odometry` (or :meth:`on_firmware`) as odometry arrives, :meth:`on_fix`
+    as fixes arrive and :meth:`predict` at each control tick; all take ``now``.
+    The filter is not :attr:`initialized` (and never confident) until a first fix or
+    :meth:`reset` places it.
+    """
+
+    def __init__(self, config: PoseFilterConfig | None = None) -> None:
+        self.config = config or PoseFilterConfig()
+        self._gate = chi2_gate_2dof(self.config.gate_probability)
+        self.ekf = _UnicycleEKF(dim_x=4, dim_z=2)
+        self._F = self.ekf.F  # filled in place each step
+        self._Q = self.ekf.Q
+        self.initialized = False
+        self.accepted_fixes = 0
+        self.rejected_fixes = 0
+        self.consecutive_rejections = 0
+        self.reinitialisations = 0
+        self.last_mahalanobis_sq = 0.0
+        self._t = 0.0  # time of the current estimate
+        self._t_fix = -math.inf  # time of the last accepted fix
+        self._t_odo = -math.inf
+        self._t_reset = 0.0  # outage of odometry that never came is counted from here
+        self._odo_speed = 0.0
+        self._odo_yaw_rate = 0.0
+
+    # ------------------------------------------------------------------ state
+
+    def reset(
+        self,
+        now: float,
+        x_m: float,
+        y_m: float,
+        heading_rad: float = 0.0,
+        speed_mps: float = 0.0,
+        sigma_xy_m: float = 0.1,
+        sigma_heading_rad: float | None = None,
+        sigma_speed_mps: float | None = None,
+    ) -> None:
+        """Place the filter (e.g. at a known start pose); counts as no fix."""
+        c = self.config
+        sh = c.init_heading_sigma_rad if sigma_heading_rad is None else sigma_heading_rad
+        sv = c.init_speed_sigma_mps if sigma_speed_mps is None else sigma_speed_mps
+        self.ekf.x[:, 0] = (x_m, y_m, wrap_angle(heading_rad), speed_mps)
+        self.ekf.P[:] = np.diag((sigma_xy_m**2, sigma_xy_m**2, sh**2, sv**2))
+        self._t = now
+        self._t_reset = now
+        self.consecutive_rejections = 0
+        self.initialized = True
+
+    @property
+    def pose(self) -> tuple[float, float, float, float]:
+        """``(x_m, y_m, heading_rad, speed_mps)`` at the last predict/update."""
+        x = self.ekf.x
+        return float(x[0, 0]), float(x[1, 0]), float(x[2, 0]), float(x[3, 0])
+
+    @property
+    def time(self) -> float:
+        """The time the estimate refers to."""
+        return self._t
+
+    def position_sigma(self) -> float:
+        """Worst-axis 1-sigma of the position (m); ``inf`` before initialisation."""
+        if not self.initialized:
+            return math.inf
+        p = self.ekf.P
+        return _max_sigma_2x2(p[0, 0], p[0, 1], p[1, 1])
+
+    def heading_sigma(self) -> float:
+        return math.sqrt(self.ekf.P[2, 2]) if self.initialized else math.inf
+
+    def is_confident(self, max_sigma_m: float) -> bool:
+        """Whether the position is known to within ``max_sigma_m`` (1-sigma, worst axis)."""
+        return self.position_sigma() <= max_sigma_m
+
+    def fix_age(self, now: float) -> float:
+        """Seconds since the last accepted fix (``inf`` if none)."""
+        return now - self._t_fix
+
+    def odometry_fresh(self, now: float) -> bool:
+        return now - self._t_odo <= self.config.odo_timeout_s
+
+    # ---------------------------------------------------------------- inputs
+
+    def on_firmware(self, status: FirmwareStatus, now: float) -> None:
+        self.on_odometry(status.wheel_speed_mps, status.yaw_rate_rps, now)
+
+    def on_odometry(self, speed_mps: float, yaw_rate_rps: float, now: float) -> None:
+        """A new odometry sample: integrate the previous one up to ``now``, then hold this one."""
+        self.predict(now)
+        self._odo_speed = speed_mps
+        self._odo_yaw_rate = yaw_rate_rps
+        self._t_odo = now
+
+    def predict(self, now: float) -> None:
+        """Propagate the estimate to ``now`` (no-op if ``now`` is not later)."""
+        dt = now - self._t
+        if dt <= 0.0 or not self.initialized:
+            if not self.initialized:
+                self._t = max(self._t, now)
+            return
+        c = self.config
+        F, Q = self._F, self._Q
+        x = self.ekf.x
+        h = x[2, 0]
+        Q.fill(0.0)
+        F.fill(0.0)
+        F[0, 0] = F[1, 1] = F[2, 2] = 1.0
+        coast = now - self._t_odo > c.odo_timeout_s
+        if coast:
+            # Constant velocity and heading, noise growing with the outage.
+            outage = now - max(self._t_odo, self._t_reset) - c.odo_timeout_s
+            g = 1.0 + max(outage, 0.0) / c.coast_growth_s
+            v = x[3, 0]
+            ch, sh = math.cos(h), math.sin(h)
+            F[3, 3] = 1.0
+            F[0, 2], F[1, 2] = -v * sh * dt, v * ch * dt
+            F[0, 3], F[1, 3] = ch * dt, sh * dt
+            Q[0, 0] = Q[1, 1] = g * c.q_xy_m2ps * dt
+            Q[2, 2] = g * c.coast_q_heading_rad2ps * dt
+            Q[3, 3] = g * c.coast_q_speed_m2ps3 * dt
+        else:
+            # Odometry as the control input: x' = f(x, u), speed state := wheel speed.
+            v, w = self._odo_speed, self._odo_yaw_rate
+            hm = h + 0.5 * w * dt
+            ch, sh = math.cos(hm), math.sin(hm)
+            F[0, 2], F[1, 2] = -v * sh * dt, v * ch * dt
+            # Q = G M G^T + random walk, G = d f / d(v, w), M = diag(odometry variances).
+            sv2 = c.odo_speed_sigma_mps**2
+            sw2 = c.odo_yaw_rate_sigma_rps**2
+            gvx, gvy = ch * dt, sh * dt
+            gwx, gwy, gwh = -0.5 * v * sh * dt * dt, 0.5 * v * ch * dt * dt, dt
+            Q[0, 0] = sv2 * gvx * gvx + sw2 * gwx * gwx + c.q_xy_m2ps * dt
+            Q[1, 1] = sv2 * gvy * gvy + sw2 * gwy * gwy + c.q_xy_m2ps * dt
+            Q[0, 1] = Q[1, 0] = sv2 * gvx * gvy + sw2 * gwx * gwy
+            Q[0, 2] = Q[2, 0] = sw2 * gwx * gwh
+            Q[1, 2] = Q[2, 1] = sw2 * gwy * gwh
+            Q[0, 3] = Q[3, 0] = sv2 * gvx
+            Q[1, 3] = Q[3, 1] = sv2 * gvy
+            Q[2, 2] = sw2 * gwh * gwh + c.q_heading_rad2ps * dt
+            Q[3, 3] = sv2
+        self.ekf.predict(u=(self._odo_speed, self._odo_yaw_rate, dt, coast))
+        self._t = now
+
+    def on_fix(self, fix: PositionFix, now: float) -> bool:
+        """Predict to ``now`` and fuse ``fix`` unless the gate rejects it; returns whether it was used."""
+        c = self.config
+        sigma = max(fix.sigma_m, c.min_fix_sigma_m)
+        if not self.initialized:
+            self.reset(now, fix.x_m, fix.y_m, sigma_xy_m=sigma)
+            self._accept(now)
+            return True
+        self.predict(now)
+        x, p = self.ekf.x, self.ekf.P
+        r = sigma * sigma
+        # Innovation and its covariance S = H P H^T + R, in closed form for 2x2.
+        dx, dy = fix.x_m - x[0, 0], fix.y_m - x[1, 0]
+        a, b, d = p[0, 0] + r, p[0, 1], p[1, 1] + r
+        det = a * d - b * b
+        m2 = (d * dx * dx - 2.0 * b * dx * dy + a * dy * dy) / det
+        self.last_mahalanobis_sq = m2
+        if m2 > self._gate:
+            self.rejected_fixes += 1
+            self.consecutive_rejections += 1
+            if self.consecutive_rejections >= c.reinit_after_rejections:
+                self._reinitialise(fix, sigma, now)
+                return True
+            return False
+        self.ekf.update_position(fix.x_m, fix.y_m, r)
+        self.ekf.x[2, 0] = wrap_angle(self.ekf.x[2, 0])  # update rebinds x
+        self._accept(now)
+        return True
+
+    def _accept(self, now: float) -> None:
+        self.accepted_fixes += 1
+        self.consecutive_rejections = 0
+        self._t_fix = now
+
+    def _reinitialise(self, fix: PositionFix, sigma: float, now: float) -> None:
+        """The estimate has lost the truck (kidnap, bad start): jump to the fix, keep heading but doubt it."""
+        _, _, h, v = self.pose
+        self.reset(now, fix.x_m, fix.y_m, h, v, sigma_xy_m=sigma)
+        self.reinitialisations += 1
+        self._accept(now)
+
+
+# --------------------------------------------------------------------------- peers
+
+
+@dataclass(frozen=True)
+class PeerTrackerConfig:
+    """Noise model of :class:`PeerTracker`."""
+
+    position_sigma_m: float = 0.05
+    """Noise on a peer's broadcast position (its own filter's error, which it does not send)."""
+    speed_sigma_mps: float = 0.1
+    """Noise on the velocity reconstructed from its broadcast heading and speed."""
+    accel_sigma_mps2: float = 0.5
+    """White-acceleration density of the constant-velocity model: how fast a silent peer's
+    covariance grows."""
+    stale_after_s: float = stale_after_s(TruckState)
+    """A peer not heard from for longer than this is stale."""
+
+
+@dataclass(frozen=True)
+class PeerEstimate:
+    """A peer's state predicted to the time asked for."""
+
+    truck: int
+    x_m: float
+    y_m: float
+    vx_mps: float
+    vy_mps: float
+    position_sigma_m: float  # worst-axis 1-sigma
+    age_s: float  # since its last message
+    stale: bool
+    state: TruckState  # its last message (cell, action, load: what it said, not predicted)
+
+
+class _Peer:
+    __slots__ = ("kf", "state", "t")
+
+    def __init__(self, kf: KalmanFilter, state: TruckState, t: float) -> None:
+        self.kf = kf
+        self.state = state
+        self.t = t
+
+
+class PeerTracker:
+    """Constant-velocity tracks of every peer, from their ``TruckState`` broadcasts."""
+
+    def __init__(self, own_truck: int, config: PeerTrackerConfig | None = None) -> None:
+        self.own_truck = own_truck
+        self.config = config or PeerTrackerConfig()
+        c = self.config
+        self._R = np.diag((c.position_sigma_m**2,) * 2 + (c.speed_sigma_mps**2,) * 2)
+        self._F = np.eye(4)
+        self._Q = np.zeros((4, 4))
+        self._peers: dict[int, _Peer] = {}
+        self.messages = 0
+
+    def known(self) -> tuple[int, ...]:
+        return tuple(sorted(self._peers))
+
+    def _fill(self, dt: float) -> tuple[np.ndarray, np.ndarray]:
+        F, Q = self._F, self._Q
+        F[0, 2] = F[1, 3] = dt
+        q = self.config.accel_sigma_mps2**2
+        Q[0, 0] = Q[1, 1] = q * dt**3 / 3.0
+        Q[0, 2] = Q[2, 0] = Q[1, 3] = Q[3, 1] = q * dt * dt / 2.0
+        Q[2, 2] = Q[3, 3] = q * dt
+        return F, Q
+
+    def on_state(self, msg: TruckState, now: float) -> None:
+        """Fuse one broadcast (its own and ``now`` < last message time are ignored)."""
+        if msg.truck == self.own_truck:
+            return
+        z = np.array(
+            [[msg.x_m], [msg.y_m], [msg.speed_mps * math.cos(msg.heading_rad)], [msg.speed_mps * math.sin(msg.heading_rad)]]
+        )
+        peer = self._peers.get(msg.truck)
+        if peer is None:
+            kf = KalmanFilter(dim_x=4, dim_z=4)
+            kf.H = np.eye(4)
+            kf.R = self._R.copy()
+            kf.x = z.copy()
+            kf.P = self._R.copy()
+            self._peers[msg.truck] = _Peer(kf, msg, now)
+            self.messages += 1
+            return
+        dt = now - peer.t
+        if dt < 0.0:
+            return  # older than what we have: no timestamp to place it by
+        if dt > 0.0:
+            F, Q = self._fill(dt)
+            peer.kf.predict(F=F, Q=Q)
+        peer.kf.update(z)
+        peer.state = msg
+        peer.t = now
+        self.messages += 1
+
+    def estimate(self, truck: int, now: float) -> PeerEstimate | None:
+        """Peer ``truck`` predicted to ``now``; ``None`` if never heard from."""
+        peer = self._peers.get(truck)
+        if peer is None:
+            return None
+        age = now - peer.t
+        if age > 0.0:
+            F, Q = self._fill(age)
+            x, p = peer.kf.get_prediction(F=F, Q=Q)
+        else:
+            x, p = peer.kf.x, peer.kf.P
+        return PeerEstimate(
+            truck=truck,
+            x_m=float(x[0, 0]),
+            y_m=float(x[1, 0]),
+            vx_mps=float(x[2, 0]),
+            vy_mps=float(x[3, 0]),
+            position_sigma_m=_max_sigma_2x2(p[0, 0], p[0, 1], p[1, 1]),
+            age_s=age,
+            stale=age > self.config.stale_after_s,
+            state=peer.state,
+        )
+
+    def estimates(self, now: float) -> list[PeerEstimate]:
+        """Every peer heard from so far, by truck id."""
+        out = []
+        for t in self.known():
+            e = self.estimate(t, now)
+            assert e is not None
+            out.append(e)
+        return out

@@ -1,0 +1,124 @@
+"""Every site-validation error names its field in one line; shipped sites are valid."""
+
+from __future__ import annotations
+
+import copy
+import subprocess
+import sys
+
+import pytest
+import yaml
+
+from onboard.errors import SiteError
+from onboard.site import SHIPPED, load_site, parse_site, shipped_site_path
+
+
+def default_data() -> dict:
+    return yaml.safe_load(shipped_site_path("default").read_text())
+
+
+def mutate(path: str, value: object) -> dict:
+    data = copy.deepcopy(default_data())
+    keys = path.split("/")
+    target = data
+    for k in keys[:-1]:
+        target = target[int(k)] if isinstance(target, list) else target[k]
+    last = keys[-1]
+    if value is DELETE:
+        del target[int(last) if isinstance(target, list) else last]
+    elif isinstance(target, list):
+        target[int(last)] = value
+    else:
+        target[last] = value
+    return data
+
+
+DELETE = object()
+
+CASES = [
+    ("edges/2/to", "X", "edges[2].to: unknown node 'X'"),
+    ("edges/0/from", "NOPE", "edges[0].from: unknown node"),
+    ("edges/1/length", -3, "edges[1].length: must be an integer >= 1"),
+    ("edges/1/length", 0, "edges[1].length"),
+    ("edges/1/length", 2.5, "edges[1].length"),
+    ("edges/2/lanes", 3, "edges[2].lanes"),
+    ("edges/2/speed", 3, "edges[2].speed: unknown field"),
+    ("edges/3", {"from": "J2", "to": "J2", "length": 1}, "edges[3]: an edge from 'J2' to itself"),
+    ("edges/4", {"from": "L", "to": "J2", "length": 1}, "edges[4]: duplicate edge"),
+    ("edges/4/length", DELETE, "edges[4].length: missing"),
+    ("nodes/L/role", "junction", "nodes: no excavator (load) node"),
+    ("nodes/D/role", "start", "nodes: no fill area (dump) node"),
+    ("nodes/J3/role", "bridge", "nodes.J3.role: must be one of"),
+    ("nodes/J3/xy", [1], "nodes.J3.xy"),
+    ("nodes/J3/xy", DELETE, "nodes.J3.xy: missing"),
+    ("nodes/L/capacity", 0, "nodes.L.capacity"),
+    ("nodes/Z", {"xy": [20, 20], "role": "junction"}, "nodes: unreachable from truck 0's start 'P': Z"),
+    ("trucks/1/start", "J2", "trucks[1].start: 'J2' is on a single-lane edge"),
+    ("trucks/1/start", "W", "trucks[1].start: unknown node 'W'"),
+    ("trucks/1/id", 0, "trucks[1].id: duplicate truck id 0"),
+    ("trucks/1/id", 5, "trucks: ids must be 0..1"),
+    ("trucks/1", DELETE, "trucks: must list at least two trucks"),
+    ("task/target_loads", 0, "task.target_loads"),
+    ("task/load_steps", "two", "task.load_steps"),
+    ("task/haul", 1, "task.haul: unknown field"),
+    ("scale_m", -1, "scale_m: must be a positive number"),
+    ("name", DELETE, "name: missing"),
+]
+
+
+@pytest.mark.parametrize(("path", "value", "message"), CASES, ids=[c[2][:40] for c in CASES])
+def test_each_error_names_its_field(path: str, value: object, message: str) -> None:
+    with pytest.raises(SiteError) as err:
+        parse_site(mutate(path, value))
+    text = str(err.value)
+    assert message in text
+    assert "\n" not in text
+
+
+def test_start_beyond_capacity() -> None:
+    data = default_data()
+    data["nodes"]["P"]["capacity"] = 1
+    data["trucks"][1]["start"] = "P"
+    with pytest.raises(SiteError, match=r"trucks\[1\]\.start: 'P' holds 1 truck"):
+        parse_site(data)
+
+
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_sites_are_valid(name: str) -> None:
+    site = load_site(name)
+    assert site.n_trucks >= 2
+    assert any(e.single_lane for e in site.edges)
+    assert len(site.sha256) == 64
+
+
+def test_shipped_sites_cover_three_trucks_and_two_bottlenecks() -> None:
+    assert load_site("three-trucks").n_trucks == 3
+    assert sum(e.single_lane for e in load_site("two-bottlenecks").edges) == 2
+
+
+def test_cell_graph_of_default() -> None:
+    site = load_site("default")
+    g = site.graph
+    assert g.n_cells == 7 + 4 + 4 + 4  # nodes + interior cells of the three length-5 edges
+    lane = [c for c in range(g.n_cells) if g.cell_edge[c] == 2]
+    assert all(g.capacity[c] == 1 for c in lane)
+    assert g.distance[site.node_index["D"], site.node_index["L"]] == 7  # 1 + 5 + 1 along the lane
+
+
+def test_cli_validate_bad_file_one_line(tmp_path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump(mutate("edges/2/to", "X")))
+    proc = subprocess.run(
+        [sys.executable, "-m", "tools", "site", "validate", str(bad)], capture_output=True, text=True, timeout=60
+    )
+    assert proc.returncode == 2
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "edges[2].to: unknown node 'X'" in lines[0]
+    assert "Traceback" not in proc.stderr
+
+
+def test_cli_validate_not_yaml(tmp_path) -> None:
+    bad = tmp_path / "broken.yaml"
+    bad.write_text("nodes: [unclosed\n")
+    with pytest.raises(SiteError, match="not valid YAML"):
+        load_site(bad)
