@@ -39,14 +39,35 @@ from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
 
 from onboard.messages import FirmwareStatus, PositionFix, TruckState, stale_after_s
 
+
 def wrap_angle(a: float) -> float:
     """``a`` wrapped into ``[-pi, pi)``."""
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
-def chi2_gate_2dof(probability: float) -> float:
-    """Chi-square quantile for 2 d.o.f.: closed form, so no scipy.stats at import."""
-    return -2.0 * math.log(1.0 - probability)
+def chi2_quantile(probability: float, dof: int) -> float:
+    """Chi-square quantile for an even number of degrees of freedom, by bisection on its
+    closed-form survival function ``exp(-x/2) * sum_{i<dof/2} (x/2)^i / i!``: exact, and no
+    scipy.stats import on the truck."""
+    if dof < 2 or dof % 2:
+        raise ValueError(f"dof: must be even and >= 2, got {dof}")
+    if dof == 2:
+        return -2.0 * math.log(1.0 - probability)
+
+    def sf(x: float) -> float:
+        h, term, total = 0.5 * x, 1.0, 1.0
+        for i in range(1, dof // 2):
+            term *= h / i
+            total += term
+        return math.exp(-h) * total
+
+    lo, hi = 0.0, 1.0
+    while sf(hi) > 1.0 - probability:
+        hi *= 2.0
+    for _ in range(100):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if sf(mid) > 1.0 - probability else (lo, mid)
+    return 0.5 * (lo + hi)
 
 
 def _max_sigma_2x2(a: float, b: float, c: float) -> float:
@@ -152,7 +173,7 @@ class PoseFilter:
 
     def __init__(self, config: PoseFilterConfig | None = None) -> None:
         self.config = config or PoseFilterConfig()
-        self._gate = chi2_gate_2dof(self.config.gate_probability)
+        self._gate = chi2_quantile(self.config.gate_probability, 2)
         self.ekf = _UnicycleEKF(dim_x=4, dim_z=2)
         self._F = self.ekf.F  # filled in place each step
         self._Q = self.ekf.Q
@@ -187,7 +208,7 @@ class PoseFilter:
         sh = c.init_heading_sigma_rad if sigma_heading_rad is None else sigma_heading_rad
         sv = c.init_speed_sigma_mps if sigma_speed_mps is None else sigma_speed_mps
         self.ekf.x[:, 0] = (x_m, y_m, wrap_angle(heading_rad), speed_mps)
-        self.ekf.P[:] = np.diag((sigma_xy_m**2, sigma_xy_m**2, sh**2, sv**2))
+        self.ekf.P = np.diag((sigma_xy_m**2, sigma_xy_m**2, sh**2, sv**2))
         self._t = now
         self._t_reset = now
         self.consecutive_rejections = 0
@@ -345,6 +366,9 @@ class PeerTrackerConfig:
     covariance grows."""
     stale_after_s: float = stale_after_s(TruckState)
     """A peer not heard from for longer than this is stale."""
+    reset_probability: float = 0.9999
+    """A message this improbable under the track (chi-square, 4 d.o.f.) restarts the track on
+    it: the peer's own filter re-initialised, and its word beats our extrapolation."""
 
 
 @dataclass(frozen=True)
@@ -382,7 +406,9 @@ class PeerTracker:
         self._F = np.eye(4)
         self._Q = np.zeros((4, 4))
         self._peers: dict[int, _Peer] = {}
+        self._reset_gate = chi2_quantile(c.reset_probability, 4)
         self.messages = 0
+        self.resets = 0
 
     def known(self) -> tuple[int, ...]:
         return tuple(sorted(self._peers))
@@ -400,15 +426,14 @@ class PeerTracker:
         """Fuse one broadcast (its own and ``now`` < last message time are ignored)."""
         if msg.truck == self.own_truck:
             return
-        z = np.array(
-            [[msg.x_m], [msg.y_m], [msg.speed_mps * math.cos(msg.heading_rad)], [msg.speed_mps * math.sin(msg.heading_rad)]]
-        )
+        v, h = msg.speed_mps, msg.heading_rad
+        z = np.array([[msg.x_m], [msg.y_m], [v * math.cos(h)], [v * math.sin(h)]])
         peer = self._peers.get(msg.truck)
         if peer is None:
             kf = KalmanFilter(dim_x=4, dim_z=4)
             kf.H = np.eye(4)
             kf.R = self._R.copy()
-            kf.x = z.copy()
+            kf.x = z
             kf.P = self._R.copy()
             self._peers[msg.truck] = _Peer(kf, msg, now)
             self.messages += 1
@@ -416,10 +441,15 @@ class PeerTracker:
         dt = now - peer.t
         if dt < 0.0:
             return  # older than what we have: no timestamp to place it by
+        kf = peer.kf
         if dt > 0.0:
             F, Q = self._fill(dt)
-            peer.kf.predict(F=F, Q=Q)
-        peer.kf.update(z)
+            kf.predict(F=F, Q=Q)
+        kf.update(z)
+        if kf.mahalanobis**2 > self._reset_gate:
+            kf.x = z
+            kf.P = self._R.copy()
+            self.resets += 1
         peer.state = msg
         peer.t = now
         self.messages += 1

@@ -1,0 +1,260 @@
+"""The safety layer between the policy and the firmware: it can veto, and says why.
+
+DESIGN.md, "Safety rules": controls are off until explicitly enabled; the
+layer vetoes the policy on minimum separation, single-lane occupancy, stale own
+position, stale peer, lost firmware heartbeat and e-stop. A veto replaces the
+command with a brake (``DriveCommand(enable=False, speed 0)``) and lists every
+active :class:`Veto` — all of them, not the first, so a monitor shows the whole
+picture. The layer resumes by itself as soon as nothing vetoes, except for an
+e-stop, which stays latched until each source that engaged it releases it.
+
+Everything is a function of its inputs and ``now``: no clock is read here, so
+the runtime, the simulator and the tests see the same decisions.
+
+Single-lane rule, precisely. A move along a single-lane link ``c -> t`` is
+vetoed while a fresh peer state shows a peer on that edge going the other way.
+A peer is *on* the edge if its cell is an interior cell of it or its current
+move crosses one of its links (so a peer just entering counts). Only a peer
+moving the same way as us is not opposing — a stopped one is, since we could
+not pass it. Entering from an end node, any opposing peer vetoes, except one
+that is itself only entering at the other end and has a higher truck id: two
+trucks entering at once would each see the other, and the lower id goes first.
+Moving within the edge, an opposing peer vetoes only a move into its cell or
+its target (the environment's "meet or cross").
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+import numpy as np
+
+from onboard.estimation import PeerEstimate, PoseFilter
+from onboard.messages import DriveCommand, EStop, FirmwareStatus, PositionFix, stale_after_s
+from onboard.site import Site
+
+
+class Veto(StrEnum):
+    """Why the safety layer overrode the policy; values are stable names for logs and monitors."""
+
+    NOT_ARMED = "not_armed"  # controls not enabled, or the firmware reports itself disarmed
+    ESTOP = "estop"  # a latched e-stop, or the firmware reports its own
+    FIRMWARE_TIMEOUT = "firmware_timeout"  # no fresh FirmwareStatus heartbeat
+    OWN_POSITION_STALE = "own_position_stale"  # filter not confident, or no recent fix
+    OFF_MAP = "off_map"  # map-matching puts the truck off every flow line
+    PEER_STALE = "peer_stale"  # an expected peer never heard from or not heard from lately
+    MIN_SEPARATION = "min_separation"  # a peer too close and we are not moving away
+    SINGLE_LANE = "single_lane"  # an opposing peer on the single-lane edge we would enter
+
+
+@dataclass(frozen=True)
+class SafetyConfig:
+    """Thresholds of :class:`SafetyLayer`."""
+
+    min_separation_m: float = 0.6
+    """Closest a peer may be (rear axle to rear axle) before we stop moving towards it."""
+    separation_sigma_k: float = 2.0
+    """The separation is judged on ``distance - k * sqrt(own_sigma² + peer_sigma²)``."""
+    max_position_sigma_m: float = 0.25
+    """Own position 1-sigma (worst axis) above which we do not drive."""
+    max_fix_age_s: float = stale_after_s(PositionFix)
+    """Without an accepted fix for this long, own position is stale however small its sigma."""
+    firmware_timeout_s: float = stale_after_s(FirmwareStatus)
+    """A FirmwareStatus older than this is a lost heartbeat."""
+    lane_speed_eps_mps: float = 0.05
+    """Below this speed a peer with no move in progress counts as stopped."""
+
+
+@dataclass(frozen=True, slots=True)
+class OwnState:
+    """What the layer needs to know about its own truck at ``now``."""
+
+    x_m: float
+    y_m: float
+    heading_rad: float
+    position_sigma_m: float
+    fix_age_s: float  # since the last accepted fix, inf if none
+    cell: int  # map-matched cell, -1 (OFF_MAP) when off the map
+    move_from: int  # the cell the current action was taken in
+    move_to: int  # the cell it leads to (== move_from for a wait)
+
+    @classmethod
+    def from_filter(cls, pose: PoseFilter, now: float, cell: int, move_from: int, move_to: int) -> OwnState:
+        """The runtime's usual source: the pose filter (predicted to ``now``) and the current move."""
+        x, y, h, _ = pose.pose
+        return cls(x, y, h, pose.position_sigma(), pose.fix_age(now), cell, move_from, move_to)
+
+
+@dataclass(frozen=True, slots=True)
+class SafetyDecision:
+    command: DriveCommand  # what goes to the firmware
+    reasons: tuple[Veto, ...] = field(default=())  # every active veto, in Veto order
+
+    @property
+    def vetoed(self) -> bool:
+        return bool(self.reasons)
+
+
+class SafetyLayer:
+    """One truck's gate between policy commands and its firmware.
+
+    Feed it the firmware heartbeat (:meth:`on_firmware`) and e-stops
+    (:meth:`on_estop`); enable it with :meth:`arm`; run every proposed command
+    through :meth:`check`.
+    """
+
+    def __init__(
+        self,
+        site: Site,
+        truck: int,
+        config: SafetyConfig | None = None,
+        expected_peers: Iterable[int] | None = None,
+    ) -> None:
+        self.site = site
+        self.truck = truck
+        self.config = config or SafetyConfig()
+        others = range(site.n_trucks) if expected_peers is None else expected_peers
+        self.expected_peers = tuple(sorted(p for p in others if p != truck))
+        g = site.graph
+        self._nbr = g.neighbors
+        self._single = g.single_link
+        self._cell_edge = g.cell_edge
+        self._progress = g.cell_progress
+        # link_edge[c1, c2]: the edge the link c1-c2 lies on (-1 if not adjacent)
+        self._link_edge = np.full((g.n_cells, g.n_cells), -1, dtype=np.int32)
+        self._edge_ends: list[tuple[int, int, int]] = []  # (from cell, to cell, length)
+        for e_i, chain in enumerate(g.edge_cells):
+            for c1, c2 in itertools.pairwise(chain):
+                self._link_edge[c1, c2] = self._link_edge[c2, c1] = e_i
+            self._edge_ends.append((chain[0], chain[-1], len(chain) - 1))
+        self._edge_dir = []  # unit vector from ``from`` to ``to``, map frame
+        for e in site.edges:
+            (ax, ay), (bx, by) = site.nodes[site.node_index[e.a]].xy, site.nodes[site.node_index[e.b]].xy
+            n = math.hypot(bx - ax, by - ay)
+            self._edge_dir.append(((bx - ax) / n, (by - ay) / n))
+        self._brake = DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=False)
+        self.armed = False
+        self._estop_sources: set[int] = set()
+        self._fw: FirmwareStatus | None = None
+        self._fw_time = -math.inf
+
+    # ---------------------------------------------------------------- inputs
+
+    def arm(self) -> None:
+        """Enable controls (they are off until this is called)."""
+        self.armed = True
+
+    def disarm(self) -> None:
+        self.armed = False
+
+    def on_firmware(self, status: FirmwareStatus, now: float) -> None:
+        if status.truck == self.truck:
+            self._fw, self._fw_time = status, now
+
+    def on_estop(self, msg: EStop) -> None:
+        """Latch an engaged e-stop per source; a release clears only its own source's latch."""
+        if msg.engaged:
+            self._estop_sources.add(msg.source)
+        else:
+            self._estop_sources.discard(msg.source)
+
+    @property
+    def estop_latched(self) -> bool:
+        return bool(self._estop_sources)
+
+    # ---------------------------------------------------------------- checks
+
+    def check(self, now: float, own: OwnState, peers: Sequence[PeerEstimate], proposed: DriveCommand) -> SafetyDecision:
+        """Pass ``proposed`` through, or brake and say why."""
+        c = self.config
+        reasons: list[Veto] = []
+        fw = self._fw
+        if not self.armed or (fw is not None and not fw.armed):
+            reasons.append(Veto.NOT_ARMED)
+        if self._estop_sources or (fw is not None and fw.estop):
+            reasons.append(Veto.ESTOP)
+        if fw is None or now - self._fw_time > c.firmware_timeout_s:
+            reasons.append(Veto.FIRMWARE_TIMEOUT)
+        if not own.position_sigma_m <= c.max_position_sigma_m or not own.fix_age_s <= c.max_fix_age_s:
+            reasons.append(Veto.OWN_POSITION_STALE)
+        if own.cell < 0:
+            reasons.append(Veto.OFF_MAP)
+        by_id = {p.truck: p for p in peers}
+        fresh = [p for p in peers if not p.stale and p.truck != self.truck]
+        if any(t not in by_id or by_id[t].stale for t in self.expected_peers):
+            reasons.append(Veto.PEER_STALE)
+        if any(self._too_close(own, p, proposed) for p in fresh):
+            reasons.append(Veto.MIN_SEPARATION)
+        if self._single_lane_blocked(own, fresh):
+            reasons.append(Veto.SINGLE_LANE)
+        if reasons:
+            return SafetyDecision(self._brake, tuple(reasons))
+        return SafetyDecision(proposed)
+
+    def _too_close(self, own: OwnState, peer: PeerEstimate, proposed: DriveCommand) -> bool:
+        c = self.config
+        rx, ry = own.x_m - peer.x_m, own.y_m - peer.y_m
+        margin = c.separation_sigma_k * math.hypot(own.position_sigma_m, peer.position_sigma_m)
+        if math.hypot(rx, ry) - margin >= c.min_separation_m:
+            return False
+        # Too close: only a move that opens the gap may go on, else two close trucks lock up.
+        v = proposed.speed_mps if proposed.enable else 0.0
+        away = v * (math.cos(own.heading_rad) * rx + math.sin(own.heading_rad) * ry)
+        return away <= 0.0
+
+    def _pos_on(self, edge: int, cell: int) -> int | None:
+        """Progress of ``cell`` along ``edge`` in units, ``None`` if it is not on the edge."""
+        if self._cell_edge[cell] == edge:
+            return int(self._progress[cell])
+        a, b, length = self._edge_ends[edge]
+        if cell == a:
+            return 0
+        if cell == b:
+            return length
+        return None
+
+    def _peer_target(self, p: PeerEstimate) -> int:
+        cell, action = p.state.cell, p.state.action
+        if 1 <= action <= self._nbr.shape[1]:
+            nb = int(self._nbr[cell, action - 1])
+            if nb >= 0:
+                return nb
+        return cell
+
+    def _single_lane_blocked(self, own: OwnState, fresh: Sequence[PeerEstimate]) -> bool:
+        c, t = own.move_from, own.move_to
+        if c < 0 or t < 0 or c == t or not self._single[c, t]:
+            return False
+        edge = int(self._link_edge[c, t])
+        pc, pt = self._pos_on(edge, c), self._pos_on(edge, t)
+        assert pc is not None and pt is not None
+        ours = 1 if pt > pc else -1
+        entering = self._cell_edge[c] != edge  # we start from an end node
+        ex, ey = self._edge_dir[edge]
+        for p in fresh:
+            p_cell = p.state.cell
+            if not 0 <= p_cell < self._nbr.shape[0]:
+                continue
+            p_to = self._peer_target(p)
+            interior = self._cell_edge[p_cell] == edge
+            if not interior and self._link_edge[p_cell, p_to] != edge:
+                continue  # not on this edge
+            q_from, q_to = self._pos_on(edge, p_cell), self._pos_on(edge, p_to)
+            if q_to is not None and q_from is not None and q_to != q_from:
+                theirs = 1 if q_to > q_from else -1
+            else:
+                along = p.vx_mps * ex + p.vy_mps * ey
+                theirs = 0 if abs(along) < self.config.lane_speed_eps_mps else (1 if along > 0 else -1)
+            if theirs == ours:
+                continue
+            if entering:
+                if not interior and p.truck > self.truck:
+                    continue  # both only entering: the lower id has the right of way
+                return True
+            if t in (p_cell, p_to):
+                return True
+        return False

@@ -1,0 +1,273 @@
+"""Own-pose EKF and peer tracks: convergence, gating, timeouts, and the specialised update."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import numpy as np
+import pytest
+from filterpy.kalman import ExtendedKalmanFilter
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from onboard.estimation import PeerTracker, PoseFilter, PoseFilterConfig, chi2_quantile, wrap_angle
+from onboard.messages import PositionFix, TruckState, stale_after_s
+
+DT = 0.02  # 50 Hz control / odometry
+FIX_EVERY = 5  # 10 Hz fixes
+
+
+def drive(
+    pf: PoseFilter,
+    rng: np.random.Generator,
+    t0: float,
+    seconds: float,
+    truth: list[float],
+    speed: float,
+    yaw_rate: float,
+    fix_sigma: float = 0.05,
+    odometry: bool = True,
+    fixes: bool = True,
+) -> float:
+    """Move ``truth`` = [x, y, heading] as a unicycle and feed the filter; returns the end time."""
+    t = t0
+    for k in range(round(seconds / DT)):
+        t += DT
+        hm = truth[2] + 0.5 * yaw_rate * DT
+        truth[0] += speed * math.cos(hm) * DT
+        truth[1] += speed * math.sin(hm) * DT
+        truth[2] = wrap_angle(truth[2] + yaw_rate * DT)
+        if odometry:
+            pf.on_odometry(speed + rng.normal(0, 0.02), yaw_rate + rng.normal(0, 0.02), t)
+        else:
+            pf.predict(t)
+        if fixes and k % FIX_EVERY == 0:
+            pf.on_fix(
+                PositionFix(0, truth[0] + rng.normal(0, fix_sigma), truth[1] + rng.normal(0, fix_sigma), fix_sigma), t
+            )
+    return t
+
+
+def test_uninitialised_filter_is_not_confident_and_first_fix_places_it() -> None:
+    pf = PoseFilter()
+    assert not pf.is_confident(10.0)
+    assert pf.position_sigma() == math.inf
+    pf.predict(1.0)  # no-op, must not raise
+    assert pf.on_fix(PositionFix(0, 3.0, -2.0, 0.05), 1.0)
+    assert pf.initialized
+    assert pf.pose[:2] == (3.0, -2.0)
+    assert pf.position_sigma() == pytest.approx(0.05)
+    assert pf.is_confident(0.1)
+
+
+def test_specialised_update_matches_filterpy_generic_update() -> None:
+    rng = np.random.default_rng(1)
+    pf = PoseFilter()
+    pf.reset(0.0, 1.0, 2.0, 0.3, 0.5, sigma_xy_m=0.2, sigma_heading_rad=0.4)
+    drive(pf, rng, 0.0, 0.5, [1.0, 2.0, 0.3], 0.5, 0.2, fixes=False)  # correlated P
+    ref = ExtendedKalmanFilter(dim_x=4, dim_z=2)
+    ref.x, ref.P = pf.ekf.x.copy(), pf.ekf.P.copy()
+    H = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
+    z, r = (1.3, 2.05), 0.04**2
+    ref.update(np.array([[z[0]], [z[1]]]), lambda x: H, lambda x: x[:2], R=np.eye(2) * r)
+    pf.ekf.update_position(z[0], z[1], r)
+    np.testing.assert_allclose(pf.ekf.x, ref.x, rtol=1e-12, atol=1e-12)
+    np.testing.assert_allclose(pf.ekf.P, ref.P, rtol=1e-10, atol=1e-14)
+    assert pf.ekf.mahalanobis == pytest.approx(ref.mahalanobis)
+
+
+def test_converges_on_a_curve_from_a_wrong_heading() -> None:
+    rng = np.random.default_rng(2)
+    pf = PoseFilter()
+    truth = [0.0, 0.0, 0.4]
+    pf.reset(0.0, 0.1, -0.1, heading_rad=-0.3, sigma_xy_m=0.2, sigma_heading_rad=1.0)
+    drive(pf, rng, 0.0, 8.0, truth, speed=0.5, yaw_rate=0.15)
+    x, y, h, v = pf.pose
+    assert math.hypot(x - truth[0], y - truth[1]) < 0.06
+    assert abs(wrap_angle(h - truth[2])) < 0.1
+    assert v == pytest.approx(0.5, abs=0.1)
+    assert pf.is_confident(0.05)
+    assert pf.rejected_fixes == 0
+
+
+def test_reverse_driving_keeps_heading() -> None:
+    rng = np.random.default_rng(3)
+    pf = PoseFilter()
+    truth = [0.0, 0.0, 0.0]
+    pf.reset(0.0, 0.0, 0.0, heading_rad=0.0, sigma_xy_m=0.05, sigma_heading_rad=0.2)
+    drive(pf, rng, 0.0, 6.0, truth, speed=-0.4, yaw_rate=0.0)
+    x, _, h, v = pf.pose
+    assert x == pytest.approx(truth[0], abs=0.06) and truth[0] < -2.0
+    assert abs(wrap_angle(h)) < 0.1  # facing the same way, not flipped by pi
+    assert v < 0
+
+
+def test_outlier_fixes_are_rejected_and_counted() -> None:
+    rng = np.random.default_rng(4)
+    pf = PoseFilter()
+    truth = [0.0, 0.0, 0.0]
+    pf.reset(0.0, 0.0, 0.0, sigma_xy_m=0.05, sigma_heading_rad=0.1)
+    t = drive(pf, rng, 0.0, 2.0, truth, 0.5, 0.0)
+    before = pf.pose
+    for k in range(5):
+        t += DT
+        pf.on_odometry(0.5, 0.0, t)
+        truth[0] += 0.5 * DT
+        assert not pf.on_fix(PositionFix(0, truth[0] + 3.0, truth[1] - 2.0, 0.05), t)
+        assert pf.rejected_fixes == k + 1
+    assert pf.last_mahalanobis_sq > chi2_quantile(pf.config.gate_probability, 2)
+    assert math.hypot(pf.pose[0] - truth[0], pf.pose[1] - truth[1]) < 0.1  # not dragged off
+    assert pf.pose[0] > before[0]
+    assert pf.on_fix(PositionFix(0, truth[0], truth[1], 0.05), t)
+    assert pf.consecutive_rejections == 0
+
+
+def test_a_long_run_of_rejections_reinitialises_on_the_fix() -> None:
+    """The truck was carried away (or the start was wrong): the fixes are the truth."""
+    pf = PoseFilter(PoseFilterConfig(reinit_after_rejections=10))
+    pf.reset(0.0, 0.0, 0.0, sigma_xy_m=0.02, sigma_heading_rad=0.1)
+    t = 0.0
+    for k in range(10):
+        t += 0.1
+        pf.on_odometry(0.0, 0.0, t)
+        used = pf.on_fix(PositionFix(0, 5.0, 5.0, 0.05), t)
+        assert used == (k == 9)
+    assert pf.reinitialisations == 1
+    assert pf.pose[:2] == (5.0, 5.0)
+    assert pf.rejected_fixes == 10
+
+
+def test_covariance_grows_without_fixes_until_not_confident() -> None:
+    pf = PoseFilter()
+    pf.reset(0.0, 0.0, 0.0, sigma_xy_m=0.02, sigma_heading_rad=0.05, sigma_speed_mps=0.01)
+    sigmas = []
+    t = 0.0
+    for _ in range(20 * 50):  # 20 s standing still, odometry fresh, no fixes
+        t += DT
+        pf.on_odometry(0.0, 0.0, t)
+        sigmas.append(pf.position_sigma())
+    assert all(b > a for a, b in itertools.pairwise(sigmas))
+    assert pf.is_confident(0.05) is False and sigmas[0] < 0.05
+    assert pf.fix_age(t) == math.inf
+
+
+def test_lost_odometry_coasts_with_growing_noise() -> None:
+    rng = np.random.default_rng(5)
+    cfg = PoseFilterConfig()
+
+    def run(odometry: bool) -> tuple[PoseFilter, list[float]]:
+        pf = PoseFilter(cfg)
+        truth = [0.0, 0.0, 0.0]
+        pf.reset(0.0, 0.0, 0.0, speed_mps=0.5, sigma_xy_m=0.05, sigma_heading_rad=0.05, sigma_speed_mps=0.05)
+        t = drive(pf, rng, 0.0, 1.0, truth, 0.5, 0.0)
+        growth = []
+        for _ in range(4):
+            s0 = pf.position_sigma()
+            t = drive(pf, rng, t, 0.5, truth, 0.5, 0.0, odometry=odometry, fixes=False)
+            growth.append(pf.position_sigma() - s0)
+        return pf, growth
+
+    with_odo, _ = run(True)
+    coast, g_coast = run(False)
+    assert not coast.odometry_fresh(coast.time) and with_odo.odometry_fresh(with_odo.time)
+    assert coast.position_sigma() > 3 * with_odo.position_sigma()
+    assert all(b > a for a, b in itertools.pairwise(g_coast))  # growth accelerates
+    assert coast.pose[0] == pytest.approx(1.5, abs=0.1)  # 3 s at 0.5 m/s: coasted on at its last speed
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    st.lists(
+        st.tuples(st.floats(-1.0, 1.0), st.floats(-3.0, 3.0), st.floats(0.001, 0.3), st.booleans()),
+        min_size=1,
+        max_size=60,
+    )
+)
+def test_covariance_stays_symmetric_positive_definite(steps: list[tuple[float, float, float, bool]]) -> None:
+    pf = PoseFilter()
+    pf.reset(0.0, 0.0, 0.0, sigma_xy_m=0.1, sigma_heading_rad=0.5)
+    t = 0.0
+    for v, w, dt, fix in steps:
+        t += dt
+        pf.on_odometry(v, w, t)
+        if fix:
+            x, y, _, _ = pf.pose
+            pf.on_fix(PositionFix(0, x + 0.03, y - 0.02, 0.05), t)
+        p = pf.ekf.P
+        np.testing.assert_allclose(p, p.T, atol=1e-12)
+        assert np.linalg.eigvalsh(p).min() > 0
+        assert -math.pi <= pf.pose[2] < math.pi
+
+
+# --------------------------------------------------------------------------- peers
+
+
+def state(truck: int, x: float, y: float, heading: float = 0.0, speed: float = 0.0, cell: int = 0) -> TruckState:
+    return TruckState(truck, x, y, heading, speed, cell, False, False, 0, 0)
+
+
+def test_peer_track_predicts_at_constant_velocity_between_messages() -> None:
+    tr = PeerTracker(own_truck=0)
+    t = 0.0
+    for k in range(20):
+        tr.on_state(state(1, 0.5 * t, 1.0, heading=0.0, speed=0.5), t)
+        t = (k + 1) * 0.1
+    last = tr.estimate(1, 1.9)
+    ahead = tr.estimate(1, 2.4)
+    assert last is not None and ahead is not None
+    assert ahead.x_m == pytest.approx(0.5 * 2.4, abs=0.03)
+    assert ahead.y_m == pytest.approx(1.0, abs=0.02)
+    assert ahead.vx_mps == pytest.approx(0.5, abs=0.05)
+    assert ahead.position_sigma_m > last.position_sigma_m
+    assert not ahead.stale and ahead.age_s == pytest.approx(0.5)
+
+
+def test_silent_peer_grows_uncertain_turns_stale_and_recovers() -> None:
+    tr = PeerTracker(own_truck=0)
+    for k in range(10):
+        tr.on_state(state(2, 1.0, 1.0), k * 0.1)
+    limit = stale_after_s(TruckState)
+    fresh = tr.estimate(2, 0.9 + limit - 0.01)
+    stale = tr.estimate(2, 0.9 + limit + 0.01)
+    assert fresh is not None and stale is not None
+    assert not fresh.stale and stale.stale
+    sigmas = [e.position_sigma_m for e in (tr.estimate(2, 0.9 + d) for d in (0.1, 0.5, 1.0, 2.0)) if e]
+    assert sigmas == sorted(sigmas) and sigmas[-1] > 2 * sigmas[0]
+    tr.on_state(state(2, 1.0, 1.0), 5.0)
+    back = tr.estimate(2, 5.0)
+    assert back is not None and not back.stale and back.position_sigma_m < sigmas[-1]
+
+
+def test_peer_tracker_ignores_itself_and_messages_from_the_past() -> None:
+    tr = PeerTracker(own_truck=1)
+    tr.on_state(state(1, 9.0, 9.0), 0.0)
+    assert tr.known() == ()
+    tr.on_state(state(0, 2.0, 0.0), 1.0)
+    tr.on_state(state(0, 7.0, 0.0), 0.5)  # arrives after a newer one
+    est = tr.estimate(0, 1.0)
+    assert est is not None and est.x_m == pytest.approx(2.0)
+    assert tr.estimate(3, 1.0) is None
+    assert [e.truck for e in tr.estimates(1.0)] == [0]
+
+
+def test_chi2_quantile_matches_known_values() -> None:
+    assert chi2_quantile(0.95, 2) == pytest.approx(5.991465, rel=1e-6)
+    assert chi2_quantile(0.999, 2) == pytest.approx(13.815511, rel=1e-6)
+    assert chi2_quantile(0.95, 4) == pytest.approx(9.487729, rel=1e-6)
+    assert chi2_quantile(0.9999, 4) == pytest.approx(23.512742, rel=1e-6)
+    with pytest.raises(ValueError, match="dof"):
+        chi2_quantile(0.9, 3)
+
+
+def test_a_peer_that_jumps_restarts_its_track() -> None:
+    """Its own filter re-initialised: blending the jump with our track would put it nowhere."""
+    tr = PeerTracker(own_truck=0)
+    for k in range(5):
+        tr.on_state(state(1, 9.0, 0.0), k * 0.1)
+    tr.on_state(state(1, 1.4, 0.0), 0.5)
+    est = tr.estimate(1, 0.5)
+    assert est is not None and est.x_m == pytest.approx(1.4)
+    assert tr.resets == 1
+    tr.on_state(state(1, 1.45, 0.0), 0.6)  # ordinary noise is fused, not reset
+    assert tr.resets == 1

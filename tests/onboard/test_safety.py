@@ -1,0 +1,439 @@
+"""The safety layer, tested openpilot-style: one contract, inherited by every veto.
+
+:class:`VetoContract` holds the tests every veto must pass — it triggers, names
+itself (and only itself), brakes, and clears — and each ``Test*`` class below
+only says how to cause and how to remove its condition in a :class:`World`
+that is otherwise all clear. The world is built from the real pieces (a
+:class:`PeerTracker` fed ``TruckState`` messages, the default site's cell
+graph); nothing under test is mocked.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+from typing import ClassVar
+
+import pytest
+
+from onboard.estimation import PeerTracker, PoseFilter
+from onboard.mapmatch import OFF_MAP
+from onboard.messages import DriveCommand, EStop, FirmwareStatus, PositionFix, TruckState, stale_after_s
+from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer, Veto
+from onboard.site import load_site
+
+SITE = load_site("default")
+G = SITE.graph
+NODE = SITE.node_index
+LANE = G.edge_cells[2]  # J1 ==5== J2: (J1, @1, @2, @3, @4, J2)
+ME = 0
+PEER = 1
+
+
+def action_to(frm: int, to: int) -> int:
+    return 1 + [int(n) for n in G.neighbors[frm]].index(to)
+
+
+def xy(cell: int) -> tuple[float, float]:
+    x, y = G.cell_xy[cell] * SITE.scale_m
+    return float(x), float(y)
+
+
+class World:
+    """Truck 0 and its peer, everything fresh and far apart: the layer must pass commands through."""
+
+    def __init__(self, own_from: int = NODE["D"], own_to: int = NODE["J1"]) -> None:
+        self.now = 100.0
+        self.layer = SafetyLayer(SITE, ME, SafetyConfig(min_separation_m=0.6))
+        self.tracker = PeerTracker(ME)
+        x, y = xy(own_from)
+        self.own = OwnState(
+            x_m=x,
+            y_m=y,
+            heading_rad=0.0,
+            position_sigma_m=0.03,
+            fix_age_s=0.05,
+            cell=own_from,
+            move_from=own_from,
+            move_to=own_to,
+        )
+        self.proposed = DriveCommand(truck=ME, speed_mps=0.5, steer_rad=0.05, enable=True)
+        self.firmware_armed, self.firmware_estop = True, False
+        self.peer_msg = self.peer_state(NODE["Q"])
+        self.layer.arm()
+        self.heartbeat()
+
+    def heartbeat(self) -> None:
+        self.layer.on_firmware(FirmwareStatus(ME, self.firmware_armed, self.firmware_estop, 0.5, 0.0, 7.4), self.now)
+
+    def peer_state(
+        self,
+        cell: int,
+        action: int = 0,
+        speed: float = 0.0,
+        heading: float = 0.0,
+        at: tuple[float, float] | None = None,
+    ) -> TruckState:
+        x, y = at if at is not None else xy(cell)
+        self.peer_msg = TruckState(PEER, x, y, heading, speed, cell, False, False, 0, action)
+        self.tracker.on_state(self.peer_msg, self.now)
+        return self.peer_msg
+
+    def advance(self, dt: float, firmware: bool = True, peer: bool = True) -> None:
+        """Let time pass at the message rates, optionally silencing the firmware or the peer."""
+        end = self.now + dt
+        while self.now < end - 1e-9:
+            self.now = min(self.now + 0.02, end)
+            if firmware:
+                self.heartbeat()
+            if peer:
+                self.tracker.on_state(self.peer_msg, self.now)
+
+    def decide(self, proposed: DriveCommand | None = None) -> SafetyDecision:
+        return self.layer.check(self.now, self.own, self.tracker.estimates(self.now), proposed or self.proposed)
+
+
+BRAKE = DriveCommand(truck=ME, speed_mps=0.0, steer_rad=0.0, enable=False)
+
+
+class VetoContract:
+    """Every veto: triggers, names itself alone, brakes, holds while its cause lasts, clears."""
+
+    REASON: ClassVar[Veto]
+
+    def world(self) -> World:
+        return World()
+
+    def trigger(self, w: World) -> None:
+        raise NotImplementedError
+
+    def clear(self, w: World) -> None:
+        raise NotImplementedError
+
+    def test_all_clear_passes_the_command_through(self) -> None:
+        w = self.world()
+        d = w.decide()
+        assert d.reasons == () and not d.vetoed
+        assert d.command == w.proposed
+
+    def test_triggers_and_names_itself(self) -> None:
+        w = self.world()
+        self.trigger(w)
+        d = w.decide()
+        assert d.vetoed
+        assert d.reasons == (self.REASON,)
+        assert str(d.reasons[0]) == self.REASON.value
+
+    def test_brakes(self) -> None:
+        w = self.world()
+        self.trigger(w)
+        assert w.decide().command == BRAKE
+
+    def test_holds_while_the_cause_lasts(self) -> None:
+        w = self.world()
+        self.trigger(w)
+        for _ in range(3):
+            w.advance(0.05)
+            assert self.REASON in w.decide().reasons
+
+    def test_clears(self) -> None:
+        w = self.world()
+        self.trigger(w)
+        assert w.decide().vetoed
+        self.clear(w)
+        d = w.decide()
+        assert d.reasons == ()
+        assert d.command == w.proposed
+
+
+class TestNotArmed(VetoContract):
+    REASON = Veto.NOT_ARMED
+
+    def test_controls_are_off_until_armed(self) -> None:
+        layer = SafetyLayer(SITE, ME)
+        assert not layer.armed
+
+    def trigger(self, w: World) -> None:
+        w.layer.disarm()
+
+    def clear(self, w: World) -> None:
+        w.layer.arm()
+
+
+class TestFirmwareDisarmed(VetoContract):
+    REASON = Veto.NOT_ARMED
+
+    def trigger(self, w: World) -> None:
+        w.firmware_armed = False
+        w.heartbeat()
+
+    def clear(self, w: World) -> None:
+        w.firmware_armed = True
+        w.heartbeat()
+
+
+class TestEStop(VetoContract):
+    REASON = Veto.ESTOP
+
+    def trigger(self, w: World) -> None:
+        w.layer.on_estop(EStop(source=7, engaged=True))
+
+    def clear(self, w: World) -> None:
+        w.layer.on_estop(EStop(source=7, engaged=False))
+
+    def test_stays_latched_without_a_release(self) -> None:
+        w = self.world()
+        self.trigger(w)
+        w.advance(30.0)  # everything else fresh for half a minute
+        assert w.decide().reasons == (Veto.ESTOP,)
+        w.layer.disarm()
+        w.layer.arm()  # re-arming is not a release
+        assert w.decide().reasons == (Veto.ESTOP,)
+
+    def test_a_release_from_another_source_does_not_clear(self) -> None:
+        w = self.world()
+        self.trigger(w)
+        w.layer.on_estop(EStop(source=3, engaged=True))
+        w.layer.on_estop(EStop(source=3, engaged=False))
+        w.layer.on_estop(EStop(source=9, engaged=False))
+        assert w.layer.estop_latched
+        assert w.decide().reasons == (Veto.ESTOP,)
+
+
+class TestFirmwareEStop(VetoContract):
+    """The firmware's own e-stop: reported, and latched by the firmware, not by us."""
+
+    REASON = Veto.ESTOP
+
+    def trigger(self, w: World) -> None:
+        w.firmware_estop = True
+        w.heartbeat()
+
+    def clear(self, w: World) -> None:
+        w.firmware_estop = False
+        w.heartbeat()
+
+
+class TestFirmwareTimeout(VetoContract):
+    REASON = Veto.FIRMWARE_TIMEOUT
+
+    def trigger(self, w: World) -> None:
+        w.advance(stale_after_s(FirmwareStatus) + 0.05, firmware=False)
+
+    def clear(self, w: World) -> None:
+        w.heartbeat()
+
+    def test_holds_while_the_cause_lasts(self) -> None:
+        w = self.world()
+        self.trigger(w)
+        for _ in range(3):
+            w.advance(0.05, firmware=False)
+            assert Veto.FIRMWARE_TIMEOUT in w.decide().reasons
+
+    def test_never_heard_is_a_timeout(self) -> None:
+        w = World()
+        w.layer = SafetyLayer(SITE, ME)
+        w.layer.arm()
+        assert w.decide().reasons == (Veto.FIRMWARE_TIMEOUT,)
+
+    def test_the_limit_is_the_schema_staleness(self) -> None:
+        w = self.world()
+        w.advance(stale_after_s(FirmwareStatus) - 0.01, firmware=False)
+        assert not w.decide().vetoed
+
+
+class TestOwnPositionUncertain(VetoContract):
+    REASON = Veto.OWN_POSITION_STALE
+
+    def trigger(self, w: World) -> None:
+        w.own = replace(w.own, position_sigma_m=0.5)
+
+    def clear(self, w: World) -> None:
+        w.own = replace(w.own, position_sigma_m=0.05)
+
+
+class TestOwnPositionNoFixes(VetoContract):
+    REASON = Veto.OWN_POSITION_STALE
+
+    def trigger(self, w: World) -> None:
+        w.own = replace(w.own, fix_age_s=math.inf)  # confident-looking, but never fixed
+
+    def clear(self, w: World) -> None:
+        w.own = replace(w.own, fix_age_s=0.1)
+
+
+class TestOffMap(VetoContract):
+    REASON = Veto.OFF_MAP
+
+    def trigger(self, w: World) -> None:
+        w.own = replace(w.own, cell=OFF_MAP)
+
+    def clear(self, w: World) -> None:
+        w.own = replace(w.own, cell=NODE["D"])
+
+
+class TestPeerStale(VetoContract):
+    REASON = Veto.PEER_STALE
+
+    def trigger(self, w: World) -> None:
+        w.advance(stale_after_s(TruckState) + 0.1, peer=False)
+
+    def clear(self, w: World) -> None:
+        w.tracker.on_state(w.peer_msg, w.now)
+
+    def test_holds_while_the_cause_lasts(self) -> None:
+        w = self.world()
+        self.trigger(w)
+        for _ in range(3):
+            w.advance(0.05, peer=False)
+            assert Veto.PEER_STALE in w.decide().reasons
+
+    def test_a_peer_never_heard_from_is_stale(self) -> None:
+        w = World()
+        w.tracker = PeerTracker(ME)
+        assert w.decide().reasons == (Veto.PEER_STALE,)
+
+    def test_only_expected_peers_are_waited_for(self) -> None:
+        w = World()
+        w.tracker = PeerTracker(ME)
+        w.layer = SafetyLayer(SITE, ME, expected_peers=[])
+        w.layer.arm()
+        w.heartbeat()
+        assert not w.decide().vetoed
+
+
+class TestMinSeparation(VetoContract):
+    REASON = Veto.MIN_SEPARATION
+
+    def trigger(self, w: World) -> None:
+        x, y = w.own.x_m, w.own.y_m
+        w.peer_state(NODE["J1"], at=(x + 0.4, y))  # just ahead, and we drive towards it
+
+    def clear(self, w: World) -> None:
+        w.peer_state(NODE["J1"], at=(w.own.x_m + 1.2, w.own.y_m))
+
+    def test_moving_away_is_allowed(self) -> None:
+        w = self.world()
+        self.trigger(w)
+        back_off = replace(w.proposed, speed_mps=-0.3)
+        d = w.decide(back_off)
+        assert d.reasons == () and d.command == back_off
+
+    def test_uncertainty_counts_against_the_gap(self) -> None:
+        w = self.world()
+        w.peer_state(NODE["J1"], at=(w.own.x_m + 0.75, w.own.y_m))
+        assert not w.decide().vetoed
+        w.own = replace(w.own, position_sigma_m=0.1)  # 0.75 - 2 * hypot(0.1, ~0.05) < 0.6
+        assert w.decide().reasons == (Veto.MIN_SEPARATION,)
+
+    def test_a_stale_peer_is_not_trusted_for_separation(self) -> None:
+        w = self.world()
+        self.trigger(w)
+        w.advance(stale_after_s(TruckState) + 0.1, peer=False)
+        assert w.decide().reasons == (Veto.PEER_STALE,)
+
+
+class TestSingleLaneEntering(VetoContract):
+    """Truck 0 at J1 about to enter J1 ==5== J2; the peer comes the other way."""
+
+    REASON = Veto.SINGLE_LANE
+
+    def world(self) -> World:
+        return World(own_from=NODE["J1"], own_to=LANE[1])
+
+    def trigger(self, w: World) -> None:
+        w.peer_state(LANE[3], action=action_to(LANE[3], LANE[2]), speed=-0.5, heading=0.0)
+
+    def clear(self, w: World) -> None:
+        w.peer_state(NODE["L"], action=0)  # it came out at J2 and went on to load
+
+    def test_a_peer_going_our_way_does_not_block(self) -> None:
+        w = self.world()
+        w.peer_state(LANE[3], action=action_to(LANE[3], LANE[4]), speed=0.5)
+        assert not w.decide().vetoed
+
+    def test_a_peer_stopped_on_the_lane_blocks(self) -> None:
+        w = self.world()
+        w.peer_state(LANE[4], action=0, speed=0.0)
+        assert w.decide().reasons == (Veto.SINGLE_LANE,)
+
+    def test_a_peer_on_the_loop_does_not_block(self) -> None:
+        w = self.world()
+        loop = G.edge_cells[5][2]
+        w.peer_state(loop, action=action_to(loop, G.edge_cells[5][1]), speed=0.5)
+        assert not w.decide().vetoed
+
+    @pytest.mark.parametrize(("me", "peer", "i_may_go"), [(0, 1, True), (1, 0, False)])
+    def test_simultaneous_entry_lower_id_goes_first(self, me: int, peer: int, i_may_go: bool) -> None:
+        w = self.world()
+        w.layer = SafetyLayer(SITE, me)
+        w.layer.arm()
+        w.layer.on_firmware(FirmwareStatus(me, True, False, 0.0, 0.0, 7.4), w.now)
+        w.tracker = PeerTracker(me)
+        j2 = NODE["J2"]
+        w.tracker.on_state(TruckState(peer, *xy(j2), math.pi, 0.1, j2, False, False, 0, action_to(j2, LANE[4])), w.now)
+        w.proposed = replace(w.proposed, truck=me)
+        d = w.decide()
+        assert (d.reasons == ()) == i_may_go
+        if not i_may_go:
+            assert d.reasons == (Veto.SINGLE_LANE,)
+
+
+class TestSingleLaneMeeting(VetoContract):
+    """Both already on the lane, face to face: we may not move into the peer's cell (or its target)."""
+
+    REASON = Veto.SINGLE_LANE
+
+    def world(self) -> World:
+        w = World(own_from=LANE[2], own_to=LANE[3])
+        w.peer_state(LANE[4], action=0)  # standing two cells ahead: a move to LANE[3] is fine
+        return w
+
+    def trigger(self, w: World) -> None:
+        w.peer_state(LANE[4], action=action_to(LANE[4], LANE[3]), speed=-0.5)
+
+    def clear(self, w: World) -> None:
+        w.peer_state(LANE[4], action=action_to(LANE[4], LANE[5]), speed=0.5)  # it backs off towards J2
+
+    def test_backing_off_is_allowed(self) -> None:
+        w = self.world()
+        self.trigger(w)
+        w.own = replace(w.own, move_to=LANE[1])
+        assert not w.decide().vetoed
+
+
+def test_every_veto_is_covered_by_a_contract() -> None:
+    covered = {cls.REASON for cls in VetoContract.__subclasses__()}
+    assert covered == set(Veto)
+
+
+def test_own_state_from_a_pose_filter_tracks_fix_staleness() -> None:
+    pf = PoseFilter()
+    pf.on_fix(PositionFix(ME, 1.0, 0.0, 0.03), 100.0)
+    w = World()
+    d, j1 = NODE["D"], NODE["J1"]
+    w.own = OwnState.from_filter(pf, 100.0, d, d, j1)
+    assert (w.own.x_m, w.own.y_m, w.own.fix_age_s) == (1.0, 0.0, 0.0)
+    assert not w.decide().vetoed
+    w.advance(stale_after_s(PositionFix) + 0.1)
+    pf.predict(w.now)
+    w.own = OwnState.from_filter(pf, w.now, d, d, j1)
+    assert w.decide().reasons == (Veto.OWN_POSITION_STALE,)
+
+
+def test_all_reasons_are_reported_together_in_a_fixed_order() -> None:
+    w = World()
+    w.layer.disarm()
+    w.layer.on_estop(EStop(source=1, engaged=True))
+    w.own = replace(w.own, position_sigma_m=1.0, cell=OFF_MAP)
+    w.advance(2.0, firmware=False, peer=False)
+    d = w.decide()
+    assert d.reasons == (
+        Veto.NOT_ARMED,
+        Veto.ESTOP,
+        Veto.FIRMWARE_TIMEOUT,
+        Veto.OWN_POSITION_STALE,
+        Veto.OFF_MAP,
+        Veto.PEER_STALE,
+    )
+    assert d.command == BRAKE
