@@ -9,12 +9,14 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import os
 import sys
 
 from onboard.errors import CoophaulError
 
-COMMANDS = ("site", "bench")  # modules in tools.commands, in --help order
+# modules in tools.commands, in --help order; a command whose module is not installed is not offered
+COMMANDS = ("train", "evaluate", "reproduce", "export", "keys", "site", "sim", "onboard", "flash", "monitor", "bench")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -25,7 +27,8 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
-        importlib.import_module(f"tools.commands.{name}").register(sub)
+        if importlib.util.find_spec(f"tools.commands.{name}") is not None:
+            importlib.import_module(f"tools.commands.{name}").register(sub)
     return parser
 
 
