@@ -19,7 +19,6 @@ import json
 from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property
-from importlib import resources
 from itertools import pairwise
 from pathlib import Path
 from typing import Any
@@ -229,7 +228,7 @@ def _all_pairs(adj: list[list[int]]) -> np.ndarray:
 
 
 def shipped_site_path(name: str) -> Path:
-    return Path(str(resources.files("onboard") / "sites" / f"{name}.yaml"))
+    return Path(__file__).parent / "sites" / f"{name}.yaml"
 
 
 def resolve_site_path(site: str | Path) -> Path:

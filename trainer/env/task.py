@@ -37,16 +37,18 @@ class TaskConfig:
     """Time cost every truck pays each step."""
     fee: float = 0.0
     """Cooperation fee delta in [0, 1] (study eq. 11): each other truck receives r_direct * fee."""
-    start: Literal["fixed", "random"] = "fixed"
-    """``fixed``: trucks start at the site's start nodes, empty; ``random``: at seeded random cells."""
+    start: Literal["fixed", "random", "mixed"] = "fixed"
+    """``fixed``: trucks start at the site's start nodes, empty; ``random``: at seeded random cells
+    (not on a single-lane road, not in service), each loaded with probability 1/2; ``mixed``: the odd
+    environments of a batch start random, the even ones fixed."""
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.fee <= 1.0:
             raise CoophaulError(f"fee: must be in [0, 1], got {self.fee}")
         if self.mode not in ("test", "learn"):
             raise CoophaulError(f"mode: must be test or learn, got {self.mode!r}")
-        if self.start not in ("fixed", "random"):
-            raise CoophaulError(f"start: must be fixed or random, got {self.start!r}")
+        if self.start not in ("fixed", "random", "mixed"):
+            raise CoophaulError(f"start: must be fixed, random or mixed, got {self.start!r}")
         for name in ("target_loads", "load_steps", "dump_steps", "step_limit"):
             value = getattr(self, name)
             if value is not None and (not isinstance(value, int) or value < 1):

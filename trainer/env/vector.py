@@ -106,25 +106,28 @@ class VectorEnv:
         self._start_cells = np.asarray([node[s] for s in self.site.starts], dtype=np.int32)
         self._random_cells = np.flatnonzero(~self._load & ~self._dump & (g.capacity > 1))
         self._rng = np.random.default_rng(seed)
-        self.state = self._initial(batch)
+        self.state = self._initial(np.arange(batch))
 
     # ------------------------------------------------------------------ state
-    def _initial(self, b: int) -> EnvState:
-        n = self.n_trucks
-        if self.config.start == "random":
+    def _initial(self, index: np.ndarray) -> EnvState:
+        """Fresh episodes for the environments ``index`` of the batch."""
+        n, b = self.n_trucks, index.size
+        cell = np.repeat(self._start_cells[:, None], b, axis=1)
+        loaded = np.zeros((n, b), dtype=bool)
+        if self.config.start != "fixed":
+            pick = np.ones(b, dtype=bool) if self.config.start == "random" else index % 2 == 1
             keys = self._rng.random((b, self._random_cells.size))
-            cell = self._random_cells[np.argsort(keys, axis=1)[:, :n]].T.astype(np.int32)
-            loaded = self._rng.random((n, b)) < 0.5
-        else:
-            cell = np.repeat(self._start_cells[:, None], b, axis=1)
-            loaded = np.zeros((n, b), dtype=bool)
+            rand_cell = self._random_cells[np.argsort(keys, axis=1)[:, :n]].T.astype(np.int32)
+            rand_loaded = self._rng.random((n, b)) < 0.5
+            cell = np.where(pick, rand_cell, cell)
+            loaded = np.where(pick, rand_loaded, loaded)
         zeros = np.zeros((n, b), dtype=np.int32)
         return EnvState(cell, loaded, zeros, np.zeros(b, dtype=np.int32), np.zeros(b, dtype=np.int32))
 
     def reset(self, seed: int | None = None) -> np.ndarray:
         if seed is not None:
             self._rng = np.random.default_rng(seed)
-        self.state = self._initial(self.batch)
+        self.state = self._initial(np.arange(self.batch))
         return self.observe()
 
     def clone_state(self) -> EnvState:
@@ -216,8 +219,12 @@ class VectorEnv:
         done = terminated | truncated
         if self.autoreset and done.any():
             info["final_obs"] = obs.copy()
-            idx = np.flatnonzero(done)
-            fresh = self._initial(idx.size)
-            self.state.put(idx, fresh)
-            obs[:, idx] = self.observe(fresh)
+            info["final_state"] = self.state.copy()
+            obs[:, np.flatnonzero(done)] = self.reset_envs(np.flatnonzero(done))
         return obs, rewards, terminated, truncated, info
+
+    def reset_envs(self, index: np.ndarray) -> np.ndarray:
+        """Start fresh episodes in the environments ``index``; their observations ``(N, len(index), D)``."""
+        fresh = self._initial(index)
+        self.state.put(index, fresh)
+        return self.observe(fresh)

@@ -1,0 +1,129 @@
+"""Training configuration: one validated model, a docstring per field, named setups in YAML."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from onboard.errors import CoophaulError
+
+CONFIG_DIR = Path(__file__).parent / "configs"  # the named setups
+
+
+class TrainConfig(BaseModel):
+    """How a swarm is trained. Defaults are the study's best setup (maximum belief, no fee)."""
+
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
+
+    algo: Literal["ma-ddpg", "iddpg", "maddpg-central"] = "ma-ddpg"
+    """``ma-ddpg``: the study's method (actor, partner-action network, critic Q(o, a_self, a_partner) and a
+    belief); ``iddpg``: independent DDPG, no partner network, critic Q(o, a_self); ``maddpg-central``: Lowe et
+    al. 2017, a centralised critic over every truck's observation and action, Gumbel-softmax actors."""
+    belief: Literal["maximum", "expectation"] = "maximum"
+    """How the partner estimate weights the critic (study eq. 6-8): ``expectation`` w = p(a_p);
+    ``maximum`` w = delta at argmax p(a_p)."""
+    fee: float = Field(0.0, ge=0.0, le=1.0)
+    """Cooperation fee delta (study eq. 11): each other truck receives fee x every direct reward."""
+    actor_loss: Literal["cross-entropy", "soft-cross-entropy"] = "cross-entropy"
+    """``cross-entropy`` toward the belief-weighted argmax action (the study's form); ``soft-cross-entropy``
+    toward a softmax of the belief-weighted Q values (temperature ``actor_temperature``)."""
+    actor_temperature: float = Field(0.05, gt=0.0)
+    """Temperature of the soft cross-entropy target (only for ``actor_loss: soft-cross-entropy``)."""
+
+    site: str = "default"
+    """Site to train on: a shipped site name or a YAML path."""
+    start: Literal["fixed", "random", "mixed"] = "mixed"
+    """Training episodes' start: ``mixed`` runs half the environments from random starts, which explores the
+    whole site; tests always start fixed."""
+    step_cost: float = Field(0.01, ge=0.0)
+    """Time cost each truck pays per step."""
+
+    env_steps: int = Field(48_000, ge=1)
+    """Environment steps per swarm (summed over its parallel environments): the training budget."""
+    envs_per_swarm: int = Field(8, ge=1)
+    """Parallel environments each swarm collects experience from."""
+    buffer_size: int = Field(48_000, ge=100)
+    """Replay capacity per swarm, in transitions."""
+    batch_size: int = Field(128, ge=1)
+    """Transitions per gradient step, per truck."""
+    learning_starts: int = Field(2_000, ge=0)
+    """Environment steps per swarm collected before the first gradient step."""
+    updates_per_step: float = Field(1.0, gt=0.0)
+    """Gradient steps per vectorised environment step (one step of all ``envs_per_swarm``)."""
+    gamma: float = Field(0.97, gt=0.0, le=1.0)
+    """Discount factor."""
+    n_step: int = Field(3, ge=1)
+    """n-step returns for the critic target (1 = the plain Bellman target of eq. 6)."""
+    hidden: int = Field(128, ge=4)
+    """Width of the two hidden layers of every network."""
+    lr_actor: float = Field(1e-3, gt=0.0)
+    """Adam learning rate of the self-action network."""
+    lr_critic: float = Field(1e-3, gt=0.0)
+    """Adam learning rate of the critic."""
+    lr_partner: float = Field(1e-3, gt=0.0)
+    """Adam learning rate of the partner-action estimation network."""
+    tau: float = Field(0.01, gt=0.0, le=1.0)
+    """Soft update rate of the target networks."""
+    grad_clip: float = Field(10.0, gt=0.0)
+    """Global gradient-norm clip per network."""
+    eps_start: float = Field(1.0, ge=0.0, le=1.0)
+    """Exploration: probability of a uniformly random action at the start."""
+    eps_end: float = Field(0.05, ge=0.0, le=1.0)
+    """Exploration floor."""
+    eps_decay: float = Field(0.5, gt=0.0, le=1.0)
+    """Fraction of the budget over which exploration decays linearly to ``eps_end``."""
+    eval_every: int = Field(4_000, ge=1)
+    """Environment steps per swarm between test evaluations."""
+    eval_random_starts: int = Field(8, ge=0)
+    """Extra test episodes from seeded random starts, for the robustness figure."""
+    threads: int = Field(2, ge=1)
+    """torch intra-op threads (fixed so that runs are bit-for-bit repeatable)."""
+    checkpoint_every: int = Field(8_000, ge=1)
+    """Environment steps per swarm between checkpoints."""
+
+    def digest(self) -> str:
+        return hashlib.sha256(json.dumps(self.model_dump(), sort_keys=True).encode()).hexdigest()[:16]
+
+
+def named_configs() -> list[str]:
+    return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
+
+
+def _format(exc: ValidationError, where: str) -> str:
+    err = exc.errors()[0]
+    field = ".".join(str(p) for p in err["loc"]) or "config"
+    return f"{where}: {field}: {err['msg']}"
+
+
+def load_config(name_or_path: str | Path, **overrides: Any) -> TrainConfig:
+    """A named setup (``maximum-fee0``) or a YAML file, with overrides; one-line error on bad input."""
+    text = str(name_or_path)
+    if text in named_configs():
+        path = CONFIG_DIR / f"{text}.yaml"
+    else:
+        path = Path(text)
+        if not path.is_file():
+            raise CoophaulError(f"{text}: no such config file or named config (named: {', '.join(named_configs())})")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError:
+        raise CoophaulError(f"{path}: not valid YAML") from None
+    if not isinstance(data, dict):
+        raise CoophaulError(f"{path}: must be a mapping of config fields")
+    data.update(overrides)
+    try:
+        return TrainConfig(**data)
+    except ValidationError as exc:
+        raise CoophaulError(_format(exc, str(path))) from None
+
+
+def config_from_dict(data: dict[str, Any], where: str = "config") -> TrainConfig:
+    try:
+        return TrainConfig(**data)
+    except ValidationError as exc:
+        raise CoophaulError(_format(exc, where)) from None

@@ -1,0 +1,2 @@
+# Baseline: independent DDPG (no partner network; critic Q(o, a_self)).
+algo: iddpg

@@ -1,0 +1,258 @@
+"""Train N independent swarms at once: one batched environment, one batched learner.
+
+Swarm ``s`` owns environments ``s*E .. s*E+E-1`` of one :class:`VectorEnv` and
+networks ``s*N .. s*N+N-1`` of the :class:`Learner`; nothing crosses between
+swarms, so 64 swarms are 64 independent runs that share kernel launches.
+
+A run directory holds ``run.json`` (config, seeds, site hash, versions),
+``metrics.csv`` (one row per swarm per test evaluation), ``checkpoint.pt``
+(everything needed to resume, written atomically) and, at the end,
+``results.json`` (the final test of every swarm).
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from onboard.site import load_site
+from trainer import checkpoint
+from trainer.config import TrainConfig
+from trainer.env.task import TaskConfig
+from trainer.env.vector import VectorEnv
+from trainer.maddpg import Learner
+from trainer.replay import Replay
+
+METRIC_FIELDS = [
+    "env_steps", "swarm", "seed", "episodes", "learning_score", "test_finished", "test_steps", "test_score",
+    "random_start_finish_rate", "eps", "critic_loss", "partner_loss", "actor_loss", "steps_per_s",
+]
+
+
+@dataclass
+class TestResult:
+    steps: np.ndarray  # (S,) fixed-start test steps, -1 = did not finish in the limit
+    random_finish: np.ndarray  # (S,) finish rate over the random starts (nan if none)
+
+
+def test_swarms(learner: Learner, cfg: TrainConfig, random_starts: int = 0, seed: int = 12345) -> TestResult:
+    """The test task for every swarm: greedy actions, 200-step limit, fixed start (+ random starts)."""
+    s = learner.s
+    task = TaskConfig(site=cfg.site, mode="test", fee=cfg.fee, step_cost=cfg.step_cost)
+    out = []
+    for start, per in (("fixed", 1), ("random", random_starts)):
+        if per == 0:
+            out.append(np.full(s, np.nan))
+            continue
+        env = VectorEnv(task.with_overrides(start=start), s * per, seed=seed)
+        obs = env.reset(seed=seed)
+        steps = np.full(s * per, -1)
+        live = np.ones(s * per, dtype=bool)
+        dummy = np.random.default_rng(0)
+        while live.any():
+            obs, _, term, trunc, info = env.step(learner.act(obs, 0.0, dummy, greedy=True))
+            steps[live & term] = info["steps"][live & term]
+            live &= ~(term | trunc)
+        out.append(steps if start == "fixed" else (steps.reshape(s, per) >= 0).mean(axis=1))
+    return TestResult(out[0].astype(np.int64), out[1])
+
+
+@dataclass
+class Progress:
+    """What the live display and the metrics file show."""
+
+    env_steps: int = 0
+    episodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    learning_scores: list[list[int]] = field(default_factory=list)
+    last_losses: dict[str, float] = field(default_factory=dict)
+
+
+class SwarmTrainer:
+    def __init__(self, cfg: TrainConfig, seeds: list[int], out: Path, quiet: bool = False) -> None:
+        self.cfg, self.seeds, self.out, self.quiet = cfg, seeds, Path(out), quiet
+        torch.set_num_threads(cfg.threads)
+        self.site = load_site(cfg.site)
+        s, e = len(seeds), cfg.envs_per_swarm
+        self.s, self.e = s, e
+        task = TaskConfig(site=cfg.site, mode="learn", fee=cfg.fee, step_cost=cfg.step_cost, start=cfg.start)
+        base = int(np.random.SeedSequence(seeds).generate_state(1)[0])
+        self.env = VectorEnv(task, s * e, site=self.site, autoreset=True, seed=base)
+        self.n = self.env.n_trucks
+        self.learner = Learner(cfg, s, self.n, self.env.obs_dim, self.env.n_actions, seeds)
+        self.replay = Replay(s, e, self.n, max(cfg.buffer_size // e, cfg.n_step + 1), self.env.n_cells,
+                             self.env.task.target_loads)
+        self.rng = np.random.default_rng(base + 1)
+        torch.manual_seed(base + 2)
+        self.iterations = max(1, cfg.env_steps // e)
+        self.it = 0
+        self.update_credit = 0.0
+        self.obs = self.env.reset(seed=base)
+        self.progress = Progress(episodes=np.zeros(s, dtype=np.int64), learning_scores=[[] for _ in range(s)])
+        self.metrics: list[dict] = []
+        self.header = {
+            "config_digest": cfg.digest(),
+            "site_sha256": self.site.sha256,
+            "seeds": list(seeds),
+        }
+
+    # ------------------------------------------------------------- checkpoint
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    def save(self) -> None:
+        payload = {
+            "it": self.it,
+            "update_credit": self.update_credit,
+            "learner": self.learner.state_dict(),
+            "replay": self.replay.state_dict(),
+            "env_state": self.env.clone_state(),
+            "env_rng": self.env._rng.bit_generator.state,
+            "rng": self.rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "obs": self.obs,
+            "progress": self.progress,
+            "metrics": self.metrics,
+        }
+        checkpoint.save(self.checkpoint_path, self.header, payload)
+
+    def resume(self) -> bool:
+        if not self.checkpoint_path.is_file():
+            return False
+        _, p = checkpoint.load(self.checkpoint_path, expect=self.header)
+        self.it, self.update_credit = p["it"], p["update_credit"]
+        self.learner.load_state_dict(p["learner"])
+        self.replay.load_state_dict(p["replay"])
+        self.env.restore_state(p["env_state"])
+        self.env._rng.bit_generator.state = p["env_rng"]
+        self.rng.bit_generator.state = p["rng"]
+        torch.set_rng_state(p["torch_rng"])
+        self.obs, self.progress, self.metrics = p["obs"], p["progress"], p["metrics"]
+        return True
+
+    # ------------------------------------------------------------- loop
+    def epsilon(self, it: int) -> float:
+        cfg = self.cfg
+        frac = min(1.0, it / max(1.0, cfg.eps_decay * self.iterations))
+        return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
+
+    def _collect(self) -> None:
+        before = self.env.clone_state()
+        actions = self.learner.act(self.obs, self.epsilon(self.it), self.rng)
+        self.obs, rew, term, trunc, info = self.env.step(actions)
+        after = info.get("final_state", self.env.state)
+        self.replay.add(before, actions, rew, term, trunc, after)
+        done = np.flatnonzero(term | trunc)
+        fixed = done if self.cfg.start == "fixed" else done[done % 2 == 0] if self.cfg.start == "mixed" else done[:0]
+        limit = self.env.step_limit
+        for b in fixed:
+            sw = b // self.e
+            self.progress.episodes[sw] += 1
+            steps = int(info["steps"][b])
+            self.progress.learning_scores[sw].append(limit - steps if term[b] else 0)  # eq. 12
+
+    def _learn(self) -> None:
+        cfg = self.cfg
+        if len(self.replay) < max(cfg.learning_starts, cfg.batch_size):
+            return
+        self.update_credit += cfg.updates_per_step
+        while self.update_credit >= 1.0:
+            self.update_credit -= 1.0
+            batch = self.replay.sample(cfg.batch_size, cfg.gamma, cfg.n_step, self.rng)
+            self.progress.last_losses = self.learner.update(batch)
+
+    def _evaluate(self, steps_per_s: float) -> TestResult:
+        res = test_swarms(self.learner, self.cfg, self.cfg.eval_random_starts)
+        env_steps = (self.it + 1) * self.e
+        for sw in range(self.s):
+            ls = self.progress.learning_scores[sw]
+            finished = bool(res.steps[sw] >= 0)
+            self.metrics.append({
+                "env_steps": env_steps,
+                "swarm": sw,
+                "seed": self.seeds[sw],
+                "episodes": int(self.progress.episodes[sw]),
+                "learning_score": float(np.mean(ls[-5:])) if ls else "",
+                "test_finished": int(finished),
+                "test_steps": int(res.steps[sw]) if finished else "",
+                "test_score": 200 - int(res.steps[sw]) if finished else "",
+                "random_start_finish_rate": "" if np.isnan(res.random_finish[sw]) else float(res.random_finish[sw]),
+                "eps": round(self.epsilon(self.it), 4),
+                **{k: round(v, 6) for k, v in self.progress.last_losses.items() if k in METRIC_FIELDS},
+                "steps_per_s": round(steps_per_s, 1),
+            })
+        return res
+
+    def write_metrics(self) -> None:
+        with open(self.out / "metrics.csv", "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=METRIC_FIELDS, restval="")
+            w.writeheader()
+            w.writerows(self.metrics)
+
+    def run(self, resume: bool = False, stop_after: int | None = None) -> dict:
+        """Train to the budget (or ``stop_after`` iterations, for tests); returns the final results."""
+        self.out.mkdir(parents=True, exist_ok=True)
+        resumed = resume and self.resume()
+        (self.out / "run.json").write_text(json.dumps({
+            "config": self.cfg.model_dump(),
+            "seeds": self.seeds,
+            "site": self.site.name,
+            "site_sha256": self.site.sha256,
+            "config_digest": self.cfg.digest(),
+            "code_version": checkpoint.CODE_VERSION,
+            "trucks": self.n,
+            "obs_dim": self.env.obs_dim,
+            "n_actions": self.env.n_actions,
+        }, indent=2))
+        eval_every = max(1, self.cfg.eval_every // self.e)
+        ckpt_every = max(1, self.cfg.checkpoint_every // self.e)
+        from trainer.progress import TrainDisplay
+
+        display = TrainDisplay(self.iterations, self.s, quiet=self.quiet, start=self.it)
+        t0, it0 = time.perf_counter(), self.it
+        last = None
+        with display:
+            while self.it < self.iterations:
+                self._collect()
+                self._learn()
+                rate = (self.it + 1 - it0) * self.e * self.s / max(time.perf_counter() - t0, 1e-9)
+                if (self.it + 1) % eval_every == 0 or self.it + 1 == self.iterations:
+                    last = self._evaluate(rate)
+                    self.write_metrics()
+                    display.update(self.it + 1, self.progress, last, rate)
+                elif (self.it + 1) % 50 == 0:
+                    display.update(self.it + 1, self.progress, last, rate)
+                self.it += 1
+                if self.it % ckpt_every == 0 or self.it == self.iterations:
+                    self.save()
+                if stop_after is not None and self.it - it0 >= stop_after:
+                    return {"stopped_at": self.it, "resumed": resumed}
+        final = test_swarms(self.learner, self.cfg, self.cfg.eval_random_starts)
+        results = self.results(final)
+        (self.out / "results.json").write_text(json.dumps(results, indent=2))
+        torch.save({"actor": self.learner.actor.state_dict(), "header": self.header}, self.out / "actors.pt")
+        return results
+
+    def results(self, res: TestResult) -> dict:
+        swarms = []
+        for sw in range(self.s):
+            fin = bool(res.steps[sw] >= 0)
+            swarms.append({
+                "seed": self.seeds[sw],
+                "finished": fin,
+                "test_steps": int(res.steps[sw]) if fin else None,
+                "test_score": 200 - int(res.steps[sw]) if fin else None,
+                "random_start_finish_rate": None if np.isnan(res.random_finish[sw]) else float(res.random_finish[sw]),
+            })
+        return {
+            "site": self.site.name,
+            "config": self.cfg.model_dump(),
+            "swarms": swarms,
+            "finish_rate": float(np.mean([s["finished"] for s in swarms])),
+        }
