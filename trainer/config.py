@@ -77,6 +77,12 @@ class TrainConfig(BaseModel):
     """Exploration floor."""
     eps_decay: float = Field(0.5, gt=0.0, le=1.0)
     """Fraction of the budget over which exploration decays linearly to ``eps_end``."""
+    eps_ladder: float = Field(7.0, ge=0.0)
+    """Per-environment exploration ladder (Ape-X): environment e of E explores with eps ** (1 + ladder * e /
+    (E - 1)), so some environments always act almost greedily — the way the test runs — and a policy that
+    deadlocks without noise meets its deadlock in training. 0 turns it off."""
+    lr_final: float = Field(0.1, gt=0.0, le=1.0)
+    """Learning rates decay linearly to this fraction of their start over the budget."""
     eval_every: int = Field(4_000, ge=1)
     """Environment steps per swarm between test evaluations."""
     eval_random_starts: int = Field(8, ge=0)

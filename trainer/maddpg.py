@@ -104,8 +104,17 @@ class Learner:
         self.updates = 0
 
     # ----------------------------------------------------------------- acting
-    def act(self, obs: np.ndarray, eps: float, rng: np.random.Generator, greedy: bool = False) -> np.ndarray:
-        """Actions ``(N, S*E)`` for observations ``(N, S*E, D)`` from the env (truck-major)."""
+    def set_lr_scale(self, scale: float) -> None:
+        cfg = self.cfg
+        for opt, lr in ((self.opt_actor, cfg.lr_actor), (self.opt_critic, cfg.lr_critic),
+                        (self.opt_partner, cfg.lr_partner)):
+            if opt is not None:
+                for group in opt.param_groups:
+                    group["lr"] = lr * scale
+
+    def act(self, obs: np.ndarray, eps: float | np.ndarray, rng: np.random.Generator,
+            greedy: bool = False) -> np.ndarray:
+        """Actions ``(N, S*E)`` for observations ``(N, S*E, D)`` (truck-major); ``eps`` scalar or per env."""
         n, b, d = obs.shape
         e = b // self.s
         x = torch.from_numpy(np.ascontiguousarray(obs.reshape(n, self.s, e, d).transpose(1, 0, 2, 3)))
@@ -117,7 +126,8 @@ class Learner:
             p = logits.softmax(dim=-1).numpy().astype(np.float64)
             u = rng.random((self.k, e, 1))
             a = (p.cumsum(axis=-1) < u).sum(axis=-1).clip(max=self.a - 1)  # sample from pi(a|o)
-            explore = rng.random((self.k, e)) < eps
+            eps_env = np.broadcast_to(np.asarray(eps, dtype=np.float64), (b,)).reshape(self.s, 1, e)
+            explore = rng.random((self.k, e)) < np.broadcast_to(eps_env, (self.s, n, e)).reshape(self.k, e)
             a = np.where(explore, rng.integers(0, self.a, size=(self.k, e)), a)
         return a.reshape(self.s, n, e).transpose(1, 0, 2).reshape(n, b)
 
@@ -185,28 +195,29 @@ class Learner:
         self._step(self.opt_critic, self.critic, critic_loss)
 
         # actor: toward argmax_{a_s} sum_{a_p} w(a_p) Q(o, a_s, a_p)                     (eq. 10)
+        # (this step's critic and partner outputs, taken before their updates: two forward passes saved)
         with torch.no_grad():
-            w = belief_weights(self.partner(obs).view(k, m, n - 1, a), self.cfg.belief)
-            q_s = (self.critic(obs).view(k, m, a, ap) * w.unsqueeze(2)).sum(dim=-1)
+            w = belief_weights(p_logits.detach(), self.cfg.belief)
+            q_s = (q_all.detach() * w.unsqueeze(2)).sum(dim=-1)
         actor_loss = self._actor_step(obs, q_s)
         return {
             "critic_loss": float(critic_loss.detach()) / k,
             "partner_loss": float(partner_loss.detach()) / k,
             "actor_loss": float(actor_loss.detach()),
-            "q_mean": float(q_taken.mean()),
+            "q_mean": float(q_taken.detach().mean()),
         }
 
     def _update_iddpg(self, obs: torch.Tensor, nxt: torch.Tensor, act: torch.Tensor, ret: torch.Tensor,
                       disc: torch.Tensor) -> dict[str, float]:
         with torch.no_grad():
             y = ret + disc * self.critic_target(nxt).max(dim=-1).values
-        q = self.critic(obs).gather(2, act.unsqueeze(-1)).squeeze(-1)
+        q_full = self.critic(obs)
+        q = q_full.gather(2, act.unsqueeze(-1)).squeeze(-1)
         critic_loss = (q - y).pow(2).mean(dim=1).sum()
         self._step(self.opt_critic, self.critic, critic_loss)
-        with torch.no_grad():
-            q_s = self.critic(obs)
-        actor_loss = self._actor_step(obs, q_s)
-        return {"critic_loss": float(critic_loss) / self.k, "actor_loss": float(actor_loss.detach()), "q_mean": float(q.mean())}
+        actor_loss = self._actor_step(obs, q_full.detach())  # toward argmax_a Q(o, a)
+        return {"critic_loss": float(critic_loss.detach()) / self.k, "actor_loss": float(actor_loss),
+                "q_mean": float(q.detach().mean())}
 
     def _update_central(self, batch: Batch, obs: torch.Tensor, ret: torch.Tensor,
                         disc: torch.Tensor) -> dict[str, float]:
@@ -236,7 +247,8 @@ class Learner:
         actor_loss = actor_loss + 1e-3 * logits.pow(2).mean(dim=(1, 2)).sum()
         self.opt_critic.zero_grad(set_to_none=True)
         self._step(self.opt_actor, self.actor, actor_loss)
-        return {"critic_loss": float(critic_loss.detach()) / k, "actor_loss": float(actor_loss) / k, "q_mean": float(q.mean())}
+        return {"critic_loss": float(critic_loss.detach()) / k, "actor_loss": float(actor_loss.detach()) / k,
+                "q_mean": float(q.detach().mean())}
 
     # ----------------------------------------------------------------- state
     def state_dict(self) -> dict:

@@ -10,6 +10,7 @@ shared between trucks or swarms.
 from __future__ import annotations
 
 import math
+from itertools import pairwise
 
 import torch
 from torch import nn
@@ -24,7 +25,7 @@ class BatchedMLP(nn.Module):
         self.sizes = sizes
         self.weights = nn.ParameterList()
         self.biases = nn.ParameterList()
-        for fan_in, fan_out in zip(sizes[:-1], sizes[1:], strict=True):
+        for fan_in, fan_out in pairwise(sizes):
             w = torch.empty(k, fan_in, fan_out)
             b = torch.empty(k, 1, fan_out)
             bound = 1.0 / math.sqrt(fan_in)  # nn.Linear's default init, per network

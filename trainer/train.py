@@ -142,9 +142,15 @@ class SwarmTrainer:
         frac = min(1.0, it / max(1.0, cfg.eps_decay * self.iterations))
         return cfg.eps_start + frac * (cfg.eps_end - cfg.eps_start)
 
+    def _eps_per_env(self) -> np.ndarray:
+        eps = self.epsilon(self.it)
+        e = self.e
+        ladder = 1.0 + self.cfg.eps_ladder * np.arange(e) / max(1, e - 1)
+        return np.tile(eps**ladder, self.s)  # env b = swarm * E + e
+
     def _collect(self) -> None:
         before = self.env.clone_state()
-        actions = self.learner.act(self.obs, self.epsilon(self.it), self.rng)
+        actions = self.learner.act(self.obs, self._eps_per_env(), self.rng)
         self.obs, rew, term, trunc, info = self.env.step(actions)
         after = info.get("final_state", self.env.state)
         self.replay.add(before, actions, rew, term, trunc, after)
@@ -162,6 +168,7 @@ class SwarmTrainer:
         if len(self.replay) < max(cfg.learning_starts, cfg.batch_size):
             return
         self.update_credit += cfg.updates_per_step
+        self.learner.set_lr_scale(1.0 - (1.0 - cfg.lr_final) * self.it / self.iterations)
         while self.update_credit >= 1.0:
             self.update_credit -= 1.0
             batch = self.replay.sample(cfg.batch_size, cfg.gamma, cfg.n_step, self.rng)

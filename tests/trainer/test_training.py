@@ -1,0 +1,117 @@
+"""Training: losses fall, a short run learns a small site, runs repeat exactly, checkpoints resume and refuse."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from trainer.checkpoint import CheckpointError
+from trainer.config import load_config
+from trainer.train import SwarmTrainer
+
+TINY = str(Path(__file__).with_name("tiny.yaml"))
+FAST = {"site": TINY, "hidden": 32, "batch_size": 32, "learning_starts": 256, "eval_every": 800,
+        "checkpoint_every": 400, "eval_random_starts": 2, "threads": 1}
+
+
+def test_short_run_learns_the_tiny_site(tmp_path: Path) -> None:
+    cfg = load_config("maximum-fee0", env_steps=8_000, **FAST)
+    results = SwarmTrainer(cfg, [0, 1, 2, 3], tmp_path / "run", quiet=True).run()
+    scores = [s["test_score"] for s in results["swarms"] if s["finished"]]
+    # optimum on the tiny site is 11 steps (test score 189); greedy dispatcher also 11
+    assert len(scores) >= 3, results["swarms"]
+    assert np.median(scores) >= 180
+    rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
+    assert rows[0].startswith("env_steps,swarm,seed,episodes,learning_score")
+    assert len(rows) == 1 + 4 * 10
+
+
+def test_losses_fall_on_a_tiny_task(tmp_path: Path) -> None:
+    cfg = load_config("maximum-fee0", env_steps=4_000, **FAST)
+    tr = SwarmTrainer(cfg, [0], tmp_path / "run", quiet=True)
+    for _ in range(200):
+        tr._collect()
+    tr.cfg = tr.cfg.model_copy(update={"learning_starts": 0})
+    batch = tr.replay.sample(256, cfg.gamma, cfg.n_step, np.random.default_rng(0))
+    first = tr.learner.update(batch)
+    for _ in range(300):
+        last = tr.learner.update(batch)  # the same batch: a fitting problem, the losses must fall
+    assert last["critic_loss"] < 0.5 * first["critic_loss"]
+    assert last["partner_loss"] < first["partner_loss"]
+    assert last["actor_loss"] < first["actor_loss"]
+
+
+def _metrics(path: Path) -> str:
+    return (path / "metrics.csv").read_text()
+
+
+def _strip_rate(text: str) -> list[str]:
+    return [",".join(line.split(",")[:-1]) for line in text.splitlines()]  # steps_per_s is wall-clock
+
+
+def test_same_seed_same_metrics(tmp_path: Path) -> None:
+    cfg = load_config("maximum-fee0", env_steps=1_600, **FAST)
+    a = SwarmTrainer(cfg, [3, 4], tmp_path / "a", quiet=True).run()
+    b = SwarmTrainer(cfg, [3, 4], tmp_path / "b", quiet=True).run()
+    assert a == b
+    assert _strip_rate(_metrics(tmp_path / "a")) == _strip_rate(_metrics(tmp_path / "b"))
+
+
+@pytest.mark.parametrize("algo", ["iddpg", "maddpg-central"])
+def test_baseline_algorithms_train(tmp_path: Path, algo: str) -> None:
+    cfg = load_config(algo, env_steps=1_200, **FAST)
+    results = SwarmTrainer(cfg, [0, 1], tmp_path / algo, quiet=True).run()
+    assert len(results["swarms"]) == 2
+
+
+def _train_cmd(out: Path, steps: int) -> list[str]:
+    sets = [f"--set={k}={v}" for k, v in {**FAST, "env_steps": steps}.items()]
+    return [sys.executable, "-m", "tools", "train", "--config", "maximum-fee0", "--seeds", "2", "--out", str(out),
+            "--quiet", "--json", *sets]
+
+
+def test_resume_after_kill_matches_uninterrupted(tmp_path: Path) -> None:
+    steps = 4_000
+    full = subprocess.run(_train_cmd(tmp_path / "full", steps), capture_output=True, text=True, timeout=600)
+    assert full.returncode == 0, full.stderr
+    # start again, kill -9 once a checkpoint exists, then resume
+    victim = subprocess.Popen(_train_cmd(tmp_path / "cut", steps), stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    ckpt = tmp_path / "cut" / "checkpoint.pt"
+    deadline = time.time() + 300
+    while not ckpt.exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(0.3)
+    os.kill(victim.pid, signal.SIGKILL)
+    victim.wait()
+    assert not (tmp_path / "cut" / "results.json").exists(), "the run finished before it could be killed"
+    resumed = subprocess.run([*_train_cmd(tmp_path / "cut", steps), "--resume"], capture_output=True, text=True,
+                             timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads(resumed.stdout) == json.loads(full.stdout)
+    assert _strip_rate(_metrics(tmp_path / "cut")) == _strip_rate(_metrics(tmp_path / "full"))
+
+
+def test_corrupt_or_mismatched_checkpoint_is_refused(tmp_path: Path) -> None:
+    cfg = load_config("maximum-fee0", env_steps=800, **FAST)
+    SwarmTrainer(cfg, [0], tmp_path / "run", quiet=True).run()
+    other = cfg.model_copy(update={"fee": 0.6})
+    with pytest.raises(CheckpointError, match="config_digest mismatch"):
+        SwarmTrainer(other, [0], tmp_path / "run", quiet=True).run(resume=True)
+    with pytest.raises(CheckpointError, match="seeds mismatch"):
+        SwarmTrainer(cfg, [1], tmp_path / "run", quiet=True).run(resume=True)
+    ckpt = tmp_path / "run" / "checkpoint.pt"
+    ckpt.write_bytes(ckpt.read_bytes()[:1000])
+    with pytest.raises(CheckpointError, match="corrupt checkpoint"):
+        SwarmTrainer(cfg, [0], tmp_path / "run", quiet=True).run(resume=True)
+    proc = subprocess.run([*_train_cmd(tmp_path / "run", 800), "--resume"], capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1

@@ -1,0 +1,55 @@
+"""``coophaul reproduce [--swarms N] --out DIR``: the study's Tables 1-2 and Figures 5-8."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+from tools.commands.train import parse_overrides
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "reproduce",
+        help="the study's Tables 1-2 and Figures 5-8 with the baselines",
+        description="Train N swarms of each of the study's setups (expectation vs maximum belief at fee 0.6; "
+        "fee 0 vs fee 1 with the maximum belief) and the learned baselines (independent DDPG, centralised MADDPG) "
+        "on the default site, test them, and write DIR/REPORT.md, report.json and PNG figures next to the "
+        "study's numbers. A setup already trained in DIR is resumed or reused.",
+    )
+    p.add_argument("--swarms", type=int, default=64, help="swarms per setup (default 64)")
+    p.add_argument("--out", type=Path, required=True, help="output directory")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field")
+    p.add_argument("--only", action="append", default=[], metavar="SETUP", help="run only these setups")
+    p.add_argument("--dask", metavar="ADDRESS", help="train on a Dask cluster: tcp://HOST:8786 or 'local'")
+    p.add_argument("--quiet", action="store_true")
+    p.add_argument("--json", action="store_true")
+    p.set_defaults(func=cmd_reproduce)
+
+
+def cmd_reproduce(args: argparse.Namespace) -> int:
+    from onboard.errors import CoophaulError
+    from trainer.reproduce import LEARNED_BASELINES, SETUPS, reproduce
+
+    if args.swarms < 1:
+        raise CoophaulError(f"--swarms: must be >= 1, got {args.swarms}")
+    setups = SETUPS + LEARNED_BASELINES
+    if args.only:
+        known = {s.name: s for s in setups}
+        bad = [n for n in args.only if n not in known]
+        if bad:
+            raise CoophaulError(f"--only {bad[0]}: unknown setup (have: {', '.join(known)})")
+        setups = tuple(known[n] for n in args.only)
+    runner = None
+    if args.dask:
+        from trainer.distributed import dask_runner
+
+        runner = dask_runner(args.dask)
+    report = reproduce(args.swarms, args.out, parse_overrides(args.set), quiet=args.quiet, setups=setups,
+                       runner=runner)
+    if args.json:
+        print(json.dumps(report, default=float))
+    else:
+        print((args.out / "REPORT.md").read_text())
+    return 0

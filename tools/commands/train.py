@@ -1,0 +1,70 @@
+"""``coophaul train --config NAME|FILE --seeds N --out DIR``: train N independent swarms at once."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import yaml
+
+from onboard.errors import CoophaulError
+
+
+def parse_overrides(pairs: list[str]) -> dict:
+    out = {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise CoophaulError(f"--set {pair!r}: expected FIELD=VALUE")
+        key, value = pair.split("=", 1)
+        out[key.strip()] = yaml.safe_load(value)
+    return out
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    from trainer.config import named_configs
+
+    p = sub.add_parser(
+        "train",
+        help="train swarms of trucks with MA-DDPG",
+        description="Train N independent swarms (one per seed) in the same tensors. Writes RUN_DIR/run.json, "
+        "metrics.csv (a row per swarm per test evaluation), checkpoint.pt (atomic; --resume continues it), "
+        "actors.pt and results.json. Named configs: " + ", ".join(named_configs()) + ".",
+    )
+    p.add_argument("--config", default="maximum-fee0", help="named config or YAML file (default: maximum-fee0)")
+    p.add_argument("--seeds", type=int, default=1, help="number of swarms, seeds SEED_BASE.. (default 1)")
+    p.add_argument("--seed-base", type=int, default=0, help="first seed (default 0)")
+    p.add_argument("--out", type=Path, required=True, help="run directory")
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field")
+    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--dask", metavar="ADDRESS", help="run on a Dask cluster: tcp://HOST:8786 or 'local'")
+    p.add_argument("--workers", type=int, default=2, help="swarm groups to split the seeds into with --dask")
+    p.add_argument("--quiet", action="store_true", help="no live progress display")
+    p.add_argument("--json", action="store_true", help="print the results as JSON")
+    p.set_defaults(func=cmd_train)
+
+
+def cmd_train(args: argparse.Namespace) -> int:
+    from trainer.config import load_config
+
+    if args.seeds < 1:
+        raise CoophaulError(f"--seeds: must be >= 1, got {args.seeds}")
+    cfg = load_config(args.config, **parse_overrides(args.set))
+    seeds = list(range(args.seed_base, args.seed_base + args.seeds))
+    if args.dask:
+        from trainer.distributed import train_on_dask
+
+        results = train_on_dask(cfg, seeds, args.out, args.dask, groups=args.workers, resume=args.resume)
+    else:
+        from trainer.train import SwarmTrainer
+
+        results = SwarmTrainer(cfg, seeds, args.out, quiet=args.quiet).run(resume=args.resume)
+    if args.json:
+        print(json.dumps(results))
+    else:
+        done = [s for s in results["swarms"] if s["finished"]]
+        print(f"{len(done)}/{len(results['swarms'])} swarms finished the test task; run in {args.out}")
+        for s in results["swarms"]:
+            print(f"  seed {s['seed']}: " + (f"{s['test_steps']} steps (score {s['test_score']})"
+                                             if s["finished"] else "did not finish"))
+    return 0
