@@ -89,6 +89,10 @@ RATES: dict[type, float] = {
 }
 
 
+# Every message kind, in a stable order (the order of RATES).
+KINDS: tuple[type, ...] = tuple(RATES)
+
+
 def period_s(kind: type) -> float:
     return 1.0 / RATES[kind]
 
@@ -96,3 +100,11 @@ def period_s(kind: type) -> float:
 def stale_after_s(kind: type) -> float:
     """Age after which a message of this kind no longer counts (10x its period)."""
     return STALE_PERIODS * period_s(kind)
+
+
+def truck_of(msg: Message) -> int:
+    """The truck a message is about: its sender for states and e-stops, its addressee for commands.
+
+    Freshness is tracked per (kind, truck_of(msg)), so "is truck 2's state fresh" has one answer.
+    """
+    return msg.source if isinstance(msg, EStop) else msg.truck

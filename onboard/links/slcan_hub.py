@@ -1,0 +1,244 @@
+"""A software CAN bus for processes: N pseudo-terminals speaking slcan, every frame relayed to the rest.
+
+There is no kernel vcan on the project's machines, and python-can's ``virtual``
+bus stops at the process boundary. The hub gives each client a pty that looks
+like a USB slcan adapter (``can.Bus(interface="slcan", channel=PATH)``); a frame
+one client transmits is written to every other open port, like a broadcast bus.
+It opens nothing but ptys: no socket, nothing outside the machine.
+
+Run it::
+
+    python -m onboard.links.slcan_hub --ports 3 [--link-dir /tmp/coophaul-can]
+
+It prints one JSON line, ``{"ports": ["/dev/pts/7", ...], "links": [...], "pid": N}``,
+then relays until SIGINT/SIGTERM (or, with ``--exit-with-parent``, until the
+process that started it is gone). ``--link-dir`` adds stable symlinks
+``DIR/can0``, ``DIR/can1``... to the ports.
+
+Semantics, as a bus: frames from one client reach the others in the order sent; a
+port receives only between its ``O`` (open; ``L`` = listen-only) and ``C`` commands;
+opening a port discards whatever an earlier client left unread; a client that stops
+reading loses frames once ``max_backlog`` bytes are queued for it (counted), and
+never slows the others. Malformed frame commands are answered with BEL, like an adapter.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import select
+import signal
+import sys
+import termios
+import tty
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+
+FRAME_COMMANDS = b"tTrRdDbB"
+_FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
+_HEX = frozenset(b"0123456789abcdefABCDEF")
+OK = b"\r"
+BELL = b"\a"
+
+
+def valid_frame_line(line: bytes) -> bool:
+    """Whether ``line`` (no terminator) is a well-formed slcan frame command."""
+    if not line or line[0] not in FRAME_COMMANDS:
+        return False
+    cmd = chr(line[0])
+    id_len = 3 if cmd in "trdb" else 8
+    head = 1 + id_len + 1
+    if len(line) < head or not _HEX.issuperset(line[1:head]):
+        return False
+    if int(line[1 : 1 + id_len], 16) > (0x7FF if id_len == 3 else 0x1FFFFFFF):
+        return False
+    dlc = int(line[head - 1 : head], 16)
+    if cmd in "tTrR":
+        if dlc > 8:
+            return False
+        n_data = 0 if cmd in "rR" else dlc
+    else:
+        n_data = _FD_LENGTHS[dlc]
+    body = line[head:]
+    return len(body) == 2 * n_data and _HEX.issuperset(body)
+
+
+@dataclass
+class _Port:
+    master: int
+    slave: int  # kept open by the hub, so the master never sees a hang-up between clients
+    path: str
+    inbuf: bytearray = field(default_factory=bytearray)
+    outbuf: bytearray = field(default_factory=bytearray)
+    is_open: bool = False
+    listen_only: bool = False
+
+
+class SlcanHub:
+    """The relay itself; :meth:`serve` runs it in the calling thread."""
+
+    def __init__(self, ports: int = 2, *, max_backlog: int = 1 << 16) -> None:
+        if ports < 1:
+            raise ValueError(f"ports must be >= 1, got {ports}")
+        self.max_backlog = max_backlog
+        self.relayed = 0  # frames accepted from a client
+        self.dropped = 0  # (frame, port) deliveries lost to a full backlog
+        self._ports: list[_Port] = []
+        for _ in range(ports):
+            master, slave = os.openpty()
+            tty.setraw(slave)
+            os.set_blocking(master, False)
+            self._ports.append(_Port(master, slave, os.ttyname(slave)))
+        self._running = False
+
+    @property
+    def paths(self) -> list[str]:
+        return [p.path for p in self._ports]
+
+    def serve(self, *, exit_with_parent: bool = False) -> None:
+        """Relay until :meth:`stop` (e.g. from a signal handler) or, optionally, the parent exits."""
+        parent = os.getppid()
+        self._running = True
+        poller = select.poll()
+        by_fd = {p.master: p for p in self._ports}
+        while self._running:
+            for p in self._ports:
+                poller.register(p.master, select.POLLIN | (select.POLLOUT if p.outbuf else 0))
+            try:
+                events = poller.poll(200)
+            except InterruptedError:
+                continue
+            for fd, ev in events:
+                port = by_fd[fd]
+                if ev & select.POLLIN:
+                    self._read(port)
+                if ev & select.POLLOUT and port.outbuf:
+                    self._flush(port)
+            if exit_with_parent and os.getppid() != parent:
+                break
+        self._running = False
+
+    def stop(self) -> None:
+        self._running = False
+
+    def close(self) -> None:
+        for p in self._ports:
+            for fd in (p.master, p.slave):
+                with contextlib.suppress(OSError):
+                    os.close(fd)
+        self._ports.clear()
+
+    def _read(self, port: _Port) -> None:
+        try:
+            chunk = os.read(port.master, 1 << 16)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            return
+        port.inbuf += chunk
+        while True:
+            end = port.inbuf.find(b"\r")
+            if end < 0:
+                if len(port.inbuf) > 4096:  # no terminator in sight: garbage, not a command
+                    port.inbuf.clear()
+                return
+            line = bytes(port.inbuf[:end]).strip(b"\n")
+            del port.inbuf[: end + 1]
+            if line:
+                self._command(port, line)
+
+    def _command(self, port: _Port, line: bytes) -> None:
+        cmd = line[:1]
+        if line[0] in FRAME_COMMANDS:
+            if not port.is_open or port.listen_only or not valid_frame_line(line):
+                self._queue(port, BELL)
+                return
+            self.relayed += 1
+            out = line + OK
+            for other in self._ports:
+                if other is not port and other.is_open:
+                    self._queue(other, out, frame=True)
+        elif cmd in (b"O", b"L"):
+            # A new session on this port: what a previous client left unread is not for it.
+            termios.tcflush(port.slave, termios.TCIFLUSH)
+            port.outbuf.clear()
+            port.is_open, port.listen_only = True, cmd == b"L"
+            self._queue(port, OK)
+        elif cmd == b"C":
+            port.is_open = False
+            self._queue(port, OK)
+        elif cmd == b"V":
+            self._queue(port, b"V1013" + OK)
+        elif cmd == b"N":
+            self._queue(port, b"NH%03d" % self._ports.index(port) + OK)
+        elif cmd == b"F":
+            self._queue(port, b"F00" + OK)
+        elif cmd in (b"S", b"s", b"Y", b"Z", b"M", b"m", b"X", b"W", b"Q"):
+            self._queue(port, OK)  # bitrate, filters, timestamps: meaningless on a software bus
+        else:
+            self._queue(port, BELL)
+
+    def _queue(self, port: _Port, data: bytes, *, frame: bool = False) -> None:
+        if len(port.outbuf) + len(data) > self.max_backlog:
+            if frame:
+                self.dropped += 1
+            return
+        port.outbuf += data
+        self._flush(port)
+
+    def _flush(self, port: _Port) -> None:
+        try:
+            n = os.write(port.master, port.outbuf)
+        except (BlockingIOError, InterruptedError):
+            return
+        except OSError:
+            port.outbuf.clear()
+            return
+        del port.outbuf[:n]
+
+
+def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(
+        prog="python -m onboard.links.slcan_hub",
+        description="A software CAN bus: N slcan pseudo-terminals relaying frames to each other. "
+        "Prints one JSON line with the port paths, then runs until SIGINT/SIGTERM.",
+    )
+    ap.add_argument("--ports", type=int, default=2, help="number of slcan ports (clients) to create")
+    ap.add_argument("--link-dir", type=Path, help="also create symlinks DIR/can0, DIR/can1, ... to the ports")
+    ap.add_argument("--max-backlog", type=int, default=1 << 16, help="bytes queued per port before frames drop")
+    ap.add_argument("--exit-with-parent", action="store_true", help="exit when the starting process exits")
+    return ap.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = _parse(argv)
+    if args.ports < 1:
+        print("error: --ports must be >= 1", file=sys.stderr)
+        return 2
+    hub = SlcanHub(args.ports, max_backlog=args.max_backlog)
+    links: list[str] = []
+    try:
+        if args.link_dir is not None:
+            args.link_dir.mkdir(parents=True, exist_ok=True)
+            for i, path in enumerate(hub.paths):
+                link = args.link_dir / f"can{i}"
+                if link.is_symlink() or link.exists():
+                    link.unlink()
+                link.symlink_to(path)
+                links.append(str(link))
+        signal.signal(signal.SIGTERM, lambda *_: hub.stop())
+        signal.signal(signal.SIGINT, lambda *_: hub.stop())
+        print(json.dumps({"ports": hub.paths, "links": links, "pid": os.getpid()}), flush=True)
+        hub.serve(exit_with_parent=args.exit_with_parent)
+    finally:
+        for link in links:
+            Path(link).unlink(missing_ok=True)
+        hub.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
