@@ -13,6 +13,23 @@
 
 Backends are a name -> (module, class) table, imported on first use, so a runtime
 on CAN never loads pymavlink and one on MAVLink never loads cantools.
+
+Opening links::
+
+    from onboard.links.base import Role
+    from onboard.links.can_link import CanLink
+    CanLink.open("virtual", "site", truck=0, role=Role.RUNTIME)      # in-process bus
+    CanLink.open("slcan", "/tmp/coophaul-can/can0", truck=0)         # a port of the slcan hub:
+    #   python -m onboard.links.slcan_hub --ports 3 --link-dir /tmp/coophaul-can
+    CanLink.open("socketcan", "can0", truck=0, role=Role.FIRMWARE)   # real CAN
+
+    from onboard.links.mavlink_keys import load_key
+    from onboard.links.mavlink_link import MavlinkLink
+    key = load_key("fleet.key")                                      # 32 raw bytes or 64 hex digits
+    MavlinkLink.firmware(0, key)            # firmware of truck 0, udp 127.0.0.1:14600
+    MavlinkLink.runtime(0, key)             # its runtime, talking to 14600
+    MavlinkLink.peer(0, [0, 1, 2], key)     # its runtime, peers on 14700+p, ground station 14550
+    MavlinkLink.monitor(key)                # a ground station on 14550
 """
 
 from __future__ import annotations

@@ -24,7 +24,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from enum import StrEnum
 from types import TracebackType
-from typing import ClassVar
+from typing import ClassVar, Self
 
 from onboard.links.errors import LinkClosedError, LinkDecodeError, Reason
 from onboard.messages import (
@@ -190,7 +190,7 @@ class Link(ABC):
     def closed(self) -> bool:
         return self._closed
 
-    def __enter__(self) -> Link:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import threading
+import time
 from collections import deque
 from typing import Any, ClassVar
 
@@ -32,20 +33,31 @@ DEFAULT_SEND_TIMEOUT_S = 0.05  # a 50 Hz loop must not stall on a busy bus
 SEND_TIMEOUTS_S: dict[str, float] = {"slcan": 0.5}
 
 
+# A frame stamped further than this from our wall clock was stamped on another clock (some
+# adapters count from their own power-up); its age is then taken from when the reader got it.
+MAX_TIMESTAMP_SKEW_S = 60.0
+
+
+def frame_time(frame: can.Message, arrival: float) -> float:
+    """When the frame reached us, on the wall clock: the interface's stamp if it is on that clock."""
+    return frame.timestamp if 0.0 <= arrival - frame.timestamp <= MAX_TIMESTAMP_SKEW_S else arrival
+
+
 class _FrameBuffer:
     """Bounded, thread-safe frame queue between the reader thread and ``recv``; drops the oldest."""
 
     def __init__(self, maxlen: int) -> None:
-        self._q: deque[can.Message] = deque(maxlen=maxlen)
+        self._q: deque[tuple[can.Message, float]] = deque(maxlen=maxlen)
         self._cv = threading.Condition()
         self.dropped = 0
         self.error: BaseException | None = None
 
     def put(self, frame: can.Message) -> None:
+        stamped = (frame, frame_time(frame, time.time()))
         with self._cv:
             if len(self._q) == self._q.maxlen:
                 self.dropped += 1
-            self._q.append(frame)
+            self._q.append(stamped)
             self._cv.notify()
 
     def fail(self, err: BaseException) -> None:
@@ -53,7 +65,7 @@ class _FrameBuffer:
             self.error = err
             self._cv.notify_all()
 
-    def get(self, timeout: float | None) -> can.Message | None:
+    def get(self, timeout: float | None) -> tuple[can.Message, float] | None:
         with self._cv:
             if not self._q and self.error is None and timeout != 0.0:
                 self._cv.wait_for(lambda: self._q or self.error is not None, timeout)
@@ -163,18 +175,19 @@ class CanLink(Link):
             raise LinkSendError(f"CAN {self.bus.channel_info}: cannot send 0x{frame.arbitration_id:X}: {err}") from err
 
     def _poll(self, timeout: float | None) -> bool:
-        frame = self._rx.get(timeout)
+        got = self._rx.get(timeout)
         self.stats.dropped = self._rx.dropped
-        if frame is None:
+        if got is None:
             if self._rx.error is not None:
                 raise LinkError(f"CAN {self.bus.channel_info}: bus failed: {self._rx.error}") from self._rx.error
             return False
+        frame, stamp = got
         decode = self.decoder.decode
         self._take(
             lambda: decode(
                 frame.arbitration_id,
                 frame.data,
-                frame.timestamp,
+                stamp,
                 extended=frame.is_extended_id,
                 remote=frame.is_remote_frame,
                 fd=frame.is_fd,

@@ -93,7 +93,7 @@ def free_port_offset(trucks: int = 3, rng: random.Random | None = None) -> int:
     rng = rng or random.Random()
     base = MavlinkPorts()
     for _ in range(200):
-        off = rng.randrange(10_000, 40_000)
+        off = rng.randrange(1_000, 18_000)  # every port stays below Linux's ephemeral range (32768+)
         ports = base.shifted(off)
         wanted = [ports.gcs] + [ports.firmware(t) for t in range(trucks)] + [ports.peer(t) for t in range(trucks)]
         socks = []

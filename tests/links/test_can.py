@@ -201,3 +201,29 @@ def test_wrapping_an_existing_bus() -> None:
         assert_same_message(SAMPLES[TruckState], b.recv(2.0))
     bus_a.send(can.Message(arbitration_id=1, data=b""))  # not shut down: it was not the link's
     bus_a.shutdown()
+
+
+def test_frames_stamped_on_another_clock_are_aged_from_arrival() -> None:
+    """Some adapters stamp frames from their own power-up; that must not make every frame stale."""
+    import can
+
+    from onboard.links.can_link import frame_time
+
+    now = 1.75e9
+    assert frame_time(can.Message(timestamp=now - 0.01), now) == now - 0.01
+    assert frame_time(can.Message(timestamp=1234.5), now) == now  # device-relative
+    assert frame_time(can.Message(timestamp=now + 5.0), now) == now  # ahead of us
+
+
+def test_slcan_device_that_never_answers_is_an_init_error() -> None:
+    import os
+    import tty
+
+    master, slave = os.openpty()
+    tty.setraw(slave)
+    try:
+        with pytest.raises(LinkInitError, match="no slcan adapter answered"):
+            CanLink.open("slcan", os.ttyname(slave), truck=0, handshake_timeout_s=0.2)
+    finally:
+        os.close(master)
+        os.close(slave)

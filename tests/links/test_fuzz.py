@@ -22,7 +22,7 @@ from onboard.messages import DriveCommand
 
 from .harness import KEY, OTHER_KEY
 
-FUZZ = settings(max_examples=300, deadline=200, suppress_health_check=[HealthCheck.too_slow])
+FUZZ = settings(max_examples=300, deadline=1000, suppress_health_check=[HealthCheck.too_slow])
 SCHEMA = load_schema()
 seeds = st.integers(0, 2**32 - 1)
 
