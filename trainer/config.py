@@ -43,13 +43,13 @@ class TrainConfig(BaseModel):
     step_cost: float = Field(0.01, ge=0.0)
     """Time cost each truck pays per step."""
 
-    env_steps: int = Field(48_000, ge=1)
+    env_steps: int = Field(32_000, ge=1)
     """Environment steps per swarm (summed over its parallel environments): the training budget."""
     envs_per_swarm: int = Field(8, ge=1)
     """Parallel environments each swarm collects experience from."""
-    buffer_size: int = Field(48_000, ge=100)
+    buffer_size: int = Field(32_000, ge=100)
     """Replay capacity per swarm, in transitions."""
-    batch_size: int = Field(128, ge=1)
+    batch_size: int = Field(64, ge=1)
     """Transitions per gradient step, per truck."""
     learning_starts: int = Field(2_000, ge=0)
     """Environment steps per swarm collected before the first gradient step."""
@@ -59,7 +59,7 @@ class TrainConfig(BaseModel):
     """Discount factor."""
     n_step: int = Field(3, ge=1)
     """n-step returns for the critic target (1 = the plain Bellman target of eq. 6)."""
-    hidden: int = Field(128, ge=4)
+    hidden: int = Field(64, ge=4)
     """Width of the two hidden layers of every network."""
     lr_actor: float = Field(1e-3, gt=0.0)
     """Adam learning rate of the self-action network."""
@@ -73,9 +73,9 @@ class TrainConfig(BaseModel):
     """Global gradient-norm clip per network."""
     eps_start: float = Field(1.0, ge=0.0, le=1.0)
     """Exploration: probability of a uniformly random action at the start."""
-    eps_end: float = Field(0.05, ge=0.0, le=1.0)
-    """Exploration floor."""
-    eps_decay: float = Field(0.5, gt=0.0, le=1.0)
+    eps_end: float = Field(0.4, ge=0.0, le=1.0)
+    """Exploration floor of the most exploring environment (the ladder takes the others far lower, Ape-X style)."""
+    eps_decay: float = Field(0.3, gt=0.0, le=1.0)
     """Fraction of the budget over which exploration decays linearly to ``eps_end``."""
     eps_ladder: float = Field(7.0, ge=0.0)
     """Per-environment exploration ladder (Ape-X): environment e of E explores with eps ** (1 + ladder * e /
@@ -85,10 +85,16 @@ class TrainConfig(BaseModel):
     """Learning rates decay linearly to this fraction of their start over the budget."""
     eval_every: int = Field(4_000, ge=1)
     """Environment steps per swarm between test evaluations."""
-    eval_random_starts: int = Field(8, ge=0)
-    """Extra test episodes from seeded random starts, for the robustness figure."""
-    threads: int = Field(2, ge=1)
-    """torch intra-op threads (fixed so that runs are bit-for-bit repeatable)."""
+    eval_random_starts: int = Field(16, ge=0)
+    """Validation episodes from seeded random starts (never the test's fixed start), run at every evaluation:
+    they pick the actors kept (``keep``) and give the robustness figure."""
+    keep: Literal["best-validation", "last"] = "best-validation"
+    """Which actors a swarm ends with: ``best-validation``, those of the evaluation with the best validation
+    result (finish rate over the random starts, then fewest steps; later wins ties) — early stopping on a
+    validation set that excludes the test start; ``last``, the actors at the end of the budget."""
+    threads: int = Field(1, ge=1)
+    """torch intra-op threads (fixed so that runs are bit-for-bit repeatable). One is fastest for these small
+    networks, and immune to the slow-down that OpenMP threads suffer on a shared machine."""
     checkpoint_every: int = Field(8_000, ge=1)
     """Environment steps per swarm between checkpoints."""
 

@@ -39,6 +39,12 @@ METRIC_FIELDS = [
 class TestResult:
     steps: np.ndarray  # (S,) fixed-start test steps, -1 = did not finish in the limit
     random_finish: np.ndarray  # (S,) finish rate over the random starts (nan if none)
+    random_steps: np.ndarray  # (S,) mean steps of the finished random-start episodes (nan if none)
+
+    def validation(self) -> np.ndarray:
+        """(S, 2) keys, larger is better: finish rate, then minus mean steps."""
+        return np.stack([np.nan_to_num(self.random_finish, nan=-1.0),
+                         -np.nan_to_num(self.random_steps, nan=1e9)], axis=1)
 
 
 def test_swarms(learner: Learner, cfg: TrainConfig, random_starts: int = 0, seed: int = 12345) -> TestResult:
@@ -48,10 +54,17 @@ def test_swarms(learner: Learner, cfg: TrainConfig, random_starts: int = 0, seed
     out = []
     for start, per in (("fixed", 1), ("random", random_starts)):
         if per == 0:
-            out.append(np.full(s, np.nan))
+            out += [np.full(s, np.nan), np.full(s, np.nan)]
             continue
         env = VectorEnv(task.with_overrides(start=start), s * per, seed=seed)
         obs = env.reset(seed=seed)
+        if start == "random":  # validation never contains the test's own start
+            fixed = VectorEnv(task, 1).state
+            for _ in range(100):
+                same = ((env.state.cell == fixed.cell) & (env.state.loaded == fixed.loaded)).all(axis=0)
+                if not same.any():
+                    break
+                obs[:, same] = env.reset_envs(np.flatnonzero(same))
         steps = np.full(s * per, -1)
         live = np.ones(s * per, dtype=bool)
         dummy = np.random.default_rng(0)
@@ -59,8 +72,15 @@ def test_swarms(learner: Learner, cfg: TrainConfig, random_starts: int = 0, seed
             obs, _, term, trunc, info = env.step(learner.act(obs, 0.0, dummy, greedy=True))
             steps[live & term] = info["steps"][live & term]
             live &= ~(term | trunc)
-        out.append(steps if start == "fixed" else (steps.reshape(s, per) >= 0).mean(axis=1))
-    return TestResult(out[0].astype(np.int64), out[1])
+        if start == "fixed":
+            out.append(steps)
+        else:
+            per_swarm = steps.reshape(s, per).astype(np.float64)
+            done = per_swarm >= 0
+            out.append(done.mean(axis=1))
+            with np.errstate(invalid="ignore"):
+                out.append(np.where(done, per_swarm, 0).sum(axis=1) / done.sum(axis=1))
+    return TestResult(out[0].astype(np.int64), out[1], out[2])
 
 
 @dataclass
@@ -95,6 +115,8 @@ class SwarmTrainer:
         self.obs = self.env.reset(seed=base)
         self.progress = Progress(episodes=np.zeros(s, dtype=np.int64), learning_scores=[[] for _ in range(s)])
         self.metrics: list[dict] = []
+        self.best_key = np.full((s, 2), -np.inf)  # validation keys of the kept actors
+        self.best_actor = [t.detach().clone() for t in self.learner.actor.parameters()]
         self.header = {
             "config_digest": cfg.digest(),
             "site_sha256": self.site.sha256,
@@ -119,6 +141,8 @@ class SwarmTrainer:
             "obs": self.obs,
             "progress": self.progress,
             "metrics": self.metrics,
+            "best_key": self.best_key,
+            "best_actor": self.best_actor,
         }
         checkpoint.save(self.checkpoint_path, self.header, payload)
 
@@ -134,6 +158,7 @@ class SwarmTrainer:
         self.rng.bit_generator.state = p["rng"]
         torch.set_rng_state(p["torch_rng"])
         self.obs, self.progress, self.metrics = p["obs"], p["progress"], p["metrics"]
+        self.best_key, self.best_actor = p["best_key"], p["best_actor"]
         return True
 
     # ------------------------------------------------------------- loop
@@ -176,6 +201,7 @@ class SwarmTrainer:
 
     def _evaluate(self, steps_per_s: float) -> TestResult:
         res = test_swarms(self.learner, self.cfg, self.cfg.eval_random_starts)
+        self._keep_best(res.validation())
         env_steps = (self.it + 1) * self.e
         for sw in range(self.s):
             ls = self.progress.learning_scores[sw]
@@ -195,6 +221,18 @@ class SwarmTrainer:
                 "steps_per_s": round(steps_per_s, 1),
             })
         return res
+
+    def _keep_best(self, key: np.ndarray) -> None:
+        """Snapshot the actors of every swarm whose validation is at least as good as its best so far."""
+        finish, steps = self.best_key[:, 0], self.best_key[:, 1]
+        better = (key[:, 0] > finish) | ((key[:, 0] == finish) & (key[:, 1] >= steps))
+        if not better.any():
+            return
+        self.best_key[better] = key[better]
+        nets = torch.from_numpy(np.repeat(better, self.n))  # network k = swarm * N + truck
+        with torch.no_grad():
+            for kept, live in zip(self.best_actor, self.learner.actor.parameters(), strict=True):
+                kept[nets] = live[nets]
 
     def write_metrics(self) -> None:
         with open(self.out / "metrics.csv", "w", newline="") as f:
@@ -240,6 +278,11 @@ class SwarmTrainer:
                     self.save()
                 if stop_after is not None and self.it - it0 >= stop_after:
                     return {"stopped_at": self.it, "resumed": resumed}
+        torch.save({"actor": self.learner.actor.state_dict(), "header": self.header}, self.out / "actors_last.pt")
+        if self.cfg.keep == "best-validation" and np.isfinite(self.best_key[:, 0]).all():
+            with torch.no_grad():
+                for kept, live in zip(self.best_actor, self.learner.actor.parameters(), strict=True):
+                    live.copy_(kept)
         final = test_swarms(self.learner, self.cfg, self.cfg.eval_random_starts)
         results = self.results(final)
         (self.out / "results.json").write_text(json.dumps(results, indent=2))

@@ -7,19 +7,23 @@ import json
 
 from onboard.errors import CoophaulError
 
-SUITES = ("env",)
+SUITES = ("env", "train")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bench",
         help="run a benchmark and print its figures",
-        description="Benchmarks. env: agent-steps/s of the vectorized environment at B = 1, 64, 1024, 4096 "
-        "against the PettingZoo wrapper stepping one environment at a time, measured in one run.",
+        description="Benchmarks, each measured against its baseline in the same run. env: agent-steps/s of the "
+        "vectorized environment at B = 1, 64, 1024, 4096 against the PettingZoo wrapper stepping one environment "
+        "at a time. train: seconds per training iteration for 1 and 64 batched swarms, and one swarm trained to "
+        "the default budget.",
     )
     p.add_argument("suite", nargs="?", default="env", help=f"which benchmark ({', '.join(SUITES)}; default env)")
     p.add_argument("--site", default="default", help="site to benchmark on")
     p.add_argument("--seconds", type=float, default=2.0, help="seconds per measured point")
+    p.add_argument("--config", default="maximum-fee0", help="training config for the train benchmark")
+    p.add_argument("--quick", action="store_true", help="train: skip the full one-swarm training run")
     p.add_argument("--json", action="store_true", help="print JSON only")
     p.set_defaults(func=cmd_bench)
 
@@ -30,12 +34,17 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     console = Console(stderr=True)
-    with console.status(f"benchmarking {args.suite} ({args.seconds:g} s per point)..."):
-        from tools.bench import env_bench
+    with console.status(f"benchmarking {args.suite}..."):
+        if args.suite == "env":
+            from tools.bench import env_bench
 
-        result = env_bench.run(site=args.site, seconds=args.seconds)
-    if args.json:
-        print(json.dumps(result))
+            result = env_bench.run(site=args.site, seconds=args.seconds)
+        else:
+            from tools.bench import train_bench
+
+            result = train_bench.run(config=args.config, full=not args.quick)
+    if args.json or args.suite != "env":
+        print(json.dumps(result, indent=None if args.json else 2))
     else:
         for b, r in result["agent_steps_per_s"].items():
             print(f"  B={b:>5}: {r / 1e6:8.3f} M agent-steps/s")

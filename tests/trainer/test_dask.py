@@ -1,0 +1,25 @@
+"""Scale-out on a Dask LocalCluster bound to 127.0.0.1: groups of swarms merge into one run directory."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from trainer.config import load_config
+
+pytest.importorskip("dask.distributed")
+
+
+def test_train_on_local_dask_cluster(tmp_path: Path) -> None:
+    from trainer.distributed import train_on_dask
+    from trainer.evaluate import evaluate_run
+
+    tiny = str(Path(__file__).with_name("tiny.yaml"))
+    cfg = load_config("maximum-fee0", site=tiny, env_steps=800, hidden=16, batch_size=16, learning_starts=128,
+                      eval_every=400, checkpoint_every=400, eval_random_starts=0)
+    results = train_on_dask(cfg, [0, 1, 2], tmp_path / "run", "local", groups=2)
+    assert [s["seed"] for s in results["swarms"]] == [0, 2, 1]  # group 0 took seeds 0 and 2
+    report = evaluate_run(tmp_path / "run", random_starts=0)
+    assert len(report["swarms"]) == 3
+    assert (tmp_path / "run" / "groups" / "1" / "checkpoint.pt").is_file()
