@@ -22,16 +22,16 @@ FAST = {"site": TINY, "hidden": 32, "batch_size": 32, "learning_starts": 256, "e
         "checkpoint_every": 400, "eval_random_starts": 2, "threads": 1}
 
 
-def test_short_run_learns_the_tiny_site(tmp_path: Path) -> None:
-    cfg = load_config("maximum-fee0", env_steps=8_000, **FAST)
+def test_short_run_learns_the_default_site(tmp_path: Path) -> None:
+    # a quarter of the default budget, four swarms: most must finish, near the exact optimum (69 steps)
+    cfg = load_config("maximum-fee0", env_steps=24_000, eval_every=2_000, checkpoint_every=24_000)
     results = SwarmTrainer(cfg, [0, 1, 2, 3], tmp_path / "run", quiet=True).run()
-    scores = [s["test_score"] for s in results["swarms"] if s["finished"]]
-    # optimum on the tiny site is 11 steps (test score 189); greedy dispatcher also 11
-    assert len(scores) >= 3, results["swarms"]
-    assert np.median(scores) >= 180
+    steps = [s["test_steps"] for s in results["swarms"] if s["finished"]]
+    assert len(steps) >= 3, results["swarms"]
+    assert np.median(steps) <= 1.10 * 69
     rows = (tmp_path / "run" / "metrics.csv").read_text().splitlines()
     assert rows[0].startswith("env_steps,swarm,seed,episodes,learning_score")
-    assert len(rows) == 1 + 4 * 10
+    assert len(rows) == 1 + 4 * 12
 
 
 def test_losses_fall_on_a_tiny_task(tmp_path: Path) -> None:
