@@ -38,7 +38,13 @@ def _client(address: str) -> Any:  # a dask.distributed.Client
     if address == "local":
         cluster = LocalCluster(host="127.0.0.1", dashboard_address=None, n_workers=2, threads_per_worker=1,
                                processes=True)
-        return Client(cluster)
+        client = Client(cluster)
+        addresses = [client.scheduler.address, *client.scheduler_info()["workers"]]
+        if not all(a.startswith("tcp://127.0.0.1:") for a in addresses):  # the loopback-only promise, checked
+            client.close()
+            cluster.close()
+            raise CoophaulError(f"--dask local: a cluster address left loopback: {addresses}")
+        return client
     if not address.startswith("tcp://"):
         raise CoophaulError(f"--dask {address!r}: expected tcp://HOST:PORT or 'local'")
     try:

@@ -21,6 +21,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from onboard.errors import CoophaulError
 from onboard.site import load_site
 from trainer import checkpoint
 from trainer.config import TrainConfig
@@ -94,8 +95,16 @@ class Progress:
 
 
 class SwarmTrainer:
-    def __init__(self, cfg: TrainConfig, seeds: list[int], out: Path, quiet: bool = False) -> None:
+    def __init__(self, cfg: TrainConfig, seeds: list[int], out: Path, quiet: bool = False,
+                 tensorboard: Path | None = None) -> None:
         self.cfg, self.seeds, self.out, self.quiet = cfg, seeds, Path(out), quiet
+        self.tb = None
+        if tensorboard is not None:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+            except ImportError:
+                raise CoophaulError("--tensorboard: needs the tensorboard package (pip install tensorboard)") from None
+            self.tb = SummaryWriter(str(tensorboard))
         torch.set_num_threads(cfg.threads)
         self.site = load_site(cfg.site)
         s, e = len(seeds), cfg.envs_per_swarm
@@ -220,6 +229,14 @@ class SwarmTrainer:
                 **{k: round(v, 6) for k, v in self.progress.last_losses.items() if k in METRIC_FIELDS},
                 "steps_per_s": round(steps_per_s, 1),
             })
+        if self.tb is not None:
+            fin = res.steps >= 0
+            self.tb.add_scalar("test/finish_rate", float(fin.mean()), env_steps)
+            if fin.any():
+                self.tb.add_scalar("test/median_score", float(200 - np.median(res.steps[fin])), env_steps)
+            self.tb.add_scalar("validation/finish_rate", float(np.nanmean(res.random_finish)), env_steps)
+            for k, v in self.progress.last_losses.items():
+                self.tb.add_scalar(f"loss/{k}", v, env_steps)
         return res
 
     def _keep_best(self, key: np.ndarray) -> None:

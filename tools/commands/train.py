@@ -39,6 +39,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
     p.add_argument("--dask", metavar="ADDRESS", help="run on a Dask cluster: tcp://HOST:8786 or 'local'")
     p.add_argument("--workers", type=int, default=2, help="swarm groups to split the seeds into with --dask")
+    p.add_argument("--tensorboard", type=Path, metavar="DIR", help="also log scalars to TensorBoard in DIR")
     p.add_argument("--quiet", action="store_true", help="no live progress display")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
     p.set_defaults(func=cmd_train)
@@ -58,7 +59,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     else:
         from trainer.train import SwarmTrainer
 
-        results = SwarmTrainer(cfg, seeds, args.out, quiet=args.quiet).run(resume=args.resume)
+        trainer = SwarmTrainer(cfg, seeds, args.out, quiet=args.quiet, tensorboard=args.tensorboard)
+        results = trainer.run(resume=args.resume)
     if args.json:
         print(json.dumps(results))
     else:
