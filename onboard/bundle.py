@@ -1,0 +1,703 @@
+"""Signed model bundles: the format, its verification, and the atomic install on a truck.
+
+A bundle is one flat directory::
+
+    manifest.json    what the bundle is for, and the sha256 and size of every other file
+    manifest.sig     Ed25519 signature (64 raw bytes) over the exact bytes of manifest.json
+    truck_<id>.onnx  one actor per truck (see :mod:`onboard.policy`)
+
+Nothing in a bundle is trusted until the signature over the manifest verifies with the
+truck's public key; a model is trusted only when its hash matches the signed manifest, so
+the signature covers every byte the truck will run. The signature is checked *before* the
+manifest is parsed: garbage from an attacker never reaches the parser.
+
+On a truck, under its ``root``::
+
+    root/bundles/<id>/            verified copies; ``id`` = first 16 hex of sha256(manifest.json)
+    root/current  -> bundles/<id>  the active bundle: a symlink, switched with os.replace
+    root/previous -> bundles/<id>  the one before it, kept for :func:`rollback`
+
+An install copies into a staging directory, verifies the copy (what is installed is what
+was verified), renames it into ``bundles/`` and only then switches ``current``. Killed at
+any point, it leaves ``current`` on the previous version; the next install sweeps the debris.
+
+This module is part of the onboard runtime: numpy-free, torch-free, stdlib + cryptography.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import fcntl
+import hashlib
+import json
+import os
+import random
+import re
+import shutil
+import stat
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from cryptography.exceptions import InvalidSignature
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
+
+from onboard.errors import CoophaulError
+from onboard.observation import LAYOUT_VERSION
+
+FORMAT = 1
+KIND = "coophaul-bundle"
+MANIFEST = "manifest.json"
+SIGNATURE = "manifest.sig"
+SIGNATURE_SIZE = 64  # Ed25519
+MAX_MANIFEST_BYTES = 1 << 20  # a real manifest is ~2 KB; refuse to read a huge one into memory
+ID_LENGTH = 16
+# bounds on what a manifest may claim: the parser's work must not depend on numbers an attacker picks
+MAX_TRUCKS = 256
+MAX_INT = 2**31 - 1
+# metadata_props of every exported ONNX actor (all values are strings); the export writes them, the runtime checks them
+MODEL_METADATA_KEYS = (
+    "observation_layout_version", "observation_features", "action_names", "site", "site_sha256", "config_digest",
+    "code_version", "truck_id", "trucks", "swarm_index", "swarm_seed", "obs_dim", "n_actions",
+)
+_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
+_HEX64 = re.compile(r"[0-9a-f]{64}")
+_KEY_ID = re.compile(r"[0-9a-f]{16}")
+
+PublicKeyLike = Ed25519PublicKey | bytes | str | os.PathLike
+
+
+class BundleError(CoophaulError):
+    """A bundle is refused; the one-line message says which file or field and why."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(message.replace("\n", "\\n"))  # untrusted names must not break the one-line rule
+
+
+@dataclass(frozen=True)
+class BundleInfo:
+    """A bundle that verified for one truck."""
+
+    path: Path
+    bundle_id: str
+    truck: int
+    model: Path  # this truck's actor
+    manifest: dict[str, Any]
+
+    @property
+    def site(self) -> str:
+        return str(self.manifest["site"])
+
+    @property
+    def site_sha256(self) -> str:
+        return str(self.manifest["site_sha256"])
+
+    @property
+    def trucks(self) -> int:
+        return int(self.manifest["trucks"])
+
+    @property
+    def obs_dim(self) -> int:
+        return int(self.manifest["obs_dim"])
+
+    @property
+    def n_actions(self) -> int:
+        return int(self.manifest["n_actions"])
+
+
+@dataclass(frozen=True)
+class InstallResult:
+    bundle_id: str
+    path: Path  # root/bundles/<id>
+    previous: str | None  # id of the bundle that was current before, if any
+    unchanged: bool  # the bundle was already current
+
+    def as_json(self) -> dict[str, Any]:
+        return {"bundle_id": self.bundle_id, "path": str(self.path), "previous": self.previous,
+                "unchanged": self.unchanged}
+
+
+# --------------------------------------------------------------------------- keys and writing
+
+
+def key_id(public_key: Ed25519PublicKey) -> str:
+    """A short fingerprint of a public key, written into manifests so a mismatch can be named."""
+    raw = public_key.public_bytes(serialization.Encoding.Raw, serialization.PublicFormat.Raw)
+    return hashlib.sha256(raw).hexdigest()[:ID_LENGTH]
+
+
+def load_public_key(key: PublicKeyLike) -> Ed25519PublicKey:
+    """An Ed25519 public key from a key object, PEM bytes, or a PEM file (``signing.pub``)."""
+    if isinstance(key, Ed25519PublicKey):
+        return key
+    where = "public key"
+    if not isinstance(key, bytes):
+        where = str(key)
+        try:
+            key = Path(key).read_bytes()
+        except OSError as exc:
+            raise BundleError(f"{where}: cannot read public key ({exc.strerror or type(exc).__name__})") from None
+    try:
+        loaded = serialization.load_pem_public_key(key)
+    except (ValueError, TypeError):
+        loaded = None
+    if not isinstance(loaded, Ed25519PublicKey):
+        raise BundleError(f"{where}: not an Ed25519 public key in PEM form (make one with `coophaul keys new`)")
+    return loaded
+
+
+def bundle_id(manifest_data: bytes) -> str:
+    """A bundle's name: the start of the sha256 of its exact manifest bytes (so of everything in it)."""
+    return hashlib.sha256(manifest_data).hexdigest()[:ID_LENGTH]
+
+
+def manifest_bytes(manifest: dict[str, Any]) -> bytes:
+    """The one serialization of a manifest: the signature covers exactly these bytes."""
+    return (json.dumps(manifest, indent=2, sort_keys=True, allow_nan=False) + "\n").encode()
+
+
+def file_entry(path: Path) -> dict[str, Any]:
+    return {"sha256": _sha256_file(path), "size": path.stat().st_size}
+
+
+def write_manifest(bundle: Path, manifest: dict[str, Any], private_key: Ed25519PrivateKey) -> bytes:
+    """Hash every file in ``bundle`` into ``manifest``, write it and its signature; returns the manifest bytes."""
+    names = sorted(p.name for p in bundle.iterdir() if p.name not in (MANIFEST, SIGNATURE))
+    body = {**manifest, "format": FORMAT, "kind": KIND, "key_id": key_id(private_key.public_key()),
+            "files": {n: file_entry(bundle / n) for n in names}}
+    data = manifest_bytes(body)
+    (bundle / MANIFEST).write_bytes(data)
+    (bundle / SIGNATURE).write_bytes(private_key.sign(data))
+    return data
+
+
+# --------------------------------------------------------------------------- verification
+
+
+def _sha256_file(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for block in iter(lambda: f.read(1 << 16), b""):
+            h.update(block)
+    return h.hexdigest()
+
+
+def _read_small(path: Path, limit: int, what: str, where: str) -> bytes:
+    try:
+        st = os.lstat(path)
+    except FileNotFoundError:
+        raise BundleError(f"{where}: no {path.name} ({what})") from None
+    if not _regular(st):
+        raise BundleError(f"{where}: {path.name} is not a regular file")
+    if st.st_size > limit:
+        raise BundleError(f"{where}: {path.name} is {st.st_size} bytes, more than {limit} (not a bundle file)")
+    return path.read_bytes()
+
+
+def _regular(st: os.stat_result) -> bool:
+    return stat.S_ISREG(st.st_mode)
+
+
+def _no_duplicates(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
+    out: dict[str, Any] = {}
+    for k, v in pairs:
+        if k in out:
+            raise ValueError(f"duplicate key {k!r}")  # ambiguous: two parsers could read two manifests
+        out[k] = v
+    return out
+
+
+def _int_field(m: dict[str, Any], key: str, minimum: int, maximum: int = MAX_INT) -> int:
+    v = m.get(key)
+    if isinstance(v, bool) or not isinstance(v, int) or not minimum <= v <= maximum:
+        raise BundleError(f"{MANIFEST}: {key} must be an integer in {minimum}..{maximum}, got {_short(v)}")
+    return v
+
+
+def _str_field(m: dict[str, Any], key: str) -> str:
+    v = m.get(key)
+    if not isinstance(v, str) or not v:
+        raise BundleError(f"{MANIFEST}: {key} must be a non-empty string, got {_short(v)}")
+    return v
+
+
+def _short(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
+
+
+def parse_manifest(data: bytes) -> dict[str, Any]:
+    """Parse and check a manifest's structure (not its signature, not the files). Raises BundleError."""
+    try:
+        m = json.loads(data.decode("utf-8"), object_pairs_hook=_no_duplicates)
+    except UnicodeDecodeError:
+        raise BundleError(f"{MANIFEST}: malformed (not UTF-8)") from None
+    except json.JSONDecodeError as exc:
+        raise BundleError(f"{MANIFEST}: malformed ({exc.msg} at line {exc.lineno} column {exc.colno})") from None
+    except ValueError as exc:  # a duplicate key, or an integer too long to convert
+        raise BundleError(f"{MANIFEST}: malformed ({str(exc)[:80]})") from None
+    except RecursionError:
+        raise BundleError(f"{MANIFEST}: malformed (nested too deeply)") from None
+    if not isinstance(m, dict):
+        raise BundleError(f"{MANIFEST}: malformed (not a JSON object)")
+    fmt = m.get("format")
+    if fmt != FORMAT or isinstance(fmt, bool):
+        raise BundleError(f"{MANIFEST}: format {_short(fmt)}, this runtime reads format {FORMAT}")
+    if m.get("kind") != KIND:
+        raise BundleError(f"{MANIFEST}: kind must be {KIND!r}, got {_short(m.get('kind'))}")
+    _str_field(m, "site")
+    _str_field(m, "created")
+    if not isinstance(m.get("site_sha256"), str) or not _HEX64.fullmatch(m["site_sha256"]):
+        raise BundleError(f"{MANIFEST}: site_sha256 must be 64 lowercase hex digits")
+    trucks = _int_field(m, "trucks", 1, MAX_TRUCKS)
+    _int_field(m, "layout_version", 1)
+    _int_field(m, "obs_dim", 1)
+    n_actions = _int_field(m, "n_actions", 1, 4096)
+    names = m.get("action_names")
+    if not isinstance(names, list) or len(names) != n_actions or not all(isinstance(x, str) for x in names):
+        raise BundleError(f"{MANIFEST}: action_names must list {n_actions} strings")
+    files = m.get("files")
+    if not isinstance(files, dict):
+        raise BundleError(f"{MANIFEST}: files must be a mapping of file name to sha256 and size")
+    for name, entry in files.items():
+        if not _NAME.fullmatch(name) or name in (MANIFEST, SIGNATURE):
+            raise BundleError(f"{MANIFEST}: files: {_short(name)} is not a plain bundle file name")
+        if not isinstance(entry, dict) or not isinstance(entry.get("sha256"), str) \
+                or not _HEX64.fullmatch(entry["sha256"]):
+            raise BundleError(f"{MANIFEST}: files.{name}.sha256 must be 64 lowercase hex digits")
+        _int_field(entry, "size", 0)
+    models = m.get("models")
+    want = {str(i) for i in range(trucks)}
+    if not isinstance(models, dict) or set(models) != want:
+        raise BundleError(f"{MANIFEST}: models must map every truck id 0..{trucks - 1} to a file")
+    for tid, name in models.items():
+        if not isinstance(name, str) or name not in files:
+            raise BundleError(f"{MANIFEST}: models.{tid} names {_short(name)}, which is not in files")
+    return m
+
+
+def read_manifest(path: str | os.PathLike) -> dict[str, Any]:
+    """A bundle's manifest, structure-checked but *not* signature-checked (for local evaluation only)."""
+    path = Path(path)
+    try:
+        return parse_manifest(_read_small(path / MANIFEST, MAX_MANIFEST_BYTES, "not a bundle", str(path)))
+    except BundleError as exc:
+        raise BundleError(f"{path}: {exc}") from None
+
+
+def verify_bundle(
+    path: str | os.PathLike,
+    public_key: PublicKeyLike,
+    truck: int,
+    site_sha256: str,
+    layout_version: int = LAYOUT_VERSION,
+) -> BundleInfo:
+    """Check everything a truck must know before it runs a bundle; any doubt is a :class:`BundleError`.
+
+    Order: signature over the raw manifest bytes, then the manifest's structure, then what it is
+    for (truck, site, observation layout), then the directory holds exactly the listed files with
+    the listed sizes and hashes.
+    """
+    path = Path(path)
+    key = load_public_key(public_key)
+    try:
+        return _verify(path, key, truck, site_sha256, layout_version)
+    except BundleError as exc:
+        raise BundleError(f"{path}: {exc}") from None
+    except OSError as exc:  # a file vanished or turned unreadable under us: still a refusal
+        raise BundleError(f"{path}: cannot read bundle ({exc.strerror or type(exc).__name__})") from None
+
+
+def _verify(path: Path, key: Ed25519PublicKey, truck: int, site_sha256: str, layout_version: int) -> BundleInfo:
+    if not path.is_dir():
+        raise BundleError("not a bundle directory")
+    data = _read_small(path / MANIFEST, MAX_MANIFEST_BYTES, "not a bundle", "bundle")
+    sig = _read_small(path / SIGNATURE, SIGNATURE_SIZE, "unsigned bundle", "bundle")
+    try:
+        key.verify(sig, data)
+    except InvalidSignature:
+        raise BundleError(f"{SIGNATURE}: signature does not verify with this public key "
+                          f"({key_id(key)}){_claimed_signer(data)}; the manifest was altered or signed "
+                          "by another key") from None
+    m = parse_manifest(data)
+    if m["layout_version"] != layout_version:
+        raise BundleError(f"bundle uses observation layout {m['layout_version']}, "
+                          f"this runtime encodes layout {layout_version}")
+    if m["site_sha256"] != site_sha256:
+        raise BundleError(f"bundle is for site {_short(m['site'])} (sha256 {m['site_sha256'][:12]}), "
+                          f"this truck's site has sha256 {str(site_sha256)[:12]}")
+    if str(truck) not in m["models"]:
+        raise BundleError(f"no model for truck {truck} (the bundle holds trucks 0..{m['trucks'] - 1})")
+    _check_files(path, m["files"])
+    return BundleInfo(path, bundle_id(data), truck,
+                      path / m["models"][str(truck)], m)
+
+
+def _claimed_signer(data: bytes) -> str:
+    """Best effort, for the message only: the key id an (unverified) manifest names."""
+    match = re.search(rb'"key_id": "([0-9a-f]{16})"', data[:MAX_MANIFEST_BYTES])
+    return f", the manifest names key {match.group(1).decode()}" if match else ""
+
+
+def _check_files(path: Path, files: dict[str, Any]) -> None:
+    present = {e.name: e for e in os.scandir(path)} if path.is_dir() else {}
+    for name in sorted(set(present) - set(files) - {MANIFEST, SIGNATURE}):
+        raise BundleError(f"unexpected file {name!r} (not in the manifest)")
+    for name, entry in sorted(files.items()):
+        if name not in present:
+            raise BundleError(f"missing file {name} (listed in the manifest)")
+        if not present[name].is_file(follow_symlinks=False):
+            raise BundleError(f"{name} is not a regular file")
+        size = present[name].stat(follow_symlinks=False).st_size
+        if size != entry["size"]:
+            raise BundleError(f"{name}: {size} bytes, the manifest says {entry['size']} (file changed or truncated)")
+        if _sha256_file(path / name) != entry["sha256"]:
+            raise BundleError(f"{name}: sha256 does not match the manifest (file changed or corrupt)")
+
+
+# --------------------------------------------------------------------------- install
+
+
+def _copy_file(src: Path, dst: Path) -> None:
+    """Copy and fsync one file (a module-level seam: tests interrupt an install here)."""
+    shutil.copyfile(src, dst, follow_symlinks=False)
+    with open(dst, "rb") as f:
+        os.fsync(f.fileno())
+
+
+def _fsync_dir(path: Path) -> None:
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def _point(root: Path, name: str, target: str) -> None:
+    """Atomically make ``root/name`` a symlink to ``target``: write a new link, then rename it over."""
+    tmp = root / f".{name}.tmp-{os.getpid()}"
+    with contextlib.suppress(FileNotFoundError):
+        tmp.unlink()
+    os.symlink(target, tmp)
+    os.replace(tmp, root / name)
+    _fsync_dir(root)
+
+
+def _link_id(root: Path, name: str) -> str | None:
+    try:
+        target = os.readlink(root / name)
+    except OSError:
+        return None
+    return Path(target).name
+
+
+@contextlib.contextmanager
+def _locked(root: Path) -> Iterator[None]:
+    """One install at a time per root (a second one waits), across processes."""
+    with open(root / ".install.lock", "a+") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def current_bundle(root: str | os.PathLike) -> Path | None:
+    """The active bundle directory under ``root``, or None before the first install."""
+    bid = _link_id(Path(root), "current")
+    return Path(root) / "bundles" / bid if bid else None
+
+
+def install_bundle(
+    src: str | os.PathLike,
+    root: str | os.PathLike,
+    truck: int,
+    public_key: PublicKeyLike,
+    site_sha256: str,
+    layout_version: int = LAYOUT_VERSION,
+) -> InstallResult:
+    """Verify ``src``, copy it under ``root/bundles/``, verify the copy, then switch ``root/current`` to it.
+
+    Keeps the bundle that was current as ``root/previous`` (for :func:`rollback`) and deletes older ones.
+    """
+    src, root = Path(src), Path(root)
+    key = load_public_key(public_key)
+    info = verify_bundle(src, key, truck, site_sha256, layout_version)
+    bundles = root / "bundles"
+    bundles.mkdir(parents=True, exist_ok=True)
+    for name in ("current", "previous"):
+        if (root / name).exists() and not (root / name).is_symlink():
+            raise BundleError(f"{root / name}: exists and is not a symlink (this root is not managed by coophaul)")
+    with _locked(root):
+        for debris in bundles.glob(".staging-*"):  # left by an install that was killed
+            shutil.rmtree(debris, ignore_errors=True)
+        old = _link_id(root, "current")
+        dest = bundles / info.bundle_id
+        if old == info.bundle_id and _verifies(dest, key, truck, site_sha256, layout_version):
+            return InstallResult(info.bundle_id, dest, _link_id(root, "previous"), unchanged=True)
+        if not _verifies(dest, key, truck, site_sha256, layout_version):
+            _stage(src, bundles, dest, [*info.manifest["files"], MANIFEST, SIGNATURE],
+                   lambda p: verify_bundle(p, key, truck, site_sha256, layout_version))
+        if old is not None and old != info.bundle_id and (bundles / old).is_dir():
+            _point(root, "previous", f"bundles/{old}")
+        _point(root, "current", f"bundles/{info.bundle_id}")  # the commit point
+        _prune(root)
+    return InstallResult(info.bundle_id, dest, old, unchanged=False)
+
+
+def _stage(src: Path, bundles: Path, dest: Path, names: list[str], check: Callable[[Path], Any]) -> None:
+    """Copy ``names`` into a staging directory, check the copy, and rename it to ``dest``."""
+    staging = Path(tempfile.mkdtemp(prefix=".staging-", dir=bundles))
+    staging.chmod(0o755)  # mkdtemp's 0700 would hide the models from a runtime running as another user
+    try:
+        for name in sorted(names):
+            _copy_file(src / name, staging / name)
+        _fsync_dir(staging)
+        check(staging)  # src may have changed since it was verified: install only what verified
+        if dest.exists():
+            shutil.rmtree(dest)
+        os.replace(staging, dest)
+        _fsync_dir(bundles)
+    except BaseException as exc:
+        shutil.rmtree(staging, ignore_errors=True)
+        if isinstance(exc, OSError):
+            raise BundleError(f"{bundles.parent}: install failed ({exc.strerror or type(exc).__name__}); "
+                              "the previous bundle stays current") from None
+        raise
+
+
+def _verifies(path: Path, key: Ed25519PublicKey, truck: int, site_sha256: str, layout_version: int) -> bool:
+    if not path.is_dir():
+        return False
+    try:
+        verify_bundle(path, key, truck, site_sha256, layout_version)
+    except BundleError:
+        return False
+    return True
+
+
+def _prune(root: Path) -> None:
+    keep = {_link_id(root, "current"), _link_id(root, "previous")}
+    for d in (root / "bundles").iterdir():
+        if d.name not in keep and not d.name.startswith("."):
+            shutil.rmtree(d, ignore_errors=True)
+
+
+def rollback(root: str | os.PathLike) -> str:
+    """Make ``previous`` current again (and the current one previous); returns the now-current id."""
+    root = Path(root)
+    with _locked(root):
+        cur, prev = _link_id(root, "current"), _link_id(root, "previous")
+        if prev is None or not (root / "bundles" / prev).is_dir():
+            raise BundleError(f"{root}: no previous bundle to roll back to")
+        if cur is not None:
+            _point(root, "previous", f"bundles/{cur}")
+        _point(root, "current", f"bundles/{prev}")
+    return prev
+
+
+# --------------------------------------------------------------------------- fuzzing
+
+
+def _fuzz_fixture(where: Path, key: Ed25519PrivateKey, rng: random.Random) -> Path:
+    """A small valid bundle (model bytes are opaque to the loader, so they need not be ONNX)."""
+    b = where / "pristine"
+    b.mkdir()
+    for t in range(2):
+        (b / f"truck_{t}.onnx").write_bytes(rng.randbytes(300))
+    write_manifest(b, {
+        "created": "2000-01-01T00:00:00Z", "site": "fuzz", "site_sha256": "ab" * 32, "trucks": 2,
+        "layout_version": LAYOUT_VERSION, "obs_dim": 5, "n_actions": 3, "action_names": ["wait", "exit_0", "exit_1"],
+        "models": {"0": "truck_0.onnx", "1": "truck_1.onnx"},
+    }, key)
+    return b
+
+
+def _random_json(rng: random.Random, depth: int = 0) -> Any:
+    pick = rng.randrange(8 if depth < 3 else 6)  # containers only near the top: bounded depth
+    if pick < 6:
+        return (None, True, rng.randint(-3, 2**40), rng.random() * 1e6, "x" * rng.randrange(3), "truck_0.onnx")[pick]
+    if pick == 6:
+        return [_random_json(rng, depth + 1) for _ in range(rng.randrange(3))]
+    return {str(rng.randrange(3)): _random_json(rng, depth + 1) for _ in range(rng.randrange(3))}
+
+
+def _mutate_bytes(data: bytes, rng: random.Random) -> bytes:
+    op = rng.randrange(5)
+    if op == 0 or not data:
+        return rng.randbytes(rng.randrange(200))
+    i = rng.randrange(len(data))
+    if op == 1:
+        return data[:i]
+    if op == 2:
+        return data[:i] + bytes([data[i] ^ (1 << rng.randrange(8))]) + data[i + 1:]
+    if op == 3:
+        return data[:i] + rng.randbytes(rng.randrange(1, 8)) + data[i:]
+    return data[:i] + data[i + rng.randrange(1, 16):]
+
+
+def mutate_bundle(bundle: Path, key: Ed25519PrivateKey, rng: random.Random) -> bool:
+    """Damage ``bundle`` in one random way; returns True if the result is re-signed with the right key.
+
+    A re-signed mutation gets past the signature and so fuzzes the parser and the file checks; it may
+    legitimately verify (e.g. only ``created`` changed). An unsigned one must always be refused.
+    """
+    kind = rng.randrange(9)
+    man, sig = bundle / MANIFEST, bundle / SIGNATURE
+    model = bundle / "truck_0.onnx"
+    if kind in (0, 1):  # raw bytes of the manifest, signed or not
+        data = _mutate_bytes(man.read_bytes(), rng)
+        man.write_bytes(data)
+        if kind == 1:
+            sig.write_bytes(key.sign(data))
+        return kind == 1
+    if kind == 2:  # a structural change to the manifest, re-signed: type confusion for the parser
+        m = json.loads(man.read_bytes())
+        target = m if rng.random() < 0.6 else m[rng.choice(["files", "models"])]
+        if isinstance(target, dict) and target:
+            k = rng.choice(sorted(target))
+            if rng.random() < 0.3:
+                del target[k]
+            else:
+                target[k] = _random_json(rng)
+        data = json.dumps(m).encode()
+        man.write_bytes(data)
+        sig.write_bytes(key.sign(data))
+        return True
+    if kind == 3:
+        sig.write_bytes(_mutate_bytes(sig.read_bytes(), rng))
+    elif kind == 4:
+        model.write_bytes(_mutate_bytes(model.read_bytes(), rng))
+    elif kind == 5:
+        rng.choice([man, sig, model]).unlink()
+    elif kind == 6:
+        (bundle / rng.choice(["extra.onnx", "truck_9.onnx", ".hidden"])).write_bytes(b"x")
+    elif kind == 7:  # a listed file turned into a symlink or a directory
+        model.unlink()
+        if rng.random() < 0.5:
+            model.symlink_to(bundle / "truck_1.onnx")
+        else:
+            model.mkdir()
+    else:
+        sig.write_bytes(Ed25519PrivateKey.generate().sign(man.read_bytes()))  # a stranger's signature
+    return False
+
+
+def scratch_dir() -> str | None:
+    """RAM-backed scratch space where there is one: the fuzzer measures the loader, not ext4's flush-on-truncate."""
+    return "/dev/shm" if os.path.isdir("/dev/shm") and os.access("/dev/shm", os.W_OK) else None
+
+
+def fuzz_bundle_loader(cases: int = 1000, seed: int = 0) -> dict[str, Any]:
+    """Throw ``cases`` damaged bundles at :func:`verify_bundle`; count refusals, acceptances and crashes.
+
+    ``crashes`` (any exception other than BundleError) and ``accepted_tampered`` (an unsigned change that
+    verified) must both be 0. For benchmarks: ``cases/seconds`` is the loader's throughput on hostile input.
+    """
+    rng = random.Random(seed)
+    key = Ed25519PrivateKey.generate()
+    pub = key.public_key()
+    out: dict[str, Any] = {"cases": cases, "rejected": 0, "accepted": 0, "accepted_tampered": 0, "crashes": 0,
+                           "crash_examples": []}
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory(prefix="coophaul-fuzz-", dir=scratch_dir()) as tmp:
+        pristine = _fuzz_fixture(Path(tmp), key, rng)
+        originals = {p.name: p.read_bytes() for p in pristine.iterdir()}
+        case = Path(tmp) / "case"
+        shutil.copytree(pristine, case)
+        for i in range(cases):
+            resigned = mutate_bundle(case, key, rng)
+            try:
+                verify_bundle(case, pub, rng.randrange(3), "ab" * 32)
+            except BundleError:
+                out["rejected"] += 1
+            except Exception as exc:  # a crash is exactly what the fuzzer is looking for
+                out["crashes"] += 1
+                if len(out["crash_examples"]) < 5:
+                    out["crash_examples"].append(f"case {i}: {type(exc).__name__}: {exc}")
+            else:
+                out["accepted"] += 1
+                if not resigned and _differs(originals, case):
+                    out["accepted_tampered"] += 1
+            _restore(originals, case)
+    out["seconds"] = round(time.perf_counter() - t0, 3)
+    return out
+
+
+def _differs(originals: dict[str, bytes], case: Path) -> bool:
+    if sorted(originals) != sorted(p.name for p in case.iterdir()):
+        return True
+    return any((case / n).is_symlink() or not (case / n).is_file() or (case / n).read_bytes() != data
+               for n, data in originals.items())
+
+
+def _restore(originals: dict[str, bytes], case: Path) -> None:
+    """Put the case directory back to the pristine bundle (rewriting is far cheaper than a fresh copy)."""
+    for p in case.iterdir():
+        if p.name not in originals or p.is_symlink() or not p.is_file():
+            if p.is_dir() and not p.is_symlink():
+                shutil.rmtree(p)
+            else:
+                p.unlink()
+    for name, data in originals.items():
+        (case / name).write_bytes(data)
+
+
+# --------------------------------------------------------------------------- command line (runs on the truck)
+
+
+def _parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m onboard.bundle",
+        description="Verify and install signed coophaul bundles on a truck (what `coophaul flash` runs remotely). "
+        "A bundle is installed only if its signature and hashes verify and it is meant for this truck, site "
+        "and observation layout; an interrupted install leaves the previous version active.",
+    )
+    sub = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    for name, text in (("verify", "check a bundle, install nothing"), ("install", "verify, copy and activate")):
+        a = sub.add_parser(name, help=text)
+        a.add_argument("bundle", type=Path, metavar="BUNDLE", help="bundle directory")
+        if name == "install":
+            a.add_argument("--root", type=Path, required=True, help="the truck's bundle root (holds current)")
+        a.add_argument("--truck", type=int, required=True, help="this truck's id")
+        a.add_argument("--pub", type=Path, required=True, help="Ed25519 public key (signing.pub)")
+        a.add_argument("--site-sha256", required=True, help="sha256 of this truck's site (coophaul site validate)")
+        a.add_argument("--layout-version", type=int, default=LAYOUT_VERSION,
+                       help=f"observation layout this runtime encodes (default {LAYOUT_VERSION})")
+        a.add_argument("--json", action="store_true", help="print the result as one JSON line")
+    r = sub.add_parser("rollback", help="make the previous bundle current again")
+    r.add_argument("--root", type=Path, required=True)
+    r.add_argument("--json", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = _parser().parse_args(argv)
+    try:
+        if args.action == "rollback":
+            result: dict[str, Any] = {"current": rollback(args.root)}
+            text = f"rolled back: current is {result['current']}"
+        elif args.action == "verify":
+            info = verify_bundle(args.bundle, args.pub, args.truck, args.site_sha256, args.layout_version)
+            result = {"bundle_id": info.bundle_id, "model": str(info.model), "site": info.site}
+            text = f"{args.bundle}: ok (bundle {info.bundle_id}, truck {args.truck}, site {info.site})"
+        else:
+            res = install_bundle(args.bundle, args.root, args.truck, args.pub, args.site_sha256, args.layout_version)
+            result = res.as_json()
+            text = (f"bundle {res.bundle_id} already current at {args.root}" if res.unchanged else
+                    f"installed bundle {res.bundle_id} at {args.root}/current (previous: {res.previous or 'none'})")
+    except CoophaulError as exc:
+        print(f"onboard.bundle {args.action}: error: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps(result) if args.json else text)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,258 @@
+"""verify_bundle refuses every bad bundle for a named reason; install_bundle is atomic and keeps a rollback."""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+from collections.abc import Callable
+from pathlib import Path
+
+import pytest
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+import onboard.bundle as ob
+from onboard.bundle import BundleError, current_bundle, install_bundle, rollback, verify_bundle
+from onboard.observation import LAYOUT_VERSION
+from tests.export.conftest import SITE
+from tools.commands.keys import load_signing_key
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+def flip_byte(path: Path, at: int | None = None) -> None:
+    data = bytearray(path.read_bytes())
+    i = len(data) // 2 if at is None else at
+    data[i] ^= 0x01
+    path.write_bytes(bytes(data))
+
+
+def resign(bundle: Path, key: Ed25519PrivateKey, data: bytes) -> None:
+    (bundle / "manifest.json").write_bytes(data)
+    (bundle / "manifest.sig").write_bytes(key.sign(data))
+
+
+def edit_manifest(bundle: Path, key: Ed25519PrivateKey, change: Callable[[dict], None]) -> None:
+    m = json.loads((bundle / "manifest.json").read_bytes())
+    change(m)
+    resign(bundle, key, ob.manifest_bytes(m))
+
+
+def test_a_good_bundle_verifies_for_every_truck(bundle: Path, keys: tuple[Path, Path]) -> None:
+    for truck in range(SITE.n_trucks):
+        info = verify_bundle(bundle, keys[1], truck, SITE.sha256, LAYOUT_VERSION)
+        assert info.model == bundle / f"truck_{truck}.onnx" and info.trucks == SITE.n_trucks
+        assert info.bundle_id == ob.bundle_id((bundle / "manifest.json").read_bytes())
+
+
+# (what is done to a copy of the bundle, extra verify kwargs, the reason the refusal must name)
+def _stranger_signature(b: Path, _key: Ed25519PrivateKey) -> None:
+    (b / "manifest.sig").write_bytes(Ed25519PrivateKey.generate().sign((b / "manifest.json").read_bytes()))
+
+
+DAMAGE: dict[str, tuple[Callable[[Path, Ed25519PrivateKey], None], dict, str]] = {
+    "model byte flipped": (lambda b, k: flip_byte(b / "truck_1.onnx"), {}, "truck_1.onnx: sha256 does not match"),
+    "model truncated": (lambda b, k: (b / "truck_0.onnx").write_bytes((b / "truck_0.onnx").read_bytes()[:-1]),
+                        {}, "truck_0.onnx: 12767 bytes"),
+    "manifest byte flipped": (lambda b, k: flip_byte(b / "manifest.json"), {}, "signature does not verify"),
+    "signature from another key": (_stranger_signature, {}, "signature does not verify"),
+    "signature truncated": (lambda b, k: (b / "manifest.sig").write_bytes(b"\x00" * 10), {},
+                            "signature does not verify"),
+    "signature missing": (lambda b, k: (b / "manifest.sig").unlink(), {}, "no manifest.sig (unsigned bundle)"),
+    "manifest missing": (lambda b, k: (b / "manifest.json").unlink(), {}, "no manifest.json"),
+    "another truck": (lambda b, k: None, {"truck": 7}, "no model for truck 7"),
+    "another site": (lambda b, k: None, {"site_sha256": "f" * 64}, "bundle is for site 'borrow-pit-default'"),
+    "another observation layout": (lambda b, k: None, {"layout_version": LAYOUT_VERSION + 1},
+                                   f"observation layout {LAYOUT_VERSION}, this runtime encodes layout"),
+    "garbage manifest, signed": (lambda b, k: resign(b, k, b"\xff\xfe{garbage"), {}, "manifest.json: malformed"),
+    "garbage manifest, unsigned": (lambda b, k: (b / "manifest.json").write_bytes(b"{}"), {},
+                                   "signature does not verify"),
+    "manifest not an object, signed": (lambda b, k: resign(b, k, b"[1, 2]"), {}, "not a JSON object"),
+    "duplicate key, signed": (lambda b, k: resign(b, k, (b / "manifest.json").read_bytes().replace(
+        b'"trucks": 2', b'"trucks": 2, "trucks": 1')), {}, "duplicate key"),
+    "newer format, signed": (lambda b, k: edit_manifest(b, k, lambda m: m.update(format=2)), {},
+                             "format 2, this runtime reads format 1"),
+    "path in a file name, signed": (lambda b, k: edit_manifest(b, k, lambda m: m["files"].update(
+        {"../evil": m["files"]["truck_0.onnx"]})), {}, "is not a plain bundle file name"),
+    "model for a truck missing, signed": (lambda b, k: edit_manifest(b, k, lambda m: m["models"].pop("1")), {},
+                                          "models must map every truck id"),
+    "file missing": (lambda b, k: (b / "truck_1.onnx").unlink(), {}, "missing file truck_1.onnx"),
+    "extra file": (lambda b, k: (b / "truck_2.onnx").write_bytes(b"x"), {}, "unexpected file 'truck_2.onnx'"),
+    "model is a symlink": (lambda b, k: ((b / "truck_0.onnx").unlink(),
+                                         (b / "truck_0.onnx").symlink_to(b / "truck_1.onnx")), {},
+                           "truck_0.onnx is not a regular file"),
+    "huge manifest": (lambda b, k: (b / "manifest.json").write_bytes(b" " * (ob.MAX_MANIFEST_BYTES + 1)), {},
+                      "more than"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(DAMAGE))
+def test_verify_refuses_with_a_one_line_reason(case: str, bundle_copy: Path, keys: tuple[Path, Path]) -> None:
+    damage, kwargs, reason = DAMAGE[case]
+    damage(bundle_copy, load_signing_key(keys[0]))
+    args = {"truck": 0, "site_sha256": SITE.sha256, "layout_version": LAYOUT_VERSION, **kwargs}
+    with pytest.raises(BundleError) as err:
+        verify_bundle(bundle_copy, keys[1], **args)
+    msg = str(err.value)
+    assert reason in msg
+    assert "\n" not in msg and msg.startswith(str(bundle_copy))
+
+
+def test_a_wrong_public_key_is_refused_and_named(bundle: Path, tmp_path: Path) -> None:
+    from tools.commands.keys import new_keypair
+
+    _, pub, kid = new_keypair(tmp_path)
+    with pytest.raises(BundleError, match=f"this public key \\({kid}\\).*the manifest names key"):
+        verify_bundle(bundle, pub, 0, SITE.sha256)
+    (tmp_path / "junk.pub").write_text("not a key")
+    with pytest.raises(BundleError, match="not an Ed25519 public key"):
+        verify_bundle(bundle, tmp_path / "junk.pub", 0, SITE.sha256)
+
+
+# --------------------------------------------------------------------------- install
+
+
+def install(src: Path, root: Path, keys: tuple[Path, Path], truck: int = 0) -> ob.InstallResult:
+    return install_bundle(src, root, truck, keys[1], SITE.sha256)
+
+
+def bid(bundle: Path) -> str:
+    return ob.bundle_id((bundle / "manifest.json").read_bytes())
+
+
+def test_install_switches_current_and_keeps_the_previous(bundle: Path, other_bundle: Path, run_dir: Path,
+                                                         keys: tuple[Path, Path], tmp_path: Path) -> None:
+    root = tmp_path / "truck"
+    first = install(bundle, root, keys)
+    assert (first.previous, first.unchanged) == (None, False)
+    assert os.readlink(root / "current") == f"bundles/{bid(bundle)}"
+    verify_bundle(root / "current", keys[1], 0, SITE.sha256)
+    assert install(bundle, root, keys).unchanged  # the same bundle again: nothing to do
+
+    second = install(other_bundle, root, keys)
+    assert second.previous == bid(bundle)
+    assert current_bundle(root) == root / "bundles" / bid(other_bundle)
+    assert os.readlink(root / "previous") == f"bundles/{bid(bundle)}"
+
+    from trainer.export import write_bundle
+
+    third_src = tmp_path / "third"
+    write_bundle(run_dir, third_src, load_signing_key(keys[0]), swarm=0)
+    install(third_src, root, keys)
+    assert sorted(p.name for p in (root / "bundles").iterdir()) == sorted([bid(other_bundle), bid(third_src)])
+
+    assert rollback(root) == bid(other_bundle)
+    assert current_bundle(root) == root / "bundles" / bid(other_bundle)
+    assert os.readlink(root / "previous") == f"bundles/{bid(third_src)}"
+
+
+def test_a_refused_install_leaves_current_alone(bundle: Path, bundle_copy: Path, keys: tuple[Path, Path],
+                                                tmp_path: Path) -> None:
+    root = tmp_path / "truck"
+    install(bundle, root, keys)
+    flip_byte(bundle_copy / "truck_0.onnx")
+    edit_manifest(bundle_copy, load_signing_key(keys[0]), lambda m: m.update(created="later"))  # a new id
+    with pytest.raises(BundleError, match="sha256 does not match"):
+        install(bundle_copy, root, keys)
+    assert current_bundle(root) == root / "bundles" / bid(bundle)
+    assert sorted(p.name for p in (root / "bundles").iterdir()) == [bid(bundle)]
+
+
+def test_an_exception_mid_copy_leaves_the_previous_version(bundle: Path, other_bundle: Path,
+                                                           keys: tuple[Path, Path], tmp_path: Path,
+                                                           monkeypatch: pytest.MonkeyPatch) -> None:
+    root = tmp_path / "truck"
+    install(bundle, root, keys)
+    real_copy, copied = ob._copy_file, []
+
+    def power_cut(src: Path, dst: Path) -> None:
+        if copied:
+            raise RuntimeError("power cut")
+        real_copy(src, dst)
+        copied.append(dst)
+
+    monkeypatch.setattr(ob, "_copy_file", power_cut)
+    with pytest.raises(RuntimeError, match="power cut"):
+        install(other_bundle, root, keys)
+    assert current_bundle(root) == root / "bundles" / bid(bundle)
+    verify_bundle(root / "current", keys[1], 0, SITE.sha256)
+    assert [p.name for p in (root / "bundles").iterdir()] == [bid(bundle)]  # the staging copy is gone
+    monkeypatch.setattr(ob, "_copy_file", real_copy)
+    assert install(other_bundle, root, keys).previous == bid(bundle)
+
+
+KILLER = """
+import os, signal, sys
+import onboard.bundle as ob
+where, src, root, pub, sha = sys.argv[1:]
+real_copy, real_point = ob._copy_file, ob._point
+n = []
+def copy(a, b):
+    if where == "copy" and n:
+        os.kill(os.getpid(), signal.SIGKILL)
+    real_copy(a, b)
+    n.append(b)
+def point(root_, name, target):
+    if where == "switch" and name == "current":
+        os.kill(os.getpid(), signal.SIGKILL)
+    real_point(root_, name, target)
+ob._copy_file, ob._point = copy, point
+ob.install_bundle(src, root, 0, pub, sha)
+"""
+
+
+@pytest.mark.parametrize("where", ["copy", "switch"])
+def test_a_killed_install_leaves_the_previous_version(where: str, bundle: Path, other_bundle: Path,
+                                                      keys: tuple[Path, Path], tmp_path: Path) -> None:
+    """SIGKILL (no cleanup handlers run) mid-copy, and just before the link switch."""
+    root = tmp_path / "truck"
+    install(bundle, root, keys)
+    proc = subprocess.run([sys.executable, "-c", KILLER, where, str(other_bundle), str(root), str(keys[1]),
+                           SITE.sha256], cwd=REPO, capture_output=True, text=True, timeout=60)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr
+    assert current_bundle(root) == root / "bundles" / bid(bundle)
+    verify_bundle(root / "current", keys[1], 0, SITE.sha256)
+    if where == "copy":
+        assert any(p.name.startswith(".staging-") for p in (root / "bundles").iterdir())  # debris was left
+    result = install(other_bundle, root, keys)  # the next install sweeps it and goes through
+    assert result.previous == bid(bundle) and current_bundle(root) == root / "bundles" / bid(other_bundle)
+    assert sorted(p.name for p in (root / "bundles").iterdir()) == sorted([bid(bundle), bid(other_bundle)])
+
+
+def test_a_root_not_managed_by_coophaul_is_refused(bundle: Path, keys: tuple[Path, Path], tmp_path: Path) -> None:
+    (tmp_path / "current").mkdir()
+    with pytest.raises(BundleError, match="current: exists and is not a symlink"):
+        install(bundle, tmp_path, keys)
+
+
+def test_rollback_without_previous_is_refused(bundle: Path, keys: tuple[Path, Path], tmp_path: Path) -> None:
+    install(bundle, tmp_path, keys)
+    with pytest.raises(BundleError, match="no previous bundle"):
+        rollback(tmp_path)
+
+
+def test_onboard_bundle_cli_install_and_refusal(bundle: Path, bundle_copy: Path, keys: tuple[Path, Path],
+                                                tmp_path: Path) -> None:
+    root = tmp_path / "truck"
+    base = [sys.executable, "-m", "onboard.bundle", "install"]
+    ok = subprocess.run([*base, str(bundle), "--root", str(root), "--truck", "1", "--pub", str(keys[1]),
+                         "--site-sha256", SITE.sha256, "--json"], cwd=REPO, capture_output=True, text=True)
+    assert ok.returncode == 0, ok.stderr
+    assert json.loads(ok.stdout)["bundle_id"] == bid(bundle)
+    shutil.rmtree(bundle_copy)
+    bad = subprocess.run([*base, str(bundle), "--root", str(root), "--truck", "5", "--pub", str(keys[1]),
+                          "--site-sha256", SITE.sha256], cwd=REPO, capture_output=True, text=True)
+    assert bad.returncode == 2
+    assert bad.stderr.count("\n") == 1 and "no model for truck 5" in bad.stderr
+
+
+def test_onboard_modules_stay_light() -> None:
+    """The truck runtime must not pull torch, onnx or the trainer/tools/firmware_sim packages."""
+    code = ("import sys, onboard.bundle, onboard.policy; "
+            "bad = sorted({m.split('.')[0] for m in sys.modules} & "
+            "{'torch', 'onnx', 'trainer', 'tools', 'firmware_sim'}); print(bad); sys.exit(1 if bad else 0)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
+    assert proc.returncode == 0, proc.stdout + proc.stderr

@@ -1,0 +1,138 @@
+"""`coophaul flash` over ssh, against a real OpenSSH server on 127.0.0.1 started for these tests.
+
+The server has its own host key, accepts one client key made here, listens on 127.0.0.1 only, and
+is stopped at the end. Where no sshd is installed the ssh tests are skipped (saying so); the local
+target is tested in test_cli.py either way.
+"""
+
+from __future__ import annotations
+
+import getpass
+import json
+import os
+import shutil
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+
+import pytest
+
+from onboard.bundle import current_bundle, verify_bundle
+from tests.export.conftest import SITE
+from tools.commands.keys import new_keypair
+
+REPO = Path(__file__).resolve().parents[2]
+SSHD = shutil.which("sshd") or "/usr/sbin/sshd"
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+@dataclass(frozen=True)
+class Server:
+    port: int
+    user: str
+    client_opts: list[str]  # coophaul flash arguments that make ssh use this server's keys only
+
+
+@pytest.fixture(scope="module")
+def sshd(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
+    if not os.access(SSHD, os.X_OK) or shutil.which("ssh") is None or shutil.which("ssh-keygen") is None:
+        pytest.skip(f"OpenSSH server not available ({SSHD} missing; apt install openssh-server to run this test)")
+    if os.geteuid() == 0 and not os.path.isdir("/run/sshd"):
+        pytest.skip("sshd run as root needs its privilege-separation directory /run/sshd, which is missing")
+    d = tmp_path_factory.mktemp("sshd")
+    for name in ("host_key", "client_key"):
+        subprocess.run(["ssh-keygen", "-q", "-t", "ed25519", "-N", "", "-f", str(d / name)], check=True)
+    shutil.copy(d / "client_key.pub", d / "authorized_keys")
+    port, user = free_port(), getpass.getuser()
+    (d / "sshd_config").write_text(
+        f"Port {port}\nListenAddress 127.0.0.1\nHostKey {d / 'host_key'}\nPidFile {d / 'sshd.pid'}\n"
+        f"AuthorizedKeysFile {d / 'authorized_keys'}\nUsePAM no\nStrictModes no\nPasswordAuthentication no\n"
+        f"KbdInteractiveAuthentication no\nPubkeyAuthentication yes\nPermitRootLogin prohibit-password\n"
+        f"AllowUsers {user}\nSubsystem sftp internal-sftp\nLogLevel ERROR\n"
+    )
+    host_pub = (d / "host_key.pub").read_text().split()
+    (d / "known_hosts").write_text(f"[127.0.0.1]:{port} {host_pub[0]} {host_pub[1]}\n")
+    proc = subprocess.Popen([SSHD, "-f", str(d / "sshd_config"), "-D", "-e"], stdout=subprocess.DEVNULL,
+                            stderr=open(d / "sshd.log", "wb"))  # noqa: SIM115  (closed with the process)
+    try:
+        deadline = time.monotonic() + 10
+        while True:
+            if proc.poll() is not None:
+                pytest.skip(f"sshd did not start: {(d / 'sshd.log').read_text().strip()[:200]}")
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                if time.monotonic() > deadline:
+                    pytest.skip("sshd did not listen within 10 s")
+                time.sleep(0.05)
+        opts = ["--ssh-config", "/dev/null"]
+        for o in (f"IdentityFile={d / 'client_key'}", "IdentitiesOnly=yes", f"UserKnownHostsFile={d / 'known_hosts'}",
+                  "GlobalKnownHostsFile=/dev/null", "StrictHostKeyChecking=yes"):
+            opts += ["--ssh-option", o]
+        yield Server(port, user, opts)
+    finally:
+        proc.terminate()
+        proc.wait(timeout=10)
+
+
+def flash(bundle: Path, target: str, *extra: str | Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tools", "flash", str(bundle), "--target", target,
+                           *map(str, extra)], cwd=REPO, capture_output=True, text=True, timeout=120)
+
+
+def test_flash_over_ssh_installs_on_the_remote(sshd: Server, bundle: Path, other_bundle: Path,
+                                               keys: tuple[Path, Path], tmp_path: Path) -> None:
+    root = tmp_path / "truck root"  # a space: remote paths must be quoted
+    target = f"ssh://{sshd.user}@127.0.0.1:{sshd.port}{root}"
+    common = ["--truck", "1", "--pub", keys[1], "--site", "default", "--remote-python", sys.executable,
+              *sshd.client_opts, "--json"]
+    first = flash(bundle, target, *common)
+    assert first.returncode == 0, first.stderr
+    assert json.loads(first.stdout)["previous"] is None
+    verify_bundle(current_bundle(root), keys[1], 1, SITE.sha256)
+    second = flash(other_bundle, target, *common)
+    assert second.returncode == 0, second.stderr
+    assert current_bundle(root).name == json.loads(second.stdout)["bundle_id"] != json.loads(first.stdout)["bundle_id"]
+    assert list((root / "incoming").iterdir()) == []  # the transfer copies were removed
+
+
+def test_the_remote_refuses_with_its_own_key_and_keeps_the_version(sshd: Server, bundle: Path, other_bundle: Path,
+                                                                   keys: tuple[Path, Path], tmp_path: Path) -> None:
+    """The truck verifies with the key it holds (--remote-pub): a bundle signed by another key is refused there."""
+    root = tmp_path / "truck"
+    target = f"ssh://{sshd.user}@127.0.0.1:{sshd.port}{root}"
+    base = ["--truck", "0", "--pub", keys[1], "--site", "default", "--remote-python", sys.executable,
+            *sshd.client_opts]
+    assert flash(bundle, target, *base).returncode == 0
+    before = current_bundle(root)
+    _, stranger_pub, _ = new_keypair(tmp_path / "stranger")
+    proc = flash(other_bundle, target, *base, "--remote-pub", stranger_pub)
+    assert proc.returncode == 2
+    assert len(proc.stderr.splitlines()) == 1 and "signature does not verify" in proc.stderr
+    assert current_bundle(root) == before
+
+
+def test_unreachable_host_is_a_one_line_error(bundle: Path, keys: tuple[Path, Path], tmp_path: Path) -> None:
+    if shutil.which("ssh") is None:
+        pytest.skip("no ssh client")
+    proc = flash(bundle, f"ssh://127.0.0.1:{free_port()}{tmp_path}", "--truck", "0", "--pub", keys[1],
+                 "--site", "default", "--ssh-config", "/dev/null")
+    assert proc.returncode == 2
+    assert len(proc.stderr.splitlines()) == 1 and "ssh 127.0.0.1" in proc.stderr
+
+
+def test_malformed_ssh_targets_are_refused(bundle: Path, keys: tuple[Path, Path]) -> None:
+    for target in ("ssh://-oProxyCommand=touch%20x/p", "ssh://host", "ftp://host/x"):
+        proc = flash(bundle, target, "--truck", "0", "--pub", keys[1], "--site", "default")
+        assert proc.returncode == 2 and len(proc.stderr.splitlines()) == 1, (target, proc.stderr)
+        assert "--target" in proc.stderr

@@ -1,0 +1,228 @@
+"""``coophaul flash BUNDLE --target DIR|ssh://host/path --truck ID --pub KEY --site SITE``: install on a truck.
+
+The bundle is verified here first (nothing is sent that the truck would refuse), then installed by
+:func:`onboard.bundle.install_bundle` — in a local directory directly, or on a remote truck over
+ssh/scp (BatchMode: keys only, never a password prompt), where ``python -m onboard.bundle install``
+verifies it again after the transfer and switches ``current`` atomically.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import re
+import secrets
+import shlex
+import shutil
+import subprocess
+import tempfile
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from urllib.parse import urlsplit
+
+from onboard.bundle import install_bundle, load_public_key, verify_bundle
+from onboard.errors import CoophaulError
+from onboard.site import load_site
+
+SSH_TIMEOUT_S = 300  # one ssh/scp step; a bundle is a few hundred KB
+CONNECT_S = 30
+_HOST = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*|[0-9A-Fa-f:.]*:[0-9A-Fa-f:.]*")
+_USER = re.compile(r"[A-Za-z0-9_][A-Za-z0-9._-]*")
+
+
+class FlashError(CoophaulError):
+    """A flash target is malformed or unreachable, or the remote install refused the bundle."""
+
+
+@dataclass(frozen=True)
+class SshTarget:
+    user: str | None
+    host: str
+    port: int | None
+    path: str
+
+    @property
+    def dest(self) -> str:
+        return f"{self.user}@{self.host}" if self.user else self.host
+
+    @property
+    def scp_dest(self) -> str:
+        host = f"[{self.host}]" if ":" in self.host else self.host  # scp's host:path needs IPv6 in brackets
+        return f"{self.user}@{host}" if self.user else host
+
+    @classmethod
+    def parse(cls, url: str) -> SshTarget:
+        parts = urlsplit(url)
+        host = parts.hostname or ""
+        if not _HOST.fullmatch(host):  # no leading '-': a host name must not read as an ssh option
+            raise FlashError(f"--target: {url!r}: expected ssh://[user@]host[:port]/path")
+        if parts.username is not None and not _USER.fullmatch(parts.username):
+            raise FlashError(f"--target: {url!r}: bad user name")
+        try:
+            port = parts.port
+        except ValueError:
+            raise FlashError(f"--target: {url!r}: bad port") from None
+        if not parts.path or parts.path == "/":
+            raise FlashError(f"--target: {url!r}: give the truck's bundle root, e.g. ssh://truck1/opt/coophaul")
+        return cls(parts.username, host, port, parts.path)
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "flash",
+        help="verify a bundle and install it on a truck (local dir or ssh)",
+        description="Verify BUNDLE for one truck and site, then install it under the target root: "
+        "ROOT/bundles/<id>/ and an atomically switched ROOT/current symlink (ROOT/previous keeps the "
+        "last version for rollback). An interrupted flash leaves the previous version active. "
+        "For ssh://[user@]host[:port]/ROOT the bundle is copied with scp and installed by "
+        "`python -m onboard.bundle install` on the truck, which verifies it again.",
+    )
+    p.add_argument("bundle", type=Path, metavar="BUNDLE", help="bundle directory from `coophaul export`")
+    p.add_argument("--target", required=True, metavar="DIR|ssh://host/path", help="the truck's bundle root")
+    p.add_argument("--truck", type=int, required=True, metavar="ID", help="the id of the truck being flashed")
+    p.add_argument("--pub", type=Path, required=True, metavar="KEY", help="signing.pub to verify the bundle with")
+    p.add_argument("--site", required=True, metavar="SITE",
+                   help="the site the truck works on (shipped name or YAML path); the bundle must be for it")
+    p.add_argument("--remote-python", default="python3", metavar="CMD",
+                   help="ssh only: the Python on the truck that has coophaul[onboard] (default python3)")
+    p.add_argument("--remote-pub", metavar="PATH",
+                   help="ssh only: verify on the truck with this key file already there (default: send --pub "
+                   "along with the bundle)")
+    p.add_argument("--ssh-config", type=Path, metavar="FILE", help="ssh only: ssh config file (ssh -F)")
+    p.add_argument("--ssh-option", action="append", default=[], metavar="KEY=VALUE",
+                   help="ssh only: extra ssh/scp -o option, repeatable (e.g. IdentityFile=~/.ssh/truck)")
+    p.add_argument("--json", action="store_true", help="print the result as JSON")
+    p.set_defaults(func=cmd_flash)
+
+
+def cmd_flash(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    site = load_site(args.site)
+    pub = load_public_key(args.pub)
+    console = Console(stderr=True)
+    with console.status("verifying the bundle...") as status:
+        info = verify_bundle(args.bundle, pub, args.truck, site.sha256)  # refuse here, before anything is sent
+        if args.target.startswith("ssh://"):
+            result = flash_ssh(args, SshTarget.parse(args.target), site.sha256, status.update)
+        elif "://" in args.target:
+            raise FlashError(f"--target: {args.target!r}: only a directory or ssh://host/path")
+        else:
+            result = install_bundle(args.bundle, args.target, args.truck, pub, site.sha256).as_json()
+    result = {"target": args.target, "truck": args.truck, **result}
+    if args.json:
+        print(json.dumps(result))
+    elif result.get("unchanged"):
+        print(f"truck {args.truck} at {args.target}: bundle {info.bundle_id} already current")
+    else:
+        print(f"flashed bundle {info.bundle_id} to truck {args.truck} at {args.target} "
+              f"(previous: {result.get('previous') or 'none'})")
+    return 0
+
+
+def _ssh_opts(args: argparse.Namespace) -> list[str]:
+    opts = ["-o", "BatchMode=yes", "-o", "ConnectTimeout=10"]
+    if args.ssh_config is not None:
+        opts = ["-F", str(args.ssh_config), *opts]
+    for o in args.ssh_option:
+        if "=" not in o or o.startswith("-"):
+            raise FlashError(f"--ssh-option: {o!r}: expected KEY=VALUE")
+        opts += ["-o", o]
+    return opts
+
+
+def _run(cmd: list[str], what: str) -> str:
+    try:
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=SSH_TIMEOUT_S, stdin=subprocess.DEVNULL)
+    except FileNotFoundError:
+        raise FlashError(f"{cmd[0]}: not installed (flashing over ssh needs the OpenSSH client)") from None
+    except subprocess.TimeoutExpired:
+        raise FlashError(f"{what}: no answer within {SSH_TIMEOUT_S} s") from None
+    if proc.returncode != 0:
+        lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
+        raise FlashError(f"{what}: {lines[-1] if lines else f'exit code {proc.returncode}'}")
+    return proc.stdout
+
+
+@contextlib.contextmanager
+def _ssh_master(opts: list[str], port: list[str], target: SshTarget) -> Iterator[list[str]]:
+    """One authenticated connection for the whole flash; each ssh/scp call rides it (ssh ControlMaster).
+
+    The master runs in the foreground as our child (not ``-f``), so it is always ours to stop.
+    """
+    with tempfile.TemporaryDirectory(prefix="coophaul-ssh-") as tmp:
+        sock = f"{tmp}/mux"
+        mux = ["-o", f"ControlPath={sock}"]
+        with open(f"{tmp}/log", "w+b") as log:
+            try:
+                master = subprocess.Popen(
+                    ["ssh", *opts, *mux, "-o", "ControlMaster=yes", "-N", *(["-p", *port] if port else []), "--",
+                     target.dest], stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL, stderr=log)
+            except FileNotFoundError:
+                raise FlashError("ssh: not installed (flashing over ssh needs the OpenSSH client)") from None
+            try:
+                deadline = time.monotonic() + CONNECT_S
+                while not os.path.exists(sock):  # ssh creates the socket once it has authenticated
+                    if master.poll() is not None:
+                        log.seek(0)
+                        lines = [ln for ln in log.read().decode(errors="replace").splitlines() if ln.strip()]
+                        raise FlashError(f"ssh {target.dest}: {lines[-1] if lines else 'connection failed'}")
+                    if time.monotonic() > deadline:
+                        raise FlashError(f"ssh {target.dest}: no connection within {CONNECT_S} s")
+                    time.sleep(0.02)
+                yield [*mux, "-o", "ControlMaster=no"]
+            finally:
+                master.terminate()
+                try:
+                    master.wait(timeout=10)
+                except subprocess.TimeoutExpired:
+                    master.kill()
+                    master.wait()
+
+
+def flash_ssh(args: argparse.Namespace, target: SshTarget, site_sha256: str, say: Callable[[str], None]) -> dict:
+    """Copy the bundle to ROOT/incoming/<random>/ on the truck, install it from there, remove the copy.
+
+    Three ssh sessions on one connection: mkdir, one recursive scp, install-and-clean-up.
+    """
+    opts = _ssh_opts(args)
+    port = [str(target.port)] if target.port else []
+    root = target.path.rstrip("/") or "/"
+    token = secrets.token_hex(8)
+    incoming = f"{root}/incoming/{token}"
+    q = shlex.quote
+    with tempfile.TemporaryDirectory(prefix="coophaul-flash-") as tmp:
+        parcel = Path(tmp) / token  # what lands at ROOT/incoming/<token>: bundle/ and, by default, signing.pub
+        shutil.copytree(args.bundle, parcel / "bundle", symlinks=True)  # exactly what verified (symlinks stay links)
+        remote_pub = args.remote_pub
+        if remote_pub is None:  # verify on the truck with the key the operator named here
+            shutil.copyfile(args.pub, parcel / "signing.pub")
+            remote_pub = f"{incoming}/signing.pub"
+        say(f"connecting to {target.dest}...")
+        with _ssh_master(opts, port, target) as mux:
+            ssh = ["ssh", *opts, *mux, *(["-p", *port] if port else []), "--", target.dest]
+            scp = ["scp", "-B", "-q", "-r", *opts, *mux, *(["-P", *port] if port else []), "--"]
+            _run([*ssh, f"mkdir -p -- {q(root + '/incoming')}"], f"ssh {target.dest}")
+            done = False
+            try:
+                say(f"copying the bundle to {target.dest}:{incoming}...")
+                _run([*scp, str(parcel), f"{target.scp_dest}:{root}/incoming/"], f"scp to {target.dest}")
+                say(f"installing on {target.dest}...")
+                python = " ".join(q(w) for w in shlex.split(args.remote_python))
+                install = (f"{python} -m onboard.bundle install {q(incoming + '/bundle')} --root {q(root)} "
+                           f"--truck {int(args.truck)} --pub {q(remote_pub)} --site-sha256 {q(site_sha256)} --json")
+                out = _run([*ssh, f"{install}; rc=$?; rm -rf -- {q(incoming)}; exit $rc"], f"install on {target.dest}")
+                done = True
+            finally:
+                if not done:  # best effort: never mask the real error
+                    with contextlib.suppress(OSError, subprocess.TimeoutExpired):
+                        subprocess.run([*ssh, f"rm -rf -- {q(incoming)}"], capture_output=True, timeout=60,
+                                       stdin=subprocess.DEVNULL)
+    try:
+        return json.loads(out.strip().splitlines()[-1])
+    except (ValueError, IndexError):
+        raise FlashError(f"install on {target.dest}: unexpected answer {out.strip()[:80]!r}") from None

@@ -1,0 +1,100 @@
+"""``coophaul keys new --out DIR``: the Ed25519 key pair that signs bundles.
+
+``signing.key`` (PKCS#8 PEM, unencrypted, mode 0600) stays on the workstation that exports;
+``signing.pub`` (SubjectPublicKeyInfo PEM) goes onto every truck, which installs only bundles
+it verifies.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import stat
+from pathlib import Path
+
+from cryptography.hazmat.primitives import serialization
+from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+from onboard.bundle import key_id
+from onboard.errors import CoophaulError
+
+PRIVATE = "signing.key"
+PUBLIC = "signing.pub"
+
+
+class SigningKeyError(CoophaulError):
+    """A signing key is missing, unreadable, too widely readable, or would be overwritten."""
+
+
+def new_keypair(out: str | os.PathLike, force: bool = False) -> tuple[Path, Path, str]:
+    """Write ``signing.key`` and ``signing.pub`` into ``out``; returns their paths and the key id."""
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    priv_path, pub_path = out / PRIVATE, out / PUBLIC
+    for p in (priv_path, pub_path):
+        if p.exists() and not force:
+            raise SigningKeyError(f"{p}: already exists (a bundle signed with a new key will not verify on trucks "
+                            "that hold the old signing.pub); pass --force to replace it")
+    key = Ed25519PrivateKey.generate()
+    pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
+                            serialization.NoEncryption())
+    with contextlib.suppress(FileNotFoundError):
+        priv_path.unlink()
+    fd = os.open(priv_path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600)  # never readable by others, not even briefly
+    with os.fdopen(fd, "wb") as f:
+        os.fchmod(f.fileno(), 0o600)
+        f.write(pem)
+    pub_path.write_bytes(key.public_key().public_bytes(serialization.Encoding.PEM,
+                                                       serialization.PublicFormat.SubjectPublicKeyInfo))
+    return priv_path, pub_path, key_id(key.public_key())
+
+
+def load_signing_key(path: str | os.PathLike) -> Ed25519PrivateKey:
+    """The private key at ``path``; refuses one that others may read, as ssh does."""
+    path = Path(path)
+    try:
+        mode = path.stat().st_mode
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise SigningKeyError(f"{path}: no such key file (create one with `coophaul keys new --out DIR`)") from None
+    except OSError as exc:
+        raise SigningKeyError(f"{path}: cannot read key ({exc.strerror})") from None
+    if mode & (stat.S_IRWXG | stat.S_IRWXO):
+        raise SigningKeyError(f"{path}: permissions {stat.S_IMODE(mode):04o} let others read the signing key; "
+                        f"run `chmod 600 {path}`")
+    try:
+        key = serialization.load_pem_private_key(data, password=None)
+    except (ValueError, TypeError) as exc:
+        why = "passphrase-protected keys are not supported" if "encrypted" in str(exc).lower() else "not PEM"
+        raise SigningKeyError(f"{path}: not an Ed25519 private key ({why})") from None
+    if not isinstance(key, Ed25519PrivateKey):
+        raise SigningKeyError(f"{path}: not an Ed25519 private key (coophaul signs with Ed25519)")
+    return key
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "keys",
+        help="create the key pair that signs bundles",
+        description="Bundle signing keys. `keys new` writes signing.key (private, mode 0600: keep it on the "
+        "exporting machine) and signing.pub (copy it to every truck; `coophaul flash --pub` and the onboard "
+        "installer verify bundles with it).",
+    )
+    actions = p.add_subparsers(dest="action", metavar="ACTION", required=True)
+    n = actions.add_parser("new", help="generate signing.key and signing.pub in a directory")
+    n.add_argument("--out", type=Path, required=True, metavar="DIR", help="directory to write the pair into")
+    n.add_argument("--force", action="store_true", help="replace an existing pair (old bundles stop verifying)")
+    n.add_argument("--json", action="store_true", help="print the result as JSON")
+    n.set_defaults(func=cmd_new)
+
+
+def cmd_new(args: argparse.Namespace) -> int:
+    priv, pub, kid = new_keypair(args.out, force=args.force)
+    if args.json:
+        print(json.dumps({"private": str(priv), "public": str(pub), "key_id": kid}))
+    else:
+        print(f"wrote {priv} (private, 0600) and {pub} (public); key id {kid}")
+        print(f"export with: coophaul export RUN_DIR --out BUNDLE --key {priv}")
+    return 0
