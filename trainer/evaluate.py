@@ -47,12 +47,18 @@ def evaluate_run(run_dir: Path, backend: str = "torch", bundle: Path | None = No
             raise CoophaulError("--bundle: the onnx backend scores an exported bundle; pass --bundle BUNDLE")
         from onboard.policy import onnx_policy
 
+        manifest_path = bundle / "manifest.json"
+        if not manifest_path.is_file():
+            raise CoophaulError(f"{bundle}: not a bundle (no manifest.json)")
+        swarm = json.loads(manifest_path.read_text())["swarm"]
         policy: Callable[[np.ndarray], np.ndarray] = onnx_policy(bundle, meta["trucks"])
         task = TaskConfig(site=cfg.site, fee=cfg.fee, step_cost=cfg.step_cost)
         steps = run_episodes(task, policy, batch=1)
-        rnd = np.asarray([(run_episodes(task.with_overrides(start="random"), policy, batch=random_starts,
-                                        seed=12345) >= 0).mean()]) if random_starts else np.full(1, np.nan)
-        meta = {**meta, "seeds": [json.loads((bundle / "manifest.json").read_text()).get("swarm_seed", "bundle")]}
+        rnd = np.full(1, np.nan)
+        if random_starts:
+            rnd = np.asarray([(run_episodes(task.with_overrides(start="random"), policy, batch=random_starts,
+                                            seed=12345) >= 0).mean()])
+        meta = {**meta, "seeds": [swarm["seed"]]}
     else:
         raise CoophaulError(f"--backend: must be torch or onnx, got {backend!r}")
     swarms = []
