@@ -15,10 +15,16 @@ $(STAMP): pyproject.toml tools/setup.sh
 
 setup: $(STAMP)
 
+# The main job: a quick swarm on the default site, trained, exported, scored (torch and ONNX), run in the loop.
 demo: $(STAMP)
 	$(BIN)/coophaul site validate default
 	$(BIN)/coophaul site show default --out $(OUT)/default-map.png
 	$(BIN)/coophaul site baselines default
+	$(BIN)/coophaul train --config maximum-fee0 --seeds 1 --out $(OUT)/demo-run
+	$(BIN)/coophaul evaluate $(OUT)/demo-run
+	test -f $(OUT)/keys/signing.key || $(BIN)/coophaul keys new --out $(OUT)/keys
+	$(BIN)/coophaul export $(OUT)/demo-run --out $(OUT)/demo-bundle --key $(OUT)/keys/signing.key
+	$(BIN)/coophaul evaluate $(OUT)/demo-run --backend onnx --bundle $(OUT)/demo-bundle
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
