@@ -7,36 +7,30 @@ from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
-import torch
 
 from onboard.errors import CoophaulError
 from trainer.config import config_from_dict
 from trainer.env.task import TaskConfig
+from trainer.export import load_run
 from trainer.maddpg import Learner
 from trainer.planning.optimal import solve
 from trainer.rollout import run_episodes
 from trainer.train import test_swarms
 
 
-def load_run(run_dir: Path) -> tuple[dict, Learner]:
-    """The run's metadata and a learner holding its final actors."""
-    meta_path = run_dir / "run.json"
-    actors = run_dir / "actors.pt"
-    if not meta_path.is_file():
-        raise CoophaulError(f"{run_dir}: not a run directory (no run.json)")
-    if not actors.is_file():
-        raise CoophaulError(f"{run_dir}: training has not finished (no actors.pt); resume it with --resume")
-    meta = json.loads(meta_path.read_text())
-    cfg = config_from_dict(meta["config"], where=str(meta_path))
+def load_learner(run_dir: Path) -> tuple[dict, Learner]:
+    """The run's metadata and a learner acting with its kept actors (the run directory checked by export's reader)."""
+    run = load_run(run_dir)
+    meta = run.meta
+    cfg = config_from_dict(meta["config"], where=str(run_dir / "run.json"))
     learner = Learner(cfg, len(meta["seeds"]), meta["trucks"], meta["obs_dim"], meta["n_actions"], meta["seeds"])
-    blob = torch.load(actors, map_location="cpu", weights_only=False)
-    learner.actor.load_state_dict(blob["actor"])
+    learner.actor = run.actor
     return meta, learner
 
 
 def evaluate_run(run_dir: Path, backend: str = "torch", bundle: Path | None = None,
                  random_starts: int = 8) -> dict:
-    meta, learner = load_run(run_dir)
+    meta, learner = load_learner(run_dir)
     cfg = learner.cfg
     optimum = solve(TaskConfig(site=cfg.site)).optimal_steps
     if backend == "torch":
