@@ -163,7 +163,7 @@ class PathFollower:
         if (cell, target) == (self.from_cell, self.target_cell):
             return target
         self.from_cell, self.target_cell = cell, target
-        (ax, ay), (bx, by) = self._xy[cell], self._xy[target]
+        (ax, ay), (bx, by) = self.segment_endpoints(cell, target)
         dx, dy = float(bx - ax), float(by - ay)
         length = math.hypot(dx, dy)
         self._ax, self._ay, self._len = float(ax), float(ay), length
@@ -175,6 +175,14 @@ class PathFollower:
             self._ux, self._uy = math.cos(heading_rad), math.sin(heading_rad)
             self.reverse = False
         return target
+
+    def segment_endpoints(self, cell: int, target: int) -> tuple[tuple[float, float], tuple[float, float]]:
+        """Start and end (metres) of the segment a move ``cell -> target`` follows: the two cell centres.
+
+        The seam for a follower that places trucks beside the flow line (keeping right on a wide road).
+        """
+        (ax, ay), (bx, by) = self._xy[cell], self._xy[target]
+        return (float(ax), float(ay)), (float(bx), float(by))
 
     def setpoint(self, x_m: float, y_m: float) -> PathSetpoint:
         rx, ry = x_m - self._ax, y_m - self._ay

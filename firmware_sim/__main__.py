@@ -1,0 +1,5 @@
+import sys
+
+from firmware_sim.server import main
+
+sys.exit(main())

@@ -1,0 +1,226 @@
+"""The world process: every truck's firmware link served from one real-time loop, ``python -m firmware_sim``.
+
+The world runs on the monotonic clock at ``physics_hz``; each truck's firmware drains its own
+link (CAN role FIRMWARE on its own slcan hub port, or ``MavlinkLink.firmware`` on 14600+id),
+applies what it was told, and reports FirmwareStatus and PositionFix at their RATES, staggered
+across trucks. Runtimes follow the same clock (CLOCK_MONOTONIC is shared by every process on
+the machine), so no time sync is needed; the speed-up of :mod:`onboard.drive_profile` is what
+makes a test task short.
+
+It prints JSON lines on stdout: ``{"event": "ready", ...}`` once its links are open, a
+``"status"`` line every ``--status-every`` seconds (ground truth per truck, loads delivered,
+collisions, closest approach) and a ``"final"`` line (with events and link statistics) when it
+stops on SIGINT/SIGTERM, after ``--max-seconds``, or — with ``--until-done`` — once the
+target loads are delivered.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import os
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any, TextIO
+
+from firmware_sim.firmware import FirmwareConfig, TruckFirmware
+from firmware_sim.world import World
+from onboard.drive_profile import DriveProfile
+from onboard.errors import CoophaulError
+from onboard.links.base import Link, Role
+from onboard.messages import FirmwareStatus, PositionFix, period_s
+from onboard.site import load_site
+
+RECV_BUDGET = 200
+
+
+def open_firmware_links(link: str, n: int, *, can_interface: str = "slcan", can_channels: Sequence[str] = (),
+                        key_file: Path | None = None, port_offset: int = 0) -> list[Link]:
+    """One firmware link per truck."""
+    links: list[Link] = []
+    try:
+        if link == "can":
+            from onboard.links.can_link import CanLink
+
+            if can_interface != "virtual" and len(can_channels) != n:
+                raise CoophaulError(f"--can-channels: need one channel per truck ({n}), got {len(can_channels)}")
+            for i in range(n):
+                channel = can_channels[i] if can_channels else "coophaul"
+                links.append(CanLink.open(can_interface, channel, truck=i, role=Role.FIRMWARE))
+        elif link == "mavlink":
+            from onboard.links.mavlink_keys import load_key
+            from onboard.links.mavlink_link import MavlinkLink, MavlinkPorts
+
+            if key_file is None:
+                raise CoophaulError("--key: the MAVLink signing key file is required with --link mavlink")
+            key = load_key(key_file)
+            ports = MavlinkPorts().shifted(port_offset)
+            for i in range(n):
+                links.append(MavlinkLink.firmware(i, key, ports=ports))
+        else:
+            raise CoophaulError(f"--link: must be can or mavlink, got {link!r}")
+    except BaseException:
+        for lk in links:
+            lk.close()
+        raise
+    return links
+
+
+class WorldServer:
+    """The loop: firmware links in, world physics, reports out, JSON lines to ``out``."""
+
+    def __init__(self, world: World, firmware: list[TruckFirmware], links: list[Link], *,
+                 physics_hz: float = 100.0, status_every_s: float = 0.5, out: TextIO = sys.stdout) -> None:
+        self.world, self.firmware, self.links = world, firmware, links
+        self.period = 1.0 / physics_hz
+        self.status_every = status_every_s
+        self.out = out
+        self.send_errors = 0
+        self.late_ticks = 0
+        self._stop = False
+        self._t0 = time.monotonic()
+
+    def request_stop(self, *_: object) -> None:
+        self._stop = True
+
+    def emit(self, event: str, **fields: Any) -> None:
+        line = {"event": event, "t": round(time.monotonic() - self._t0, 3), "wall_time": round(time.time(), 3),
+                **fields}
+        with contextlib.suppress(BrokenPipeError):
+            self.out.write(json.dumps(line) + "\n")
+            self.out.flush()
+
+    def status_fields(self) -> dict[str, Any]:
+        w = self.world
+        return {"delivered": w.delivered, "target_loads": w.target_loads, "finished": w.finished,
+                "collisions": w.collisions, "closest": w.closest,
+                "min_distance_m": None if w.min_distance_m == float("inf") else round(w.min_distance_m, 3),
+                "trucks": [{**s, **fw.stats()} for s, fw in zip(w.snapshot(), self.firmware, strict=True)]}
+
+    def serve(self, max_seconds: float | None = None, until_done: bool = False) -> None:
+        n = len(self.firmware)
+        st_period, fix_period = period_s(FirmwareStatus), period_s(PositionFix)
+        t = time.monotonic()
+        # staggered, so the trucks' reports do not all hit the bus in one burst
+        next_status = [t + st_period * i / n for i in range(n)]
+        next_fix = [t + fix_period * i / n for i in range(n)]
+        next_report = t
+        last = t
+        next_tick = t
+        self.emit("ready", trucks=n, site=self.world.site.name, step_s=round(self.world.profile.step_s, 4),
+                  pid=os.getpid())
+        while not self._stop:
+            now = time.monotonic()
+            if max_seconds is not None and now - self._t0 >= max_seconds:
+                break
+            for fw, link in zip(self.firmware, self.links, strict=True):
+                for _ in range(RECV_BUDGET):
+                    msg = link.recv(0.0)
+                    if msg is None:
+                        break
+                    fw.on_message(msg, now)
+            self.world.step([fw.applied(now) for fw in self.firmware], min(now - last, 0.1))
+            last = now
+            for i, (fw, link) in enumerate(zip(self.firmware, self.links, strict=True)):
+                truth = self.world.trucks[i].state
+                if now >= next_status[i]:
+                    next_status[i] = max(next_status[i] + st_period, now)
+                    self._send(link, fw.status(truth))
+                if now >= next_fix[i]:
+                    next_fix[i] = max(next_fix[i] + fix_period, now)
+                    fix = fw.fix(truth)
+                    if fix is not None:
+                        self._send(link, fix)
+            if now >= next_report:
+                next_report = now + self.status_every
+                self.emit("status", **self.status_fields())
+            if until_done and self.world.finished:
+                break
+            next_tick += self.period
+            wait = next_tick - time.monotonic()
+            if wait > 0:
+                time.sleep(wait)
+            else:
+                self.late_ticks += 1
+                if wait < -self.period:
+                    next_tick = time.monotonic()
+
+    def _send(self, link: Link, msg: Any) -> None:
+        try:
+            link.send(msg)
+        except CoophaulError:
+            self.send_errors += 1
+
+    def final(self) -> None:
+        self.emit("final", **self.status_fields(), events=[e.as_dict() for e in self.world.events],
+                  send_errors=self.send_errors, late_ticks=self.late_ticks,
+                  link_stats={str(i): lk.stats.as_dict() for i, lk in enumerate(self.links)})
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="python -m firmware_sim",
+        description="The simulated site and every truck's firmware in one real-time process: kinematic bicycles "
+        "on the site map, the excavator and the fill area on ground truth, and per truck a firmware that arms "
+        "on command, brakes on a 0.2 s watchdog or an e-stop, and reports odometry and noisy position fixes. "
+        "Prints JSON lines (ready, status, final) on stdout.",
+    )
+    p.add_argument("--site", default="default", help="shipped site name or YAML path (default: default)")
+    p.add_argument("--trucks", type=int, help="how many trucks (default: all the site's)")
+    p.add_argument("--link", choices=("can", "mavlink"), default="can", help="firmware link (default can)")
+    p.add_argument("--can-interface", default="slcan", help="python-can interface (default slcan)")
+    p.add_argument("--can-channels", default="", metavar="A,B,...",
+                   help="one CAN channel per truck's firmware, comma-separated (slcan hub ports)")
+    p.add_argument("--key", type=Path, metavar="KEYFILE", help="MAVLink signing key (required with mavlink)")
+    p.add_argument("--port-offset", type=int, default=0, metavar="N", help="shift every MAVLink port by N")
+    p.add_argument("--speedup", type=float, default=1.0, metavar="K",
+                   help="drive profile speed-up, as given to the runtimes (default 1)")
+    p.add_argument("--physics-hz", type=float, default=100.0, help="world loop rate (default 100)")
+    p.add_argument("--status-every", type=float, default=0.5, metavar="S", help="seconds between status lines")
+    p.add_argument("--fix-dropout", type=float, default=0.0, metavar="P", help="chance a position fix is lost")
+    p.add_argument("--outliers", type=float, default=FirmwareConfig.outlier_probability, metavar="P",
+                   help="chance a position fix is an outlier of 1-2 map units")
+    p.add_argument("--seed", type=int, default=0, help="noise seed")
+    p.add_argument("--max-seconds", type=float, metavar="S", help="stop after S seconds")
+    p.add_argument("--until-done", action="store_true", help="stop once the target loads are delivered")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    links: list[Link] = []
+    try:
+        site = load_site(args.site)
+        n = site.n_trucks if args.trucks is None else args.trucks
+        if not 1 <= n <= site.n_trucks:
+            raise CoophaulError(f"--trucks: site {site.name!r} has {site.n_trucks} trucks, got {n}")
+        for name, value in (("--fix-dropout", args.fix_dropout), ("--outliers", args.outliers)):
+            if not 0.0 <= value <= 1.0:
+                raise CoophaulError(f"{name}: must be a probability in [0, 1], got {value}")
+        profile = DriveProfile(site, speedup=args.speedup)
+        channels = [c for c in args.can_channels.split(",") if c]
+        links = open_firmware_links(args.link, n, can_interface=args.can_interface, can_channels=channels,
+                                    key_file=args.key, port_offset=args.port_offset)
+        config = FirmwareConfig(fix_dropout=args.fix_dropout, outlier_probability=args.outliers)
+        firmware = [TruckFirmware(i, scale_m=site.scale_m, speedup=args.speedup, config=config, seed=args.seed)
+                    for i in range(n)]
+        server = WorldServer(World(site, profile, n), firmware, links, physics_hz=args.physics_hz,
+                             status_every_s=args.status_every)
+        signal.signal(signal.SIGTERM, server.request_stop)
+        signal.signal(signal.SIGINT, server.request_stop)
+        try:
+            server.serve(args.max_seconds, args.until_done)
+        finally:
+            server.final()
+    except (CoophaulError, ValueError) as exc:
+        print(f"firmware_sim: error: {exc}", file=sys.stderr)
+        return 2
+    finally:
+        for lk in links:
+            with contextlib.suppress(CoophaulError, OSError):
+                lk.close()
+    return 0

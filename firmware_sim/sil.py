@@ -1,0 +1,504 @@
+"""Software-in-the-loop: the world process, one real runtime process per truck, and the wire between them.
+
+:class:`Sil` installs the bundle into a bundle root per truck (verified, as ``coophaul flash``
+would), then starts
+
+* for CAN, the slcan hub (``python -m onboard.links.slcan_hub``): one pty per firmware, per
+  runtime, and one for the SIL's own monitor — one shared bus, as on the trucks;
+* the world (``python -m firmware_sim``), serving every truck's firmware link;
+* one ``python -m onboard.runtime`` per truck, each with its own root, key and summary file;
+* a monitor link of its own (a ground station), which sees every TruckState and can send e-stops.
+
+It runs until the world reports the target loads delivered (ground truth) or the timeout, stops
+every runtime with SIGTERM (each brakes, disarms and writes its summary), then the world, then
+the hub — on success, timeout, error or Ctrl-C alike — and reports one JSON-able dict.
+Everything binds to 127.0.0.1 or is a pty; nothing leaves the machine.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import queue
+import random
+import select
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from onboard.bundle import (
+    MANIFEST,
+    SIGNATURE,
+    BundleError,
+    file_entry,
+    install_bundle,
+    read_manifest,
+    write_manifest,
+)
+from onboard.errors import CoophaulError
+from onboard.links.base import Link, Role
+from onboard.messages import EStop, TruckState
+from onboard.site import Site, load_site
+
+REPO = Path(__file__).resolve().parents[1]
+OPERATOR_SOURCE = 15  # the e-stop source id of the SIL's ground station (CAN ids carry 0..15)
+START_TIMEOUT_S = 60.0
+STOP_TIMEOUT_S = 8.0
+
+
+class SilError(CoophaulError):
+    """A SIL run could not start or one of its processes failed; the message names which."""
+
+
+@dataclass(frozen=True)
+class SilConfig:
+    """One SIL run."""
+
+    bundle: Path
+    """An exported bundle (``coophaul export``)."""
+    site: str = "default"
+    link: str = "can"
+    """``can`` (slcan hub over ptys) or ``mavlink`` (signed MAVLink 2 on 127.0.0.1)."""
+    trucks: int | None = None
+    """Must equal the site's trucks (every runtime expects all its peers); None takes the site's."""
+    pub: Path | None = None
+    """The bundle's signing.pub. Without it the SIL re-signs a copy with a throwaway key (after checking
+    the copy's hashes against its manifest), so the trucks still verify what they run."""
+    timeout_s: float = 180.0
+    speedup: float = 8.0
+    """Drive profile speed-up for the world and every runtime (see :mod:`onboard.drive_profile`)."""
+    port_offset: int | None = None
+    """MAVLink port shift; None picks a free range (0 means the DESIGN.md ports)."""
+    fix_dropout: float = 0.0
+    """Chance that a position fix is lost."""
+    workdir: Path | None = None
+    """Keep roots, logs and summaries here; None uses a temporary directory removed afterwards."""
+    stop_when_finished: bool = True
+    """Stop once the target loads are delivered; False runs until the timeout (the bench's jitter run)."""
+
+
+def free_port_offset(trucks: int, rng: random.Random | None = None) -> int:
+    """A MAVLink port offset whose ports for ``trucks`` trucks are all free on 127.0.0.1 now."""
+    from onboard.links.mavlink_link import MavlinkPorts
+
+    rng = rng or random.Random()
+    for _ in range(200):
+        off = rng.randrange(1_000, 17_000)  # below the ephemeral range
+        ports = MavlinkPorts().shifted(off)
+        wanted = [ports.gcs] + [ports.firmware(t) for t in range(trucks)] + [ports.peer(t) for t in range(trucks)]
+        socks: list[socket.socket] = []
+        try:
+            for p in wanted:
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+        return off
+    raise SilError("no free UDP port range on 127.0.0.1")
+
+
+def resign_copy(bundle: Path, dest: Path, keydir: Path) -> Path:
+    """Copy ``bundle`` to ``dest`` and sign it with a new key; returns that key's public half (PEM file).
+
+    The copy's files must match the hashes its manifest lists: re-signing vouches for nothing new.
+    """
+    from cryptography.hazmat.primitives import serialization
+    from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
+
+    manifest = read_manifest(bundle)
+    shutil.copytree(bundle, dest)
+    for name, entry in manifest["files"].items():
+        path = dest / name
+        if not path.is_file() or file_entry(path) != {"sha256": entry["sha256"], "size": entry["size"]}:
+            raise BundleError(f"{bundle}: {name} does not match its manifest (file changed or corrupt)")
+    (dest / MANIFEST).unlink()
+    (dest / SIGNATURE).unlink()
+    body = {k: v for k, v in manifest.items() if k not in ("format", "kind", "key_id", "files")}
+    key = Ed25519PrivateKey.generate()
+    write_manifest(dest, body, key)
+    pub = keydir / "sil-signing.pub"
+    pub.write_bytes(key.public_key().public_bytes(serialization.Encoding.PEM,
+                                                  serialization.PublicFormat.SubjectPublicKeyInfo))
+    return pub
+
+
+def _env() -> dict[str, str]:
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(REPO), *filter(None, [env.get("PYTHONPATH")])])
+    env["PYTHONUNBUFFERED"] = "1"
+    return env
+
+
+def _compact_stats(stats: dict[str, Any]) -> dict[str, Any]:
+    """Link stats without the zero reject counters."""
+    out = dict(stats)
+    if isinstance(out.get("rejected"), dict):
+        out["rejected"] = {k: v for k, v in out["rejected"].items() if v}
+    return out
+
+
+class Sil:
+    """One SIL run; use as a context manager so every process is cleaned up whatever happens."""
+
+    def __init__(self, config: SilConfig, progress: Callable[[str], None] | None = None) -> None:
+        self.config = config
+        self.say = progress or (lambda _msg: None)
+        self.site: Site = load_site(config.site)
+        n = self.site.n_trucks if config.trucks is None else config.trucks
+        if n != self.site.n_trucks:
+            raise SilError(f"--trucks: site {self.site.name!r} has {self.site.n_trucks} trucks and every runtime "
+                           f"waits for all its peers; got {n}")
+        if config.link not in ("can", "mavlink"):
+            raise SilError(f"--link: must be can or mavlink, got {config.link!r}")
+        if not config.bundle.is_dir():
+            raise SilError(f"--bundle: {config.bundle}: no such bundle directory")
+        self.n = n
+        self._own_dir = config.workdir is None
+        self.dir = Path(tempfile.mkdtemp(prefix="coophaul-sil-")) if config.workdir is None else config.workdir
+        self.dir.mkdir(parents=True, exist_ok=True)
+        self.hub: subprocess.Popen[bytes] | None = None
+        self.world: subprocess.Popen[bytes] | None = None
+        self.runtimes: list[subprocess.Popen[bytes] | None] = []
+        self.port_offset = 0
+        self.signature = ""
+        self.bundle_id = ""
+        self.world_ready = threading.Event()
+        self.world_status: dict[str, Any] = {}
+        self.world_final: dict[str, Any] = {}
+        self.peer_states: dict[int, TruckState] = {}
+        self.monitor: Link | None = None
+        self._monitor_out: queue.Queue[EStop] = queue.Queue()
+        self._threads: list[threading.Thread] = []
+        self._stopping = threading.Event()
+        self._logs: list[Any] = []
+        self.t_start = time.monotonic()
+        self.t_operating: float | None = None
+        self.t_finished: float | None = None
+        self.killed: dict[int, float] = {}
+
+    # ------------------------------------------------------------------ set-up
+
+    def __enter__(self) -> Sil:
+        try:
+            self.start()
+        except BaseException:
+            self.close()
+            raise
+        return self
+
+    def __exit__(self, *_: object) -> None:
+        self.close()
+
+    def start(self) -> None:
+        cfg, n = self.config, self.n
+        self.t_start = time.monotonic()
+        pub = cfg.pub
+        if pub is None:
+            self.say("no --pub: re-signing a copy of the bundle with a throwaway key for this run")
+            pub = resign_copy(cfg.bundle, self.dir / "bundle", self.dir)
+            bundle, self.signature = self.dir / "bundle", "re-signed for this SIL run (no --pub given)"
+        else:
+            bundle, self.signature = cfg.bundle, f"verified with {pub}"
+        for i in range(n):
+            res = install_bundle(bundle, self.dir / f"truck_{i}", i, pub, self.site.sha256)
+            self.bundle_id = res.bundle_id
+        self.pub = pub
+        common = ["--site", cfg.site, "--speedup", str(cfg.speedup)]
+        world_args = [sys.executable, "-m", "firmware_sim", *common, "--trucks", str(n), "--link", cfg.link,
+                      "--fix-dropout", str(cfg.fix_dropout)]
+        runtime_args: list[list[str]] = []
+        if cfg.link == "can":
+            ports = self._start_hub(2 * n + 1)
+            world_args += ["--can-channels", ",".join(ports[:n])]
+            runtime_args = [["--link", "can", "--can-interface", "slcan", "--can-channel", ports[n + i]]
+                            for i in range(n)]
+            monitor_channel = ports[2 * n]
+        else:
+            from onboard.links.mavlink_keys import generate_key, save_key
+
+            key = save_key(self.dir / "fleet.key", generate_key())
+            self.port_offset = free_port_offset(n) if cfg.port_offset is None else cfg.port_offset
+            world_args += ["--key", str(key), "--port-offset", str(self.port_offset)]
+            runtime_args = [["--link", "mavlink", "--key", str(key), "--port-offset", str(self.port_offset)]
+                            for _ in range(n)]
+        self.say(f"starting the world and {n} truck runtimes over {cfg.link} (speed-up {cfg.speedup:g})")
+        self.world = self._spawn(world_args, "world", pipe_stdout=True)
+        self._thread(self._read_world, "sil-world")
+        for i in range(n):
+            args = [sys.executable, "-m", "onboard.runtime", "--root", str(self.dir / f"truck_{i}"), "--truck", str(i),
+                    "--pub", str(pub), "--summary", str(self.summary_path(i)), *common, *runtime_args[i]]
+            self.runtimes.append(self._spawn(args, f"truck_{i}"))
+        self.monitor = self._open_monitor(monitor_channel if cfg.link == "can" else None)
+        self._thread(self._run_monitor, "sil-monitor")
+        if not self.world_ready.wait(START_TIMEOUT_S):
+            self._check_alive()
+            raise SilError(f"the world did not start within {START_TIMEOUT_S:g} s (log: {self.dir / 'world.log'})")
+
+    def _start_hub(self, ports: int) -> list[str]:
+        self.hub = subprocess.Popen(
+            [sys.executable, "-m", "onboard.links.slcan_hub", "--ports", str(ports), "--exit-with-parent"],
+            stdout=subprocess.PIPE, stderr=self._log("hub"), env=_env(), cwd=REPO,
+        )
+        assert self.hub.stdout is not None
+        ready, _, _ = select.select([self.hub.stdout], [], [], 30.0)
+        line = self.hub.stdout.readline() if ready else b""
+        if not line:
+            raise SilError(f"the slcan hub did not start (log: {self.dir / 'hub.log'})")
+        return list(json.loads(line)["ports"])
+
+    def _log(self, name: str) -> Any:
+        f = open(self.dir / f"{name}.log", "wb")  # noqa: SIM115 - closed in close()
+        self._logs.append(f)
+        return f
+
+    def _spawn(self, args: list[str], name: str, pipe_stdout: bool = False) -> subprocess.Popen[bytes]:
+        log = self._log(name)
+        return subprocess.Popen(args, stdout=subprocess.PIPE if pipe_stdout else log, stderr=log, env=_env(),
+                                cwd=REPO, stdin=subprocess.DEVNULL)
+
+    def _thread(self, target: Callable[[], None], name: str) -> None:
+        t = threading.Thread(target=target, name=name, daemon=True)
+        t.start()
+        self._threads.append(t)
+
+    def _read_world(self) -> None:
+        assert self.world is not None and self.world.stdout is not None
+        for raw in self.world.stdout:
+            try:
+                line = json.loads(raw)
+            except ValueError:
+                continue
+            event = line.get("event")
+            if event == "ready":
+                self.world_ready.set()
+            elif event == "status":
+                self.world_status = line
+                if line.get("finished") and self.t_finished is None:
+                    self.t_finished = time.monotonic()
+            elif event == "final":
+                self.world_final = line
+
+    def _open_monitor(self, channel: str | None) -> Link:
+        if channel is not None:
+            from onboard.links.can_link import CanLink
+
+            return CanLink.open("slcan", channel, truck=None, role=Role.MONITOR)
+        from onboard.links.mavlink_keys import load_key
+        from onboard.links.mavlink_link import MavlinkLink, MavlinkPorts
+
+        ports = MavlinkPorts().shifted(self.port_offset)
+        return MavlinkLink.monitor(load_key(self.dir / "fleet.key"), peers=range(self.n), ports=ports)
+
+    def _run_monitor(self) -> None:
+        link = self.monitor
+        assert link is not None
+        while not self._stopping.is_set():
+            with contextlib.suppress(queue.Empty):
+                while True:
+                    with contextlib.suppress(CoophaulError):
+                        link.send(self._monitor_out.get_nowait())
+            try:
+                msg = link.recv(0.05)
+            except CoophaulError:
+                return
+            if isinstance(msg, TruckState):
+                self.peer_states[msg.truck] = msg
+
+    # ------------------------------------------------------------------ during the run
+
+    def summary_path(self, truck: int) -> Path:
+        return self.dir / f"truck_{truck}.json"
+
+    def summary(self, truck: int) -> dict[str, Any] | None:
+        try:
+            return json.loads(self.summary_path(truck).read_text())
+        except (OSError, ValueError):
+            return None
+
+    def estop(self, engaged: bool = True) -> None:
+        """Send an e-stop (or its release) from the SIL's ground station to the whole fleet."""
+        self._monitor_out.put(EStop(source=OPERATOR_SOURCE, engaged=engaged))
+
+    def kill_truck(self, truck: int) -> None:
+        """SIGKILL one truck's runtime: no goodbye, as when its computer dies."""
+        proc = self.runtimes[truck]
+        if proc is not None and proc.poll() is None:
+            proc.kill()
+            proc.wait(5)
+            self.killed[truck] = time.time()
+
+    def _check_alive(self) -> None:
+        for name, proc in [("world", self.world), *((f"truck_{i}", p) for i, p in enumerate(self.runtimes))]:
+            if proc is None or proc.poll() is None:
+                continue
+            if name.startswith("truck_") and int(name[6:]) in self.killed:
+                continue
+            last = (self.dir / f"{name}.log").read_text(errors="replace").strip().splitlines()
+            why = last[-1] if last else "no output"
+            raise SilError(f"{name} exited with code {proc.returncode}: {why}")
+
+    def operating(self) -> bool:
+        """Every runtime has run unvetoed once (decisions under way)."""
+        sums = [self.summary(i) for i in range(self.n)]
+        ok = all(s is not None and s.get("operating") for s in sums)
+        if ok and self.t_operating is None:
+            self.t_operating = time.monotonic()
+        return ok
+
+    def wait_until(self, predicate: Callable[[], bool], timeout_s: float, what: str = "") -> bool:
+        """Poll ``predicate`` (and the processes' health) until it holds or ``timeout_s`` passes; prints progress."""
+        deadline = time.monotonic() + timeout_s
+        next_say = time.monotonic() + 2.0
+        while time.monotonic() < deadline:
+            self._check_alive()
+            self.operating()
+            if predicate():
+                return True
+            if time.monotonic() >= next_say:
+                next_say = time.monotonic() + 2.0
+                self.say(self.progress_line(what))
+            time.sleep(0.1)
+        return predicate()
+
+    def progress_line(self, what: str = "") -> str:
+        st = self.world_status
+        sums = [self.summary(i) or {} for i in range(self.n)]
+        vetoes: dict[str, int] = {}
+        for s in sums:
+            for k, v in (s.get("vetoes") or {}).items():
+                vetoes[k] = vetoes.get(k, 0) + v
+        return (f"sim {time.monotonic() - self.t_start:6.1f} s: delivered {st.get('delivered', 0)}/"
+                f"{self.site.task.target_loads}, decisions {[s.get('decisions', 0) for s in sums]}, "
+                f"collisions {st.get('collisions', 0)}, vetoes {vetoes or '{}'}" + (f" ({what})" if what else ""))
+
+    def run(self) -> dict[str, Any]:
+        """Run the test task to the end or the timeout, stop everything, and return the result."""
+        remaining = self.config.timeout_s - (time.monotonic() - self.t_start)
+        if self.config.stop_when_finished:
+            self.wait_until(lambda: bool(self.world_status.get("finished")), remaining, "test task")
+        else:
+            self.wait_until(lambda: False, remaining, "running to the timeout")
+        self.stop()
+        return self.result()
+
+    # ------------------------------------------------------------------ shut-down
+
+    def stop(self) -> None:
+        """SIGTERM every runtime (they brake, disarm, write their summaries), then the world, then the hub."""
+        procs = [p for p in self.runtimes if p is not None]
+        for p in procs:
+            if p.poll() is None:
+                p.send_signal(signal.SIGTERM)
+        for p in procs:
+            try:
+                p.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                p.kill()
+                p.wait(5)
+        if self.world is not None and self.world.poll() is None:
+            self.world.send_signal(signal.SIGTERM)
+            try:
+                self.world.wait(STOP_TIMEOUT_S)
+            except subprocess.TimeoutExpired:
+                self.world.kill()
+                self.world.wait(5)
+        for t in self._threads:
+            if t.name == "sil-world":
+                t.join(2.0)
+        self._stopping.set()
+
+    def close(self) -> None:
+        """Make sure nothing is left running; remove the temporary directory."""
+        self._stopping.set()
+        for p in [*self.runtimes, self.world, self.hub]:
+            if p is not None and p.poll() is None:
+                with contextlib.suppress(OSError):
+                    p.terminate()
+                try:
+                    p.wait(STOP_TIMEOUT_S)
+                except subprocess.TimeoutExpired:
+                    p.kill()
+                    p.wait(5)
+        for t in self._threads:
+            t.join(2.0)
+        if self.monitor is not None:
+            with contextlib.suppress(CoophaulError, OSError):
+                self.monitor.close()
+            self.monitor = None
+        for p in [self.hub, self.world]:
+            if p is not None and p.stdout is not None:
+                p.stdout.close()
+        for f in self._logs:
+            f.close()
+        self._logs.clear()
+        if self._own_dir:
+            shutil.rmtree(self.dir, ignore_errors=True)
+
+    def result(self) -> dict[str, Any]:
+        final = self.world_final or self.world_status
+        sums = [self.summary(i) or {} for i in range(self.n)]
+        vetoes: dict[str, int] = {}
+        for s in sums:
+            for k, v in (s.get("vetoes") or {}).items():
+                vetoes[k] = vetoes.get(k, 0) + v
+        steps = [s.get("decisions_at_done") if s.get("decisions_at_done") is not None else s.get("decisions", 0)
+                 for s in sums]
+        episode_s = None
+        if self.t_finished is not None and self.t_operating is not None:
+            episode_s = round(self.t_finished - self.t_operating, 2)
+        from onboard.drive_profile import DriveProfile
+
+        return {
+            "site": self.site.name,
+            "link": self.config.link,
+            "trucks": self.n,
+            "finished": bool(final.get("finished")),
+            "decision_steps": max(steps) if steps else 0,
+            "decisions_per_truck": steps,
+            "wall_s": round(time.monotonic() - self.t_start, 2),
+            "episode_s": episode_s,
+            "step_s": round(DriveProfile(self.site, speedup=self.config.speedup).step_s, 4),
+            "speedup": self.config.speedup,
+            "loads_delivered": final.get("delivered", 0),
+            "loads_reported": sum(int(s.get("delivered", 0)) for s in sums),
+            "target_loads": self.site.task.target_loads,
+            "vetoes": vetoes,
+            "collisions": final.get("collisions", 0),
+            "min_distance_m": final.get("min_distance_m"),
+            "bundle_id": self.bundle_id,
+            "signature": self.signature,
+            "runtimes": [{"truck": i, "decisions": s.get("decisions"), "delivered": s.get("delivered"),
+                          "jitter_ms": s.get("jitter_ms"), "decision_us": s.get("decision_us"),
+                          "rss_mb": s.get("rss_mb"), "peak_rss_mb": s.get("peak_rss_mb"),
+                          "startup_vetoes": s.get("startup_vetoes"), "forbidden_modules": s.get("forbidden_modules"),
+                          "fixes": s.get("fixes"), "send_errors": s.get("send_errors")} for i, s in enumerate(sums)],
+            "link_stats": {
+                "runtimes": {str(i): {k: _compact_stats(v) for k, v in (s.get("link_stats") or {}).items()}
+                             for i, s in enumerate(sums)},
+                "firmware": {k: _compact_stats(v) for k, v in (final.get("link_stats") or {}).items()},
+                "monitor": _compact_stats(self.monitor.stats.as_dict()) if self.monitor is not None else None,
+            },
+            "world": {"events": [e for e in final.get("events", []) if e.get("kind") != "loaded"][-40:],
+                      "late_ticks": final.get("late_ticks"), "send_errors": final.get("send_errors"),
+                      "trucks": final.get("trucks")},
+        }
+
+
+def run_sil(config: SilConfig, progress: Callable[[str], None] | None = None) -> dict[str, Any]:
+    """Run one SIL to the end and return its result (every process cleaned up)."""
+    with Sil(config, progress) as sil:
+        return sil.run()

@@ -1,0 +1,633 @@
+"""The truck runtime: one truck's own actor, its pose estimate, its safety layer, its links.
+
+Two layers, so that the control logic can be tested and benchmarked without a wire:
+
+* :class:`TruckRuntime` — the control logic, clock-free (every call takes ``now``). Messages go
+  in through :meth:`~TruckRuntime.on_message`; :meth:`~TruckRuntime.tick` (50 Hz) predicts the
+  pose filter, map-matches, takes a decision when one is due, turns the current move into a
+  pure-pursuit command, runs it through the safety layer and says what to send.
+* :class:`RuntimeLoop` — the process: verifies and loads the installed bundle (refusing, with
+  one line, a bundle that is unsigned, altered, or meant for another truck, site or observation
+  layout), opens the links, runs the loop on a monotonic schedule, logs vetoes, writes a summary.
+
+When a decision is due (DESIGN.md: one per decision step, the time to cover one map unit at
+nominal speed): on arriving at the target cell; every step while waiting (and while in service
+at the excavator or the fill area, which is a wait); and when a move has been vetoed for a whole
+step — the environment's "a blocked move is a wait", after which the truck decides again. The
+observation is :func:`onboard.observation.encode_for_truck` of its own decision cell and load
+belief (:mod:`onboard.task_belief`), its peers' broadcast cells and loads, and the loads
+remaining from everyone's broadcast ``delivered`` counts. Once no load remains the truck holds.
+
+There is no central node: each runtime broadcasts its own :class:`~onboard.messages.TruckState`
+at its rate and listens to its peers'. An e-stop from any node latches in the safety layer; on
+MAVLink, where the firmware listens only to its own runtime, the runtime relays it to the firmware.
+
+This module imports nothing from ``trainer``, ``firmware_sim`` or ``tools``, and no torch.
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import json
+import math
+import os
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+from onboard.actions import WAIT, n_actions
+from onboard.control import cell_centre_m
+from onboard.drive_profile import DriveProfile
+from onboard.errors import CoophaulError
+from onboard.estimation import PeerEstimate, PeerTracker, PoseFilter
+from onboard.mapmatch import OFF_MAP, MapMatcher
+from onboard.messages import (
+    ArmCommand,
+    DriveCommand,
+    EStop,
+    FirmwareStatus,
+    Message,
+    PositionFix,
+    TruckState,
+    period_s,
+)
+from onboard.observation import LAYOUT_VERSION, encode_for_truck, site_obs_dim
+from onboard.runtime_config import RuntimeConfig, add_arguments, config_from_args
+from onboard.runtime_stats import Samples, VetoLog, forbidden_modules_loaded, rss_mb
+from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer
+from onboard.site import Site, load_site
+from onboard.task_belief import TaskBelief
+
+# Distances in map units (scaled by the site's scale_m).
+OFF_MAP_UNITS = 0.8  # a truck keeping right at a junction stands 0.4 units off the line, plus estimate noise
+AT_NODE_UNITS = 0.3  # "standing at the node": close enough for the excavator to load it
+HOLD_BACK_UNITS = 0.25  # a truck waiting at a junction for a one-truck cell stands this much further back
+STUCK_STEPS = 6.0  # a move that has not arrived after this many steps is re-decided from where the truck is
+ARM_PERIOD_S = period_s(ArmCommand)
+
+
+class Actor(Protocol):
+    """What the runtime needs of a policy: the greedy action for one observation."""
+
+    def act(self, obs: np.ndarray) -> int: ...
+
+
+@dataclass(frozen=True, slots=True)
+class TickResult:
+    """What one control tick wants sent, and what it decided."""
+
+    drive: DriveCommand  # to the firmware, every tick
+    decision: SafetyDecision
+    arm: ArmCommand | None  # to the firmware, when due
+    state: TruckState | None  # to the peers, when due
+    decided: bool  # a decision step was taken this tick
+    event: str | None  # "loaded" / "dumped" / "done" when the task belief changed
+
+
+class TruckRuntime:
+    """One truck's control logic, clock-free and link-free."""
+
+    def __init__(
+        self,
+        site: Site,
+        truck: int,
+        actor: Actor,
+        profile: DriveProfile | None = None,
+        *,
+        expected_peers: Sequence[int] | None = None,
+        safety_config: SafetyConfig | None = None,
+    ) -> None:
+        if not 0 <= truck < site.n_trucks:
+            raise CoophaulError(f"--truck: {truck} is not a truck of site {site.name!r} (0..{site.n_trucks - 1})")
+        self.site = site
+        self.truck = truck
+        self.actor = actor
+        self.profile = profile or DriveProfile(site)
+        s = site.scale_m
+        self.pose = PoseFilter()
+        self.peers = PeerTracker(truck)
+        self.matcher = MapMatcher(site, off_map_m=OFF_MAP_UNITS * s)
+        self.follower = self.profile.make_follower(truck)
+        self.safety = SafetyLayer(site, truck, safety_config, expected_peers)
+        self.task = TaskBelief()
+        self.step_s = self.profile.step_s
+        self._at_node_m = AT_NODE_UNITS * s
+        start = site.node_index[site.starts[truck]]
+        self._peer_start = {p: site.node_index[site.starts[p]] for p in range(site.n_trucks)}
+        self.cell = start  # map-matched cell (OFF_MAP when off every flow line)
+        self.move_from = self.move_to = start
+        self.action = WAIT
+        self.decisions = 0
+        self.holds = 0  # decisions whose move waited for a one-truck cell to clear
+        self._capacity = site.graph.capacity
+        self._hold_spot: tuple[float, float, float] | None = None
+        self.decisions_at_done: int | None = None
+        self.task_done = False
+        self.operating = False  # the safety layer has passed a command once: decisions may start
+        self.fw_status: FirmwareStatus | None = None
+        self.fw_armed_seen = False
+        self.decision_us = Samples()
+        self._started = False
+        self._t_decision = -math.inf
+        self._t_move = -math.inf
+        self._blocked_since: float | None = None
+        self._t_state = -math.inf
+        self._t_arm = -math.inf
+        self._state_period = period_s(TruckState)
+        self._cells = np.zeros(site.n_trucks, dtype=np.int64)
+        self._loaded = np.zeros(site.n_trucks, dtype=bool)
+        self._service = np.zeros(site.n_trucks, dtype=bool)
+        self._stop = DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=True)
+
+    # ------------------------------------------------------------------ inputs
+
+    def start(self, now: float) -> None:
+        """Place the pose filter at the truck's start pose (heading from the site, not a sensor)."""
+        x, y, h = self.profile.start_pose(self.truck)
+        self.pose.reset(now, x, y, h, sigma_xy_m=0.3 * self.site.scale_m, sigma_heading_rad=0.2)
+        self.matcher.reset(self.cell)
+        self._started = True
+
+    def on_message(self, msg: Message, now: float) -> bool:
+        """Feed one received message; returns True for an e-stop (which the caller may relay)."""
+        if isinstance(msg, FirmwareStatus):
+            if msg.truck == self.truck:
+                self.fw_status = msg
+                self.fw_armed_seen |= msg.armed
+                self.pose.on_firmware(msg, now)
+                self.safety.on_firmware(msg, now)
+        elif isinstance(msg, PositionFix):
+            if msg.truck == self.truck:
+                self.pose.on_fix(msg, now)
+        elif isinstance(msg, TruckState):
+            self.peers.on_state(msg, now)
+        elif isinstance(msg, EStop):
+            self.safety.on_estop(msg)
+            return True
+        return False
+
+    # ------------------------------------------------------------------ the tick
+
+    def tick(self, now: float) -> TickResult:
+        if not self._started:
+            self.start(now)
+        pose = self.pose
+        pose.predict(now)
+        x, y, h, _ = pose.pose
+        self.cell = self.matcher.match(x, y).cell
+        peers = self.peers.estimates(now)
+        arm = self._arm_command(now)
+
+        decided, event = False, None
+        if self.operating and not self.task_done:
+            c = self._decision_cell(now, x, y)
+            if c is not None:
+                t0 = time.perf_counter()
+                event = self._decide(now, c, x, y, h, peers)
+                self.decision_us.add((time.perf_counter() - t0) * 1e6)
+                decided = True
+
+        moving = self.operating and not self.task_done and not self.follower.waiting
+        if moving:
+            proposed = self.follower.command(x, y, h)
+        elif self._hold_spot is not None and self.operating and not self.task_done:
+            proposed = self._creep(x, y, h, self._hold_spot)
+        else:
+            proposed = self._stop
+        own = OwnState.from_filter(pose, now, self.cell, self.move_from, self.move_to)
+        decision = self.safety.check(now, own, peers, proposed)
+        if not decision.vetoed:
+            self.operating = True
+        if moving and decision.vetoed:
+            if self._blocked_since is None:
+                self._blocked_since = now
+        else:
+            self._blocked_since = None
+        return TickResult(decision.command, decision, arm, self._state_due(now, x, y, h), decided, event)
+
+    def _arm_command(self, now: float) -> ArmCommand | None:
+        """Ask the firmware to arm (1 Hz) until it first reports armed; enable our own gate once it has.
+
+        After that an operator's disarm stands: the runtime does not re-arm a firmware that was disarmed.
+        """
+        if not self.safety.armed and self.fw_armed_seen and self.pose.initialized:
+            self.safety.arm()
+        if self.fw_armed_seen or now - self._t_arm < ARM_PERIOD_S:
+            return None
+        self._t_arm = now
+        return ArmCommand(truck=self.truck, arm=True)
+
+    def _decision_cell(self, now: float, x: float, y: float) -> int | None:
+        """The cell to decide in if a decision is due now, else None."""
+        f = self.follower
+        since = now - self._t_decision
+        if f.waiting:
+            return self.cell if since >= self.step_s and self.cell != OFF_MAP else None
+        if f.arrived(x, y):
+            return f.target_cell
+        blocked = self._blocked_since is not None and now - self._blocked_since >= self.step_s
+        stuck = now - self._t_move >= STUCK_STEPS * self.step_s
+        if (blocked or stuck) and since >= self.step_s and self.cell != OFF_MAP:
+            return self.cell
+        return None
+
+    def _decide(self, now: float, cell: int, x: float, y: float, h: float, peers: list[PeerEstimate]) -> str | None:
+        cx, cy = cell_centre_m(self.site, cell)
+        event = self.task.on_decision(self.site, cell, math.hypot(x - cx, y - cy) <= self._at_node_m)
+        remaining = self.site.task.target_loads - self.task.delivered
+        cells, loaded, service = self._cells, self._loaded, self._service
+        cells[:] = [self._peer_start[p] for p in range(self.site.n_trucks)]
+        loaded[:] = False
+        service[:] = False
+        for p in peers:
+            s = p.state
+            if 0 <= s.truck < cells.shape[0] and 0 <= s.cell < self.site.graph.n_cells:
+                cells[s.truck], loaded[s.truck], service[s.truck] = s.cell, s.loaded, s.in_service
+                remaining -= s.delivered
+        if remaining <= 0:
+            # The task is over: the environment would have ended the episode before this step.
+            self.task_done = True
+            self.decisions_at_done = self.decisions
+            self.action = WAIT
+            self.follower.set_action(cell, WAIT, h)
+            self.move_from = self.move_to = cell
+            return "done"
+        cells[self.truck], loaded[self.truck], service[self.truck] = cell, self.task.loaded, self.task.in_service
+        obs = encode_for_truck(self.truck, cells, loaded, service, remaining, self.site)
+        action = WAIT if self.task.in_service else int(self.actor.act(obs))
+        self._hold_spot = None
+        wanted = self.follower.target_of(cell, action) if action != WAIT else cell
+        if wanted != cell and self._held(cell, wanted, peers):
+            action = WAIT
+            self.holds += 1
+            self._hold_spot = self._hold_spot_for(cell, wanted)
+        previous = (self.move_from, self.move_to)
+        target = self.follower.set_action(cell, action, h)
+        self.action, self.move_from, self.move_to = action, cell, target
+        if (cell, target) != previous:
+            self._t_move = now
+        self.decisions += 1
+        self._t_decision = now
+        self._blocked_since = None
+        return event
+
+    def _held(self, cell: int, target: int, peers: list[PeerEstimate]) -> bool:
+        """The environment's capacity rule, made physical: a move into a cell that holds one truck waits
+        while a peer is in it or entering it.
+
+        The environment lets a truck move into the excavator (or a single-lane cell) in the same step as
+        the truck there moves out, even towards it; real trucks would meet nose to nose in between. So the
+        move waits until the occupant has left (its broadcast cell is no longer the target). Two trucks
+        entering the same such cell at once: the lower id goes first, as on a single-lane road.
+        """
+        if target == cell or self._capacity[target] != 1:
+            return False
+        nbr = self.site.graph.neighbors
+        for p in peers:
+            if p.stale:
+                continue
+            s = p.state
+            if not 0 <= s.cell < nbr.shape[0]:
+                continue
+            p_to = int(nbr[s.cell, s.action - 1]) if 1 <= s.action <= nbr.shape[1] else -1
+            p_to = s.cell if p_to < 0 else p_to
+            if s.cell == target:
+                leaving_ahead = p_to not in (target, cell) and self._away(target, p_to, cell)
+                if not leaving_ahead:  # it stays, or comes our way: wait until it is out
+                    return True
+            elif p_to == target and s.truck < self.truck:
+                return True
+        return False
+
+    def _hold_spot_for(self, cell: int, target: int) -> tuple[float, float, float] | None:
+        """How to wait at junction ``cell`` for the one-truck cell ``target``: ``(tx, ty, r)``, stand at least
+        ``r`` from ``target``'s centre ``(tx, ty)`` — ``HOLD_BACK_UNITS`` further than this move's keep-right spot.
+
+        The occupant leaves past the junction, often swinging its nose across the spot a truck that
+        has just arrived stands on (it backed in from there); waiting a little further back keeps the
+        two beyond the minimum separation, where otherwise each would veto the other for good.
+        """
+        if self._capacity[cell] <= 1:
+            return None
+        (ax, ay), _ = self.follower.segment_endpoints(cell, target)
+        tx, ty = cell_centre_m(self.site, target)
+        return tx, ty, math.hypot(ax - tx, ay - ty) + HOLD_BACK_UNITS * self.site.scale_m
+
+    def _creep(self, x: float, y: float, h: float, spot: tuple[float, float, float]) -> DriveCommand:
+        """Straight forward or back along the heading, slowly, until ``spot``'s distance from its centre."""
+        tx, ty, r = spot
+        dx, dy = x - tx, y - ty
+        dist = math.hypot(dx, dy)
+        short = r - dist
+        fc = self.follower.config
+        if short <= fc.stop_tol_m or dist == 0.0:
+            return self._stop
+        gain = (math.cos(h) * dx + math.sin(h) * dy) / dist  # how much driving forward opens the distance
+        if abs(gain) < 0.3:
+            return self._stop  # sideways to it: a car cannot back off that way
+        v = min(0.5 * fc.nominal_speed_mps, math.sqrt(2.0 * fc.approach_decel_mps2 * short / abs(gain)))
+        return DriveCommand(truck=self.truck, speed_mps=math.copysign(max(v, fc.min_speed_mps), gain), steer_rad=0.0,
+                            enable=True)
+
+    def _away(self, target: int, p_to: int, cell: int) -> bool:
+        """Whether a peer leaving ``target`` for ``p_to`` moves away from a truck coming from ``cell``."""
+        xy = self.site.graph.cell_xy
+        return float(np.dot(xy[p_to] - xy[target], xy[target] - xy[cell])) > 0.0
+
+    def _state_due(self, now: float, x: float, y: float, h: float) -> TruckState | None:
+        if now - self._t_state < self._state_period or not self.pose.initialized:
+            return None
+        self._t_state = now
+        return TruckState(
+            truck=self.truck,
+            x_m=x,
+            y_m=y,
+            heading_rad=h,
+            speed_mps=self.pose.pose[3],
+            cell=max(self.move_from, 0),
+            loaded=self.task.loaded,
+            in_service=self.task.in_service,
+            delivered=self.task.delivered,
+            action=self.action,
+        )
+
+
+# --------------------------------------------------------------------------- bundle and links
+
+
+def load_actor(root: Path, pub: Path, truck: int, site: Site) -> tuple[Any, str]:
+    """Verify ``root/current`` for this truck and site, and load its actor; returns (actor, bundle id)."""
+    from onboard.bundle import BundleError, verify_bundle
+    from onboard.policy import OnnxActor, PolicyError
+
+    current = root / "current"
+    if not current.exists():
+        raise BundleError(f"{root}: no bundle installed ({current} missing; install one with `coophaul flash`)")
+    info = verify_bundle(current, pub, truck, site.sha256, LAYOUT_VERSION)
+    actor = OnnxActor(info.model, expect={
+        "truck_id": str(truck), "site_sha256": site.sha256, "observation_layout_version": str(LAYOUT_VERSION),
+    })
+    if actor.obs_dim != site_obs_dim(site) or actor.n_actions != n_actions(site):
+        raise PolicyError(f"{info.model}: takes {actor.obs_dim} features and gives {actor.n_actions} actions; site "
+                          f"{site.name!r} needs {site_obs_dim(site)} and {n_actions(site)}")
+    return actor, info.bundle_id
+
+
+@dataclass
+class Links:
+    """The runtime's links: to its firmware, and to its peers (the same link on CAN)."""
+
+    firmware: Any
+    peers: Any
+
+    @property
+    def shared(self) -> bool:
+        return self.firmware is self.peers
+
+    def close(self) -> None:
+        self.firmware.close()
+        if not self.shared:
+            self.peers.close()
+
+    def stats(self) -> dict[str, Any]:
+        if self.shared:
+            return {"bus": self.firmware.stats.as_dict()}
+        return {"firmware": self.firmware.stats.as_dict(), "peers": self.peers.stats.as_dict()}
+
+
+def open_links(config: RuntimeConfig, site: Site) -> Links:
+    from onboard.links.base import Role
+
+    if config.link == "can":
+        from onboard.links.can_link import CanLink
+
+        bus = CanLink.open(config.can_interface, config.can_channel or "coophaul", truck=config.truck,
+                           role=Role.RUNTIME)
+        return Links(bus, bus)
+    from onboard.links.mavlink_keys import load_key
+    from onboard.links.mavlink_link import MavlinkLink, MavlinkPorts
+
+    key = load_key(config.key_path)
+    ports = MavlinkPorts().shifted(config.port_offset)
+    fw = MavlinkLink.runtime(config.truck, key, ports=ports)
+    try:
+        peers = MavlinkLink.peer(config.truck, range(site.n_trucks), key, ports=ports)
+    except BaseException:
+        fw.close()
+        raise
+    return Links(fw, peers)
+
+
+# --------------------------------------------------------------------------- the process
+
+
+def _log(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+class RuntimeLoop:
+    """The runtime process: bundle, links, a monotonic 50 Hz schedule, logs and a summary."""
+
+    RECV_BUDGET = 400  # messages drained per link per tick, so a flood cannot stall the loop
+
+    def __init__(self, config: RuntimeConfig) -> None:
+        self.config = config
+        self.site = load_site(config.site)
+        if not 0 <= config.truck < self.site.n_trucks:
+            raise CoophaulError(f"--truck: {config.truck} is not a truck of site {self.site.name!r} "
+                                f"(0..{self.site.n_trucks - 1})")
+        actor, self.bundle_id = load_actor(config.root, config.pub_path, config.truck, self.site)
+        profile = DriveProfile(self.site, speedup=config.speedup)
+        self.core = TruckRuntime(self.site, config.truck, actor, profile,
+                                 expected_peers=() if config.solo else None)
+        self.links = open_links(config, self.site)
+        self.vetoes = VetoLog()
+        self.jitter_s = Samples()
+        self.overruns = 0
+        self.ticks = 0
+        self.send_errors = 0
+        self.relayed_estops = 0
+        self._stop = False
+        self._t0_wall = time.time()
+
+    def request_stop(self, *_: object) -> None:
+        self._stop = True
+
+    def run(self) -> int:
+        cfg = self.config
+        signal.signal(signal.SIGTERM, self.request_stop)
+        signal.signal(signal.SIGINT, self.request_stop)
+        period = 1.0 / cfg.control_hz
+        core = self.core
+        _log(f"onboard truck {cfg.truck}: bundle {self.bundle_id} on site {self.site.name}, link {cfg.link}, "
+             f"decision step {core.step_s:.3f} s, control {cfg.control_hz:g} Hz")
+        t_start = time.monotonic()
+        next_tick = t_start
+        next_summary = t_start + 1.0
+        try:
+            while not self._stop:
+                now = time.monotonic()
+                if cfg.max_seconds is not None and now - t_start >= cfg.max_seconds:
+                    break
+                self._drain(now)
+                result = core.tick(now)
+                self._send(result)
+                self._note(result, now)
+                self.ticks += 1
+                if now >= next_summary:
+                    self.write_summary()
+                    next_summary = now + 1.0
+                next_tick += period
+                wait = next_tick - time.monotonic()
+                if wait > 0:
+                    time.sleep(wait)
+                    self.jitter_s.add(time.monotonic() - next_tick)
+                else:
+                    self.overruns += 1
+                    self.jitter_s.add(-wait)
+                    if wait < -period:  # more than a whole tick late: start the schedule again from now
+                        next_tick = time.monotonic()
+        finally:
+            self._shutdown()
+        return 0
+
+    def _drain(self, now: float) -> None:
+        core = self.core
+        for link in (self.links.firmware,) if self.links.shared else (self.links.firmware, self.links.peers):
+            for _ in range(self.RECV_BUDGET):
+                msg = link.recv(0.0)
+                if msg is None:
+                    break
+                if core.on_message(msg, now) and link is self.links.peers and not self.links.shared:
+                    self._relay_estop(msg)
+
+    def _relay_estop(self, msg: Message) -> None:
+        """MAVLink: the firmware hears only its runtime, so an e-stop from the fleet is passed on."""
+        with contextlib.suppress(CoophaulError):
+            self.links.firmware.send(msg)
+            self.relayed_estops += 1
+
+    def _send(self, result: TickResult) -> None:
+        fw = self.links.firmware
+        for msg, link in ((result.arm, fw), (result.drive, fw), (result.state, self.links.peers)):
+            if msg is None:
+                continue
+            try:
+                link.send(msg)
+            except CoophaulError as exc:  # a busy bus: the firmware watchdog brakes if this goes on
+                self.send_errors += 1
+                if self.send_errors <= 5:
+                    _log(f"onboard truck {self.config.truck}: send failed: {exc}")
+
+    def _note(self, result: TickResult, now: float) -> None:
+        core, wall = self.core, time.time()
+        reasons = tuple(r.value for r in result.decision.reasons)
+        if self.vetoes.record(wall, reasons) and self.vetoes.operating:
+            what = f"veto {', '.join(reasons)}" if reasons else "veto cleared"
+            _log(f"onboard truck {core.truck} t={wall - self._t0_wall:7.2f}: {what}")
+        if result.event is not None:
+            _log(f"onboard truck {core.truck} t={wall - self._t0_wall:7.2f}: {result.event} "
+                 f"(delivered {core.task.delivered}, decision {core.decisions})")
+        elif result.decided and self.config.verbose:
+            _log(f"onboard truck {core.truck} t={wall - self._t0_wall:7.2f}: decision {core.decisions} in cell "
+                 f"{self.site.graph.cell_name(self.site, core.move_from)} -> action {core.action}")
+
+    def _shutdown(self) -> None:
+        """Brake and disarm (controls off), then close the links and write the last summary."""
+        fw = self.links.firmware
+        for msg in (DriveCommand(self.config.truck, 0.0, 0.0, enable=False), ArmCommand(self.config.truck, arm=False)):
+            with contextlib.suppress(CoophaulError, OSError):
+                fw.send(msg)
+        self.write_summary()
+        with contextlib.suppress(CoophaulError, OSError):
+            self.links.close()
+
+    def summary(self) -> dict[str, Any]:
+        core = self.core
+        cur, peak = rss_mb()
+        x, y, h, v = core.pose.pose
+        return {
+            "truck": core.truck,
+            "bundle_id": self.bundle_id,
+            "site": self.site.name,
+            "link": self.config.link,
+            "pid": os.getpid(),
+            "wall_time": round(time.time(), 3),
+            "operating": core.operating,
+            "decisions": core.decisions,
+            "decisions_at_done": core.decisions_at_done,
+            "task_done": core.task_done,
+            "delivered": core.task.delivered,
+            "loaded": core.task.loaded,
+            "in_service": core.task.in_service,
+            "cell": core.cell,
+            "pose": {"x_m": round(x, 3), "y_m": round(y, 3), "heading_rad": round(h, 3), "speed_mps": round(v, 3),
+                     "sigma_m": round(core.pose.position_sigma(), 4)},
+            "fixes": {"accepted": core.pose.accepted_fixes, "rejected": core.pose.rejected_fixes,
+                      "reinitialisations": core.pose.reinitialisations},
+            "vetoes": dict(self.vetoes.episodes),
+            "veto_ticks": dict(self.vetoes.ticks),
+            "startup_vetoes": dict(self.vetoes.startup),
+            "active_vetoes": list(self.vetoes.active),
+            "veto_events": [[t, r] for t, r in self.vetoes.events],
+            "ticks": self.ticks,
+            "jitter_ms": {**self.jitter_s.summary(1e3), "overruns": self.overruns},
+            "decision_us": core.decision_us.summary(1.0, 1),
+            "rss_mb": round(cur, 1),
+            "peak_rss_mb": round(peak, 1),
+            "send_errors": self.send_errors,
+            "relayed_estops": self.relayed_estops,
+            "link_stats": self.links.stats(),
+            "forbidden_modules": forbidden_modules_loaded(),
+        }
+
+    def write_summary(self) -> None:
+        path = self.config.summary
+        if path is None:
+            return
+        tmp = path.with_name(f".{path.name}.tmp")
+        try:
+            tmp.write_text(json.dumps(self.summary()))
+            os.replace(tmp, path)
+        except OSError as exc:
+            _log(f"onboard truck {self.config.truck}: cannot write summary {path}: {exc.strerror}")
+
+
+def run(config: RuntimeConfig) -> int:
+    """Start one truck's runtime; returns the exit code. User errors raise :class:`CoophaulError`."""
+    return RuntimeLoop(config).run()
+
+
+def build_parser(prog: str = "python -m onboard.runtime") -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog=prog,
+        description="The onboard runtime of one truck: verifies and loads ROOT/current (refusing a bundle whose "
+        "signature or hashes fail, or that is meant for another truck, site or observation layout), then runs "
+        "its own actor at one decision per decision step with a Kalman-filtered pose, pure-pursuit driving and "
+        "the safety layer in a 50 Hz loop, talking to its firmware and its peers over CAN or MAVLink. Runs "
+        "until SIGINT/SIGTERM, then brakes and disarms.",
+    )
+    add_arguments(p)
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        return run(config_from_args(args))
+    except CoophaulError as exc:
+        print(f"onboard: error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,118 @@
+"""The runtime's options: one dataclass, and the command-line arguments that fill it.
+
+Both fronts use :func:`add_arguments` / :func:`config_from_args`: ``coophaul onboard`` and
+``python -m onboard.runtime`` (which a truck runs without the tools package installed).
+"""
+
+from __future__ import annotations
+
+import argparse
+from dataclasses import dataclass
+from pathlib import Path
+
+from onboard.errors import CoophaulError
+
+LINK_NAMES = ("can", "mavlink")
+DEFAULT_PUB = "signing.pub"  # under --root, where `coophaul flash` users are told to put it
+DEFAULT_FLEET_KEY = "fleet.key"  # under --root: the MAVLink signing key shared by the fleet
+
+
+@dataclass(frozen=True)
+class RuntimeConfig:
+    """Everything one truck's runtime needs to start."""
+
+    root: Path
+    """The truck's bundle root: ``root/current`` is the installed bundle (see :mod:`onboard.bundle`)."""
+    truck: int
+    """This truck's id on the site."""
+    site: str = "default"
+    """Shipped site name or YAML path; its sha256 must match the bundle's."""
+    link: str = "can"
+    """``can`` (one bus to the firmware and the peers) or ``mavlink`` (signed UDP, DESIGN.md port plan)."""
+    can_interface: str = "slcan"
+    """python-can interface: ``slcan`` (a serial adapter or a slcan hub port), ``socketcan``, ``virtual``."""
+    can_channel: str | None = None
+    """The CAN channel: a serial device / pty path for slcan, ``can0`` for socketcan."""
+    key: Path | None = None
+    """MAVLink signing key (32 raw bytes or 64 hex digits); default ``root/fleet.key``."""
+    pub: Path | None = None
+    """Ed25519 public key that bundles must verify with; default ``root/signing.pub``."""
+    port_offset: int = 0
+    """Shift of every MAVLink UDP port (tests run several fleets side by side)."""
+    speedup: float = 1.0
+    """Drive profile speed-up (see :mod:`onboard.drive_profile`); must match the firmware's world."""
+    control_hz: float = 50.0
+    """Control loop rate."""
+    solo: bool = False
+    """Expect no peers (bring-up of one truck on a multi-truck site): no peer_stale veto for absent peers."""
+    summary: Path | None = None
+    """Write a JSON summary here every second and at exit (decisions, vetoes, timing, memory)."""
+    max_seconds: float | None = None
+    """Stop after this long (bench runs); None runs until SIGINT/SIGTERM."""
+    verbose: bool = False
+    """Log every decision on stderr, not only vetoes and service events."""
+
+    @property
+    def pub_path(self) -> Path:
+        return self.pub if self.pub is not None else self.root / DEFAULT_PUB
+
+    @property
+    def key_path(self) -> Path:
+        return self.key if self.key is not None else self.root / DEFAULT_FLEET_KEY
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--root", type=Path, required=True, metavar="DIR",
+                   help="the truck's bundle root; DIR/current is the installed bundle (coophaul flash puts it there)")
+    p.add_argument("--truck", type=int, required=True, metavar="ID", help="this truck's id on the site")
+    p.add_argument("--site", default="default", metavar="SITE",
+                   help="shipped site name or YAML path (default: default); must be the bundle's site")
+    p.add_argument("--link", choices=LINK_NAMES, default="can",
+                   help="can: one CAN bus to the firmware and the peers; mavlink: signed MAVLink 2 over UDP on "
+                   "127.0.0.1 (firmware 14600+id, peers 14700+id, ground station 14550)")
+    p.add_argument("--can-interface", default="slcan", metavar="NAME",
+                   help="python-can interface (slcan, socketcan, virtual; default slcan)")
+    p.add_argument("--can-channel", metavar="CHANNEL",
+                   help="CAN channel: serial device or slcan hub pty for slcan, can0 for socketcan")
+    p.add_argument("--key", type=Path, metavar="KEYFILE",
+                   help=f"MAVLink signing key shared by the fleet (default ROOT/{DEFAULT_FLEET_KEY})")
+    p.add_argument("--pub", type=Path, metavar="PUBKEY",
+                   help=f"Ed25519 public key bundles must verify with (default ROOT/{DEFAULT_PUB})")
+    p.add_argument("--port-offset", type=int, default=0, metavar="N", help="shift every MAVLink port by N (tests)")
+    p.add_argument("--speedup", type=float, default=1.0, metavar="K",
+                   help="drive K times faster than the nominal RC truck (same paths; the SIL uses 8); "
+                   "must match the firmware")
+    p.add_argument("--control-hz", type=float, default=50.0, metavar="HZ", help="control loop rate (default 50)")
+    p.add_argument("--solo", action="store_true", help="expect no peers (bring-up of a single truck)")
+    p.add_argument("--summary", type=Path, metavar="FILE",
+                   help="write a JSON summary (decisions, vetoes, loop jitter, memory) every second and at exit")
+    p.add_argument("--max-seconds", type=float, metavar="S", help="stop after S seconds (default: run until signalled)")
+    p.add_argument("--verbose", action="store_true", help="log every decision, not only vetoes and service events")
+
+
+def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
+    if args.truck < 0:
+        raise CoophaulError(f"--truck: must be >= 0, got {args.truck}")
+    if not 1.0 <= args.control_hz <= 1000.0:
+        raise CoophaulError(f"--control-hz: must be in 1..1000, got {args.control_hz}")
+    if not 0.1 <= args.speedup <= 50.0:
+        raise CoophaulError(f"--speedup: must be in 0.1..50, got {args.speedup}")
+    if args.link == "can" and args.can_interface != "virtual" and not args.can_channel:
+        raise CoophaulError(f"--can-channel: required with --can-interface {args.can_interface}")
+    return RuntimeConfig(
+        root=args.root,
+        truck=args.truck,
+        site=args.site,
+        link=args.link,
+        can_interface=args.can_interface,
+        can_channel=args.can_channel,
+        key=args.key,
+        pub=args.pub,
+        port_offset=args.port_offset,
+        speedup=args.speedup,
+        control_hz=args.control_hz,
+        solo=args.solo,
+        summary=args.summary,
+        max_seconds=args.max_seconds,
+        verbose=args.verbose,
+    )

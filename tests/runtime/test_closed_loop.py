@@ -1,0 +1,157 @@
+"""The runtime's control logic closed around the simulated firmware and world, in one process.
+
+Real pieces throughout: the exported ONNX actor, CAN links on python-can's in-process ``virtual``
+bus (DBC frames, CRC, counters), the firmware and the world of :mod:`firmware_sim`; only the clock
+is simulated (every call takes ``now``), so seconds of driving take a fraction of that.
+"""
+
+from __future__ import annotations
+
+import math
+import uuid
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from firmware_sim.firmware import TruckFirmware
+from firmware_sim.world import World
+from onboard.actions import WAIT
+from onboard.drive_profile import DriveProfile
+from onboard.links.base import Link, Role
+from onboard.links.can_link import CanLink
+from onboard.messages import DriveCommand, FirmwareStatus, TruckState
+from onboard.policy import OnnxActor
+from onboard.runtime import TruckRuntime
+from onboard.site import load_site
+from onboard.task_belief import TaskBelief
+from trainer.env.vector import VectorEnv
+
+SITE = load_site("default")
+NODE = SITE.node_index
+G = SITE.graph
+
+
+def _pump(link: Link, first_wait: float = 0.05) -> list:
+    """Everything that has arrived on ``link``, waiting a little for the first (the reader is a thread)."""
+    out, msg = [], link.recv(first_wait)
+    while msg is not None:
+        out.append(msg)
+        msg = link.recv(0.0)
+    return out
+
+
+def test_one_truck_closed_loop_over_can_virtual(greedy_bundle: tuple[Path, Path, Path]) -> None:
+    bundle = greedy_bundle[0]
+    profile = DriveProfile(SITE, speedup=8.0)
+    channel = f"closed-loop-{uuid.uuid4().hex[:8]}"
+    fw_link = CanLink.open("virtual", channel, truck=0, role=Role.FIRMWARE)
+    rt_link = CanLink.open("virtual", channel, truck=0, role=Role.RUNTIME)
+    try:
+        world = World(SITE, profile)
+        fw = TruckFirmware(0, scale_m=SITE.scale_m, speedup=profile.speedup, seed=5)
+        core = TruckRuntime(SITE, 0, OnnxActor(bundle / "truck_0.onnx"), profile, expected_peers=())
+        t, dt = 1000.0, 0.02
+        moved_before_arm = None
+        while t < 1000.0 + 40.0 and core.task.delivered < 2:
+            t += dt
+            for msg in _pump(fw_link, first_wait=0.05 if t > 1000.03 else 0.0):
+                fw.on_message(msg, t)
+            if moved_before_arm is None and fw.armed:
+                moved_before_arm = world.trucks[0].odometer_m
+            world.step([fw.applied(t), DriveCommand(1, 0.0, 0.0, False)], dt)
+            fw_link.send(fw.status(world.trucks[0].state))
+            if round((t - 1000.0) / dt) % 5 == 0:
+                fix = fw.fix(world.trucks[0].state)
+                if fix is not None:
+                    fw_link.send(fix)
+            for msg in _pump(rt_link):
+                core.on_message(msg, t)
+            result = core.tick(t)
+            for msg in (result.arm, result.drive):
+                if msg is not None:
+                    rt_link.send(msg)
+        assert moved_before_arm == 0.0  # controls were off until the runtime armed the firmware
+        assert core.task.delivered == 2 and world.delivered == 2  # belief and ground truth agree
+        assert world.trucks[0].loaded == core.task.loaded
+        assert core.decisions >= 20 and fw.watchdog_trips == 0
+        assert rt_link.stats.rejected_total == 0 and fw_link.stats.rejected_total == 0
+    finally:
+        fw_link.close()
+        rt_link.close()
+
+
+def test_task_belief_follows_the_environments_service_rule() -> None:
+    """Drive the environment with a scripted action sequence; the belief, fed the cells it stands in, must agree."""
+    env = VectorEnv(site=SITE)
+    env.reset()
+    belief = TaskBelief()
+    # truck 1: Q -> L, then wait there until loaded, then L -> J2 -> lane ... ; truck 0 waits at P
+    to_l = 1 + [int(c) for c in G.neighbors[NODE["Q"]]].index(NODE["L"])
+    to_j2 = 1 + [int(c) for c in G.neighbors[NODE["L"]]].index(NODE["J2"])
+    script = [to_l, WAIT, WAIT, WAIT, to_j2]
+    for a in script:
+        cell = int(env.state.cell[1, 0])
+        belief.on_decision(SITE, cell, at_node=True)
+        assert belief.in_service == bool(env.state.timer[1, 0] > 0) and belief.loaded == bool(env.state.loaded[1, 0])
+        env.step(np.array([[WAIT], [a]]))
+    assert belief.loaded and int(env.state.cell[1, 0]) == NODE["J2"]
+
+
+def test_keep_right_puts_two_trucks_in_one_junction_side_by_side() -> None:
+    profile = DriveProfile(SITE)
+    f0, f1 = profile.make_follower(0), profile.make_follower(1)
+    lane = G.edge_cells[2]  # J1 ==5== J2
+    # the environment's swap through J1: truck 0 arrives from the lane, truck 1 waits there having come from D
+    _, end0 = f0.segment_endpoints(lane[1], NODE["J1"])
+    _, end1 = f1.segment_endpoints(NODE["D"], NODE["J1"])
+    gap = math.dist(end0, end1)
+    assert gap == pytest.approx(2 * profile.keep_right_m)
+    assert gap > 0.6 + 0.2  # the safety layer's minimum separation, with room for estimate noise
+    # a one-truck cell is driven on the line
+    assert f0.segment_endpoints(NODE["J2"], NODE["L"])[1] == tuple(G.cell_xy[NODE["L"]] * SITE.scale_m)
+
+
+def _core_with_peer(peer_cell: int, peer_action: int, me: int = 1) -> tuple[TruckRuntime, list]:
+    core = TruckRuntime(SITE, me, _Waits(), DriveProfile(SITE))
+    other = 1 - me
+    core.peers.on_state(TruckState(other, 0.0, 0.0, 0.0, 0.0, peer_cell, False, False, 0, peer_action), 10.0)
+    return core, core.peers.estimates(10.0)
+
+
+def test_a_move_into_a_one_truck_cell_waits_while_it_is_occupied() -> None:
+    j2, lane4, q = NODE["J2"], G.edge_cells[2][4], NODE["Q"]
+    to = lambda a, b: 1 + [int(c) for c in G.neighbors[a]].index(b)  # noqa: E731
+    core, peers = _core_with_peer(NODE["L"], WAIT)  # the peer is being loaded
+    assert core._held(j2, NODE["L"], peers)
+    core, peers = _core_with_peer(NODE["L"], to(NODE["L"], j2))  # it leaves towards us: still wait
+    assert core._held(j2, NODE["L"], peers)
+    core, peers = _core_with_peer(NODE["L"], to(NODE["L"], q))  # it leaves the other way: follow it in
+    assert not core._held(j2, NODE["L"], peers)
+    core, peers = _core_with_peer(j2, to(j2, lane4))  # it is at the junction: the excavator is free
+    assert not core._held(j2, NODE["L"], peers)
+    core, peers = _core_with_peer(NODE["Q"], to(q, NODE["L"]), me=1)  # both entering: the lower id goes first
+    assert core._held(j2, NODE["L"], peers)
+    core, peers = _core_with_peer(NODE["Q"], to(q, NODE["L"]), me=0)
+    assert not core._held(j2, NODE["L"], peers)
+
+
+class _Waits:
+    def act(self, obs: np.ndarray) -> int:
+        return WAIT
+
+
+def test_an_estop_stops_the_runtime_and_it_says_why() -> None:
+    from onboard.messages import EStop, PositionFix
+
+    core = TruckRuntime(SITE, 0, _Waits(), DriveProfile(SITE), expected_peers=())
+    t = 5.0
+    for _ in range(30):
+        t += 0.02
+        core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
+        core.on_message(PositionFix(0, 0.0, 0.0, 0.03), t)
+        r = core.tick(t)
+    assert not r.decision.vetoed
+    assert core.on_message(EStop(source=9, engaged=True), t) is True  # the caller may relay it
+    r = core.tick(t + 0.02)
+    assert r.drive.enable is False and [v.value for v in r.decision.reasons] == ["estop"]

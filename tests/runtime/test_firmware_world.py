@@ -1,0 +1,101 @@
+"""The simulated firmware's own safety rules and the world's service and separation bookkeeping."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+
+from firmware_sim.firmware import FirmwareConfig, TruckFirmware
+from firmware_sim.world import World
+from onboard.control import BicycleState
+from onboard.drive_profile import DriveProfile
+from onboard.messages import ArmCommand, DriveCommand, EStop
+from onboard.site import load_site
+
+SITE = load_site("default")
+GO = DriveCommand(truck=0, speed_mps=0.5, steer_rad=0.0, enable=True)
+
+
+def drive(world: World, fw: TruckFirmware, t0: float, seconds: float, command: DriveCommand | None = GO) -> float:
+    """Step the world for ``seconds`` while commands keep coming (or not, with None); returns the end time."""
+    t = t0
+    while t < t0 + seconds:
+        if command is not None:
+            fw.on_message(command, t)
+        world.step([fw.applied(t), DriveCommand(1, 0.0, 0.0, False)], 0.01)
+        t += 0.01
+    return t
+
+
+@pytest.fixture
+def world_fw() -> tuple[World, TruckFirmware]:
+    return World(SITE, DriveProfile(SITE)), TruckFirmware(0, config=FirmwareConfig(outlier_probability=0.0))
+
+
+def test_controls_are_off_until_armed(world_fw: tuple[World, TruckFirmware]) -> None:
+    world, fw = world_fw
+    drive(world, fw, 0.0, 1.0)
+    assert world.trucks[0].odometer_m == 0.0
+    fw.on_message(ArmCommand(0, True), 1.0)
+    drive(world, fw, 1.0, 1.0)
+    assert world.trucks[0].odometer_m > 0.2
+
+
+def test_watchdog_brakes_when_commands_stop(world_fw: tuple[World, TruckFirmware]) -> None:
+    world, fw = world_fw
+    fw.on_message(ArmCommand(0, True), 0.0)
+    t = drive(world, fw, 0.0, 1.0)
+    assert world.trucks[0].state.speed_mps > 0.4
+    t = drive(world, fw, t, 0.15, command=None)  # within the watchdog: still driving
+    assert fw.applied(t) == GO
+    t = drive(world, fw, t, 0.6, command=None)
+    assert world.trucks[0].state.speed_mps == 0.0 and fw.watchdog_trips == 1
+
+
+def test_estop_latches_per_source(world_fw: tuple[World, TruckFirmware]) -> None:
+    world, fw = world_fw
+    fw.on_message(ArmCommand(0, True), 0.0)
+    fw.on_message(EStop(source=7, engaged=True), 0.0)
+    drive(world, fw, 0.0, 1.0)
+    assert world.trucks[0].odometer_m == 0.0
+    fw.on_message(EStop(source=3, engaged=False), 1.0)  # another source cannot release it
+    assert fw.estop and fw.applied(1.0).enable is False
+    fw.on_message(EStop(source=7, engaged=False), 1.0)
+    fw.on_message(GO, 1.0)
+    assert not fw.estop and fw.applied(1.0) == GO
+
+
+def test_position_fixes_are_noisy_with_outliers_and_dropout() -> None:
+    fw = TruckFirmware(0, config=FirmwareConfig(outlier_probability=0.1, fix_dropout=0.2), seed=3)
+    truth = BicycleState(2.0, 1.0, 0.0)
+    fixes = [fw.fix(truth) for _ in range(2000)]
+    got = [f for f in fixes if f is not None]
+    assert 0.15 < 1 - len(got) / 2000 < 0.25
+    err = sorted(math.hypot(f.x_m - 2.0, f.y_m - 1.0) for f in got)
+    assert err[len(err) // 2] < 0.05  # typical fix: centimetres
+    far = sum(e > 0.9 for e in err) / len(err)
+    assert 0.05 < far < 0.15  # outliers: 1-2 map units off
+
+
+def test_the_excavator_loads_a_truck_that_stands_there_long_enough() -> None:
+    profile = DriveProfile(SITE, speedup=8.0)
+    world = World(SITE, profile)
+    lx, ly = SITE.graph.cell_xy[SITE.node_index["L"]] * SITE.scale_m
+    world.trucks[1].state = BicycleState(float(lx) + 0.1, float(ly), math.pi)
+    stop = [DriveCommand(0, 0.0, 0.0, False), DriveCommand(1, 0.0, 0.0, False)]
+    world.step(stop, world.load_need_s * 0.9)
+    assert not world.trucks[1].loaded
+    world.step(stop, world.load_need_s * 0.2)
+    assert world.trucks[1].loaded and [e.kind for e in world.events] == ["loaded"]
+    assert world.load_need_s < SITE.task.load_steps * profile.step_s  # served before its own count lets it go
+
+
+def test_separation_violations_are_counted_once_per_approach() -> None:
+    world = World(SITE, DriveProfile(SITE))
+    world.trucks[0].state = BicycleState(3.0, 0.0, 0.0)
+    world.trucks[1].state = BicycleState(3.5, 0.0, math.pi)
+    stop = [DriveCommand(0, 0.0, 0.0, False), DriveCommand(1, 0.0, 0.0, False)]
+    for _ in range(5):
+        world.step(stop, 0.01)
+    assert world.collisions == 1 and world.min_distance_m == pytest.approx(0.5)

@@ -1,0 +1,92 @@
+"""The feature itself: two trucks, each a real runtime process, finish the test task over each wire.
+
+Real subprocesses throughout (the slcan hub, ``python -m firmware_sim``, one ``python -m
+onboard.runtime`` per truck); the bundle is the greedy imitation exported with the real export
+tool, so the task must finish, and the ground truth must show no separation violation. Then the
+safety layer in the loop: an e-stop from the ground station stops every truck, and a truck whose
+process dies makes its peer veto ``peer_stale`` and stand.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+
+from firmware_sim.sil import Sil, SilConfig, run_sil
+
+SPEEDUP = 6.0  # 0.33 s per decision step: a test task in about half a minute
+LINKS = ["can", "mavlink"]
+RSS_LIMIT_MB = 150.0
+
+
+def _say(msg: str) -> None:
+    print(f"sil: {msg}", file=sys.stderr, flush=True)
+
+
+@pytest.mark.parametrize("link", LINKS)
+def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[Path, Path, Path], link: str,
+                                                           tmp_path: Path) -> None:
+    bundle, _, pub = greedy_bundle
+    result = run_sil(SilConfig(bundle, link=link, pub=pub, timeout_s=150.0, speedup=SPEEDUP,
+                               workdir=tmp_path / "sil"), _say)
+    _say(f"{link}: finished {result['finished']} in {result['decision_steps']} decision steps, {result['wall_s']} s, "
+         f"vetoes {result['vetoes']}, closest {result['min_distance_m']} m")
+    for key in ("site", "link", "trucks", "finished", "decision_steps", "wall_s", "loads_delivered", "vetoes",
+                "collisions", "link_stats"):
+        assert key in result
+    assert result["finished"] and result["loads_delivered"] == 8
+    assert result["loads_reported"] == 8  # the runtimes' own count agrees with the ground truth
+    assert result["collisions"] == 0 and result["min_distance_m"] >= 0.6
+    # the greedy dispatcher takes 69 steps in the environment; the physical trucks wait a little more
+    assert 69 <= result["decision_steps"] <= 130
+    assert not {"estop", "peer_stale", "firmware_timeout", "off_map"} & set(result["vetoes"])
+    for rt in result["runtimes"]:
+        assert rt["forbidden_modules"] == []
+        assert rt["rss_mb"] <= RSS_LIMIT_MB
+        assert rt["send_errors"] == 0
+    stats = result["link_stats"]
+    assert all(v["delivered"] > 100 for s in stats["runtimes"].values() for v in s.values())
+    assert stats["monitor"]["delivered"] > 100
+
+
+def _world(sil: Sil) -> list[dict[str, Any]]:
+    return sil.world_status.get("trucks") or []
+
+
+def _vetoes(sil: Sil, truck: int) -> list[str]:
+    return (sil.summary(truck) or {}).get("active_vetoes", [])
+
+
+@pytest.mark.parametrize("link", LINKS)
+def test_estop_stops_every_truck_and_a_dead_peer_stops_the_other(greedy_bundle: tuple[Path, Path, Path], link: str,
+                                                                  tmp_path: Path) -> None:
+    bundle, _, pub = greedy_bundle
+    config = SilConfig(bundle, link=link, pub=pub, timeout_s=120.0, speedup=SPEEDUP, workdir=tmp_path / "sil")
+    with Sil(config, _say) as sil:
+        assert sil.wait_until(lambda: sil.operating() and all(t["odometer_m"] > 1.0 for t in _world(sil)), 60.0,
+                              "trucks under way")
+
+        sil.estop(True)
+        stopped = sil.wait_until(lambda: all(t["speed_mps"] == 0.0 and t["estop"] for t in _world(sil))
+                                 and all("estop" in _vetoes(sil, i) for i in range(sil.n)), 5.0, "e-stop")
+        assert stopped, (_world(sil), [_vetoes(sil, i) for i in range(sil.n)])
+        odo = [t["odometer_m"] for t in _world(sil)]
+        time.sleep(1.0)
+        assert [t["odometer_m"] for t in _world(sil)] == pytest.approx(odo, abs=0.01)  # and they stay put
+
+        sil.estop(False)
+        assert sil.wait_until(lambda: any(t["odometer_m"] > o + 0.5 for t, o in zip(_world(sil), odo, strict=True)),
+                              10.0, "released")
+
+        sil.kill_truck(1)
+        assert sil.wait_until(lambda: "peer_stale" in _vetoes(sil, 0) and _world(sil)[0]["speed_mps"] == 0.0
+                              and _world(sil)[1]["speed_mps"] == 0.0, 5.0, "truck 1 killed")
+        assert _world(sil)[1]["watchdog_trips"] >= 1  # its firmware braked on its own
+        moved = _world(sil)[0]["odometer_m"]
+        time.sleep(1.0)
+        assert _world(sil)[0]["odometer_m"] == pytest.approx(moved, abs=0.01)
+        assert "peer_stale" in (sil.summary(0) or {})["vetoes"]

@@ -1,0 +1,50 @@
+"""``coophaul sim --bundle B --trucks N --link can|mavlink --json``: a software-in-the-loop run of the test task."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "sim",
+        help="software-in-the-loop: the world, its firmware and one real runtime process per truck",
+        description="Install BUNDLE into a bundle root per truck, start the simulated world and every truck's "
+        "firmware (python -m firmware_sim) and one onboard runtime process per truck (python -m onboard.runtime), "
+        "connected over CAN (the slcan hub: a software bus of ptys) or signed MAVLink 2 on 127.0.0.1, and run "
+        "until the target loads are delivered (ground truth) or the timeout. Prints the result (loads, decision "
+        "steps comparable with the environment's test steps, vetoes by reason, ground-truth separation "
+        "violations, link statistics); progress goes to stderr. Exit code 0 only if the task finished.",
+    )
+    p.add_argument("--bundle", type=Path, required=True, metavar="B", help="bundle directory from `coophaul export`")
+    p.add_argument("--trucks", type=int, metavar="N", help="number of trucks (must be the site's; default: the site's)")
+    p.add_argument("--link", choices=("can", "mavlink"), default="can", help="the wire (default can)")
+    p.add_argument("--site", default="default", help="site name or YAML path (default: default)")
+    p.add_argument("--timeout", type=float, default=180.0, metavar="S", help="give up after S seconds (default 180)")
+    p.add_argument("--pub", type=Path, metavar="PUBKEY",
+                   help="the bundle's signing.pub; without it a copy is re-signed with a throwaway key for the run")
+    p.add_argument("--speedup", type=float, default=8.0, metavar="K",
+                   help="drive K times faster than the nominal RC truck, same paths (default 8: 0.25 s per "
+                   "decision step on the default site)")
+    p.add_argument("--port-offset", type=int, metavar="N", help="MAVLink port shift (default: a free range)")
+    p.add_argument("--fix-dropout", type=float, default=0.0, metavar="P", help="chance a position fix is lost")
+    p.add_argument("--keep", type=Path, metavar="DIR", help="keep roots, logs and summaries in DIR")
+    p.add_argument("--json", action="store_true", help="print the result as one JSON line")
+    p.set_defaults(func=cmd_sim)
+
+
+def cmd_sim(args: argparse.Namespace) -> int:
+    from firmware_sim.sil import SilConfig, run_sil
+
+    config = SilConfig(bundle=args.bundle, site=args.site, link=args.link, trucks=args.trucks, pub=args.pub,
+                       timeout_s=args.timeout, speedup=args.speedup, port_offset=args.port_offset,
+                       fix_dropout=args.fix_dropout, workdir=args.keep)
+    result = run_sil(config, progress=lambda msg: print(f"coophaul sim: {msg}", file=sys.stderr, flush=True))
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(json.dumps(result, indent=2))
+    return 0 if result["finished"] else 1
