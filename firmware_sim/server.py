@@ -101,7 +101,7 @@ class WorldServer:
                 "min_distance_m": None if w.min_distance_m == float("inf") else round(w.min_distance_m, 3),
                 "trucks": [{**s, **fw.stats()} for s, fw in zip(w.snapshot(), self.firmware, strict=True)]}
 
-    def serve(self, max_seconds: float | None = None, until_done: bool = False) -> None:
+    def serve(self, max_seconds: float | None = None, until_done: bool = False, exit_with_parent: bool = False) -> None:
         n = len(self.firmware)
         st_period, fix_period = period_s(FirmwareStatus), period_s(PositionFix)
         t = time.monotonic()
@@ -111,6 +111,7 @@ class WorldServer:
         next_report = t
         last = t
         next_tick = t
+        parent = os.getppid()
         self.emit("ready", trucks=n, site=self.world.site.name, step_s=round(self.world.profile.step_s, 4),
                   pid=os.getpid())
         while not self._stop:
@@ -138,6 +139,8 @@ class WorldServer:
             if now >= next_report:
                 next_report = now + self.status_every
                 self.emit("status", **self.status_fields())
+                if exit_with_parent and os.getppid() != parent:
+                    break
             if until_done and self.world.finished:
                 break
             next_tick += self.period
@@ -187,6 +190,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="noise seed")
     p.add_argument("--max-seconds", type=float, metavar="S", help="stop after S seconds")
     p.add_argument("--until-done", action="store_true", help="stop once the target loads are delivered")
+    p.add_argument("--exit-with-parent", action="store_true", help="stop when the starting process exits")
     return p
 
 
@@ -213,7 +217,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, server.request_stop)
         signal.signal(signal.SIGINT, server.request_stop)
         try:
-            server.serve(args.max_seconds, args.until_done)
+            server.serve(args.max_seconds, args.until_done, args.exit_with_parent)
         finally:
             server.final()
     except (CoophaulError, ValueError) as exc:

@@ -75,8 +75,10 @@ class SilConfig:
     """The bundle's signing.pub. Without it the SIL re-signs a copy with a throwaway key (after checking
     the copy's hashes against its manifest), so the trucks still verify what they run."""
     timeout_s: float = 180.0
-    speedup: float = 8.0
-    """Drive profile speed-up for the world and every runtime (see :mod:`onboard.drive_profile`)."""
+    speedup: float = 6.0
+    """Drive profile speed-up for the world and every runtime (see :mod:`onboard.drive_profile`). At 6 a
+    decision step is 0.33 s on the default site; at 8 (0.25 s) the 10 Hz peer states trail a 4 m/s truck
+    by up to 0.4 m, and the ground-truth separation was seen to dip below 0.6 m in about one run in four."""
     port_offset: int | None = None
     """MAVLink port shift; None picks a free range (0 means the DESIGN.md ports)."""
     fix_dropout: float = 0.0
@@ -85,6 +87,9 @@ class SilConfig:
     """Keep roots, logs and summaries here; None uses a temporary directory removed afterwards."""
     stop_when_finished: bool = True
     """Stop once the target loads are delivered; False runs until the timeout (the bench's jitter run)."""
+    monitor: bool = False
+    """Open a ground-station link of the SIL's own (needed for :meth:`Sil.estop`). Off by default: decoding
+    every frame of the bus costs the SIL a sixth of a core that the trucks' real-time loops can use."""
 
 
 def free_port_offset(trucks: int, rng: random.Random | None = None) -> int:
@@ -219,14 +224,15 @@ class Sil:
         self.pub = pub
         common = ["--site", cfg.site, "--speedup", str(cfg.speedup)]
         world_args = [sys.executable, "-m", "firmware_sim", *common, "--trucks", str(n), "--link", cfg.link,
-                      "--fix-dropout", str(cfg.fix_dropout)]
+                      "--fix-dropout", str(cfg.fix_dropout), "--exit-with-parent"]
         runtime_args: list[list[str]] = []
+        monitor_channel: str | None = None
         if cfg.link == "can":
-            ports = self._start_hub(2 * n + 1)
+            ports = self._start_hub(2 * n + (1 if cfg.monitor else 0))
             world_args += ["--can-channels", ",".join(ports[:n])]
             runtime_args = [["--link", "can", "--can-interface", "slcan", "--can-channel", ports[n + i]]
                             for i in range(n)]
-            monitor_channel = ports[2 * n]
+            monitor_channel = ports[2 * n] if cfg.monitor else None
         else:
             from onboard.links.mavlink_keys import generate_key, save_key
 
@@ -240,10 +246,12 @@ class Sil:
         self._thread(self._read_world, "sil-world")
         for i in range(n):
             args = [sys.executable, "-m", "onboard.runtime", "--root", str(self.dir / f"truck_{i}"), "--truck", str(i),
-                    "--pub", str(pub), "--summary", str(self.summary_path(i)), *common, *runtime_args[i]]
+                    "--pub", str(pub), "--summary", str(self.summary_path(i)), "--exit-with-parent", *common,
+                    *runtime_args[i]]
             self.runtimes.append(self._spawn(args, f"truck_{i}"))
-        self.monitor = self._open_monitor(monitor_channel if cfg.link == "can" else None)
-        self._thread(self._run_monitor, "sil-monitor")
+        if cfg.monitor:
+            self.monitor = self._open_monitor(monitor_channel)
+            self._thread(self._run_monitor, "sil-monitor")
         if not self.world_ready.wait(START_TIMEOUT_S):
             self._check_alive()
             raise SilError(f"the world did not start within {START_TIMEOUT_S:g} s (log: {self.dir / 'world.log'})")
@@ -331,6 +339,8 @@ class Sil:
 
     def estop(self, engaged: bool = True) -> None:
         """Send an e-stop (or its release) from the SIL's ground station to the whole fleet."""
+        if self.monitor is None:
+            raise SilError("estop: this SIL runs without a monitor link (SilConfig.monitor=False)")
         self._monitor_out.put(EStop(source=OPERATOR_SOURCE, engaged=engaged))
 
     def kill_truck(self, truck: int) -> None:
@@ -371,7 +381,7 @@ class Sil:
             if time.monotonic() >= next_say:
                 next_say = time.monotonic() + 2.0
                 self.say(self.progress_line(what))
-            time.sleep(0.1)
+            time.sleep(0.2)
         return predicate()
 
     def progress_line(self, what: str = "") -> str:
@@ -389,7 +399,11 @@ class Sil:
         """Run the test task to the end or the timeout, stop everything, and return the result."""
         remaining = self.config.timeout_s - (time.monotonic() - self.t_start)
         if self.config.stop_when_finished:
-            self.wait_until(lambda: bool(self.world_status.get("finished")), remaining, "test task")
+            if self.wait_until(lambda: bool(self.world_status.get("finished")), remaining, "test task"):
+                # The world serves half a step sooner than a truck counts its own service: give the runtimes
+                # their last decision step (and a summary write) to see the task done too.
+                self.wait_until(lambda: all((self.summary(i) or {}).get("task_done") for i in range(self.n)),
+                                3.0, "runtimes finishing")
         else:
             self.wait_until(lambda: False, remaining, "running to the timeout")
         self.stop()
@@ -479,6 +493,7 @@ class Sil:
             "vetoes": vetoes,
             "collisions": final.get("collisions", 0),
             "min_distance_m": final.get("min_distance_m"),
+            "closest": final.get("closest"),
             "bundle_id": self.bundle_id,
             "signature": self.signature,
             "runtimes": [{"truck": i, "decisions": s.get("decisions"), "delivered": s.get("delivered"),

@@ -17,6 +17,9 @@ step — the environment's "a blocked move is a wait", after which the truck dec
 observation is :func:`onboard.observation.encode_for_truck` of its own decision cell and load
 belief (:mod:`onboard.task_belief`), its peers' broadcast cells and loads, and the loads
 remaining from everyone's broadcast ``delivered`` counts. Once no load remains the truck holds.
+A chosen move into a one-truck cell that a peer occupies waits (:mod:`onboard.capacity_hold`), and
+where a cell holds several trucks each keeps right of the flow line (:mod:`onboard.drive_profile`):
+the environment's cells made physical.
 
 There is no central node: each runtime broadcasts its own :class:`~onboard.messages.TruckState`
 at its rate and listens to its peers'. An e-stop from any node latches in the safety layer; on
@@ -43,6 +46,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from onboard.actions import WAIT, n_actions
+from onboard.capacity_hold import creep, held, hold_spot
 from onboard.control import cell_centre_m
 from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
@@ -68,7 +72,6 @@ from onboard.task_belief import TaskBelief
 # Distances in map units (scaled by the site's scale_m).
 OFF_MAP_UNITS = 0.8  # a truck keeping right at a junction stands 0.4 units off the line, plus estimate noise
 AT_NODE_UNITS = 0.3  # "standing at the node": close enough for the excavator to load it
-HOLD_BACK_UNITS = 0.25  # a truck waiting at a junction for a one-truck cell stands this much further back
 STUCK_STEPS = 6.0  # a move that has not arrived after this many steps is re-decided from where the truck is
 ARM_PERIOD_S = period_s(ArmCommand)
 
@@ -120,13 +123,13 @@ class TruckRuntime:
         self.step_s = self.profile.step_s
         self._at_node_m = AT_NODE_UNITS * s
         start = site.node_index[site.starts[truck]]
-        self._peer_start = {p: site.node_index[site.starts[p]] for p in range(site.n_trucks)}
+        self._start_cells = np.asarray([site.node_index[site.starts[p]] for p in range(site.n_trucks)], dtype=np.int64)
+        self._centres = [cell_centre_m(site, c) for c in range(site.graph.n_cells)]
         self.cell = start  # map-matched cell (OFF_MAP when off every flow line)
         self.move_from = self.move_to = start
         self.action = WAIT
         self.decisions = 0
         self.holds = 0  # decisions whose move waited for a one-truck cell to clear
-        self._capacity = site.graph.capacity
         self._hold_spot: tuple[float, float, float] | None = None
         self.decisions_at_done: int | None = None
         self.task_done = False
@@ -135,6 +138,7 @@ class TruckRuntime:
         self.fw_armed_seen = False
         self.decision_us = Samples()
         self._started = False
+        self._force = False
         self._t_decision = -math.inf
         self._t_move = -math.inf
         self._blocked_since: float | None = None
@@ -198,7 +202,7 @@ class TruckRuntime:
         if moving:
             proposed = self.follower.command(x, y, h)
         elif self._hold_spot is not None and self.operating and not self.task_done:
-            proposed = self._creep(x, y, h, self._hold_spot)
+            proposed = creep(self.truck, x, y, h, self._hold_spot, self.follower.config)
         else:
             proposed = self._stop
         own = OwnState.from_filter(pose, now, self.cell, self.move_from, self.move_to)
@@ -224,9 +228,16 @@ class TruckRuntime:
         self._t_arm = now
         return ArmCommand(truck=self.truck, arm=True)
 
+    def force_decision(self) -> None:
+        """Take a decision at the next tick whatever the schedule says (the bench times decisions with it)."""
+        self._force = True
+
     def _decision_cell(self, now: float, x: float, y: float) -> int | None:
         """The cell to decide in if a decision is due now, else None."""
         f = self.follower
+        if self._force and self.cell != OFF_MAP:
+            self._force = False
+            return self.cell
         since = now - self._t_decision
         if f.waiting:
             return self.cell if since >= self.step_s and self.cell != OFF_MAP else None
@@ -239,11 +250,11 @@ class TruckRuntime:
         return None
 
     def _decide(self, now: float, cell: int, x: float, y: float, h: float, peers: list[PeerEstimate]) -> str | None:
-        cx, cy = cell_centre_m(self.site, cell)
+        cx, cy = self._centres[cell]
         event = self.task.on_decision(self.site, cell, math.hypot(x - cx, y - cy) <= self._at_node_m)
         remaining = self.site.task.target_loads - self.task.delivered
         cells, loaded, service = self._cells, self._loaded, self._service
-        cells[:] = [self._peer_start[p] for p in range(self.site.n_trucks)]
+        cells[:] = self._start_cells  # a peer not heard from yet is where it starts
         loaded[:] = False
         service[:] = False
         for p in peers:
@@ -264,10 +275,10 @@ class TruckRuntime:
         action = WAIT if self.task.in_service else int(self.actor.act(obs))
         self._hold_spot = None
         wanted = self.follower.target_of(cell, action) if action != WAIT else cell
-        if wanted != cell and self._held(cell, wanted, peers):
+        if wanted != cell and held(self.site, self.truck, cell, wanted, peers):
             action = WAIT
             self.holds += 1
-            self._hold_spot = self._hold_spot_for(cell, wanted)
+            self._hold_spot = hold_spot(self.site, self.follower, cell, wanted)
         previous = (self.move_from, self.move_to)
         target = self.follower.set_action(cell, action, h)
         self.action, self.move_from, self.move_to = action, cell, target
@@ -277,69 +288,6 @@ class TruckRuntime:
         self._t_decision = now
         self._blocked_since = None
         return event
-
-    def _held(self, cell: int, target: int, peers: list[PeerEstimate]) -> bool:
-        """The environment's capacity rule, made physical: a move into a cell that holds one truck waits
-        while a peer is in it or entering it.
-
-        The environment lets a truck move into the excavator (or a single-lane cell) in the same step as
-        the truck there moves out, even towards it; real trucks would meet nose to nose in between. So the
-        move waits until the occupant has left (its broadcast cell is no longer the target). Two trucks
-        entering the same such cell at once: the lower id goes first, as on a single-lane road.
-        """
-        if target == cell or self._capacity[target] != 1:
-            return False
-        nbr = self.site.graph.neighbors
-        for p in peers:
-            if p.stale:
-                continue
-            s = p.state
-            if not 0 <= s.cell < nbr.shape[0]:
-                continue
-            p_to = int(nbr[s.cell, s.action - 1]) if 1 <= s.action <= nbr.shape[1] else -1
-            p_to = s.cell if p_to < 0 else p_to
-            if s.cell == target:
-                leaving_ahead = p_to not in (target, cell) and self._away(target, p_to, cell)
-                if not leaving_ahead:  # it stays, or comes our way: wait until it is out
-                    return True
-            elif p_to == target and s.truck < self.truck:
-                return True
-        return False
-
-    def _hold_spot_for(self, cell: int, target: int) -> tuple[float, float, float] | None:
-        """How to wait at junction ``cell`` for the one-truck cell ``target``: ``(tx, ty, r)``, stand at least
-        ``r`` from ``target``'s centre ``(tx, ty)`` — ``HOLD_BACK_UNITS`` further than this move's keep-right spot.
-
-        The occupant leaves past the junction, often swinging its nose across the spot a truck that
-        has just arrived stands on (it backed in from there); waiting a little further back keeps the
-        two beyond the minimum separation, where otherwise each would veto the other for good.
-        """
-        if self._capacity[cell] <= 1:
-            return None
-        (ax, ay), _ = self.follower.segment_endpoints(cell, target)
-        tx, ty = cell_centre_m(self.site, target)
-        return tx, ty, math.hypot(ax - tx, ay - ty) + HOLD_BACK_UNITS * self.site.scale_m
-
-    def _creep(self, x: float, y: float, h: float, spot: tuple[float, float, float]) -> DriveCommand:
-        """Straight forward or back along the heading, slowly, until ``spot``'s distance from its centre."""
-        tx, ty, r = spot
-        dx, dy = x - tx, y - ty
-        dist = math.hypot(dx, dy)
-        short = r - dist
-        fc = self.follower.config
-        if short <= fc.stop_tol_m or dist == 0.0:
-            return self._stop
-        gain = (math.cos(h) * dx + math.sin(h) * dy) / dist  # how much driving forward opens the distance
-        if abs(gain) < 0.3:
-            return self._stop  # sideways to it: a car cannot back off that way
-        v = min(0.5 * fc.nominal_speed_mps, math.sqrt(2.0 * fc.approach_decel_mps2 * short / abs(gain)))
-        return DriveCommand(truck=self.truck, speed_mps=math.copysign(max(v, fc.min_speed_mps), gain), steer_rad=0.0,
-                            enable=True)
-
-    def _away(self, target: int, p_to: int, cell: int) -> bool:
-        """Whether a peer leaving ``target`` for ``p_to`` moves away from a truck coming from ``cell``."""
-        xy = self.site.graph.cell_xy
-        return float(np.dot(xy[p_to] - xy[target], xy[target] - xy[cell])) > 0.0
 
     def _state_due(self, now: float, x: float, y: float, h: float) -> TruckState | None:
         if now - self._t_state < self._state_period or not self.pose.initialized:
@@ -471,6 +419,7 @@ class RuntimeLoop:
         t_start = time.monotonic()
         next_tick = t_start
         next_summary = t_start + 1.0
+        parent = os.getppid()
         try:
             while not self._stop:
                 now = time.monotonic()
@@ -484,6 +433,9 @@ class RuntimeLoop:
                 if now >= next_summary:
                     self.write_summary()
                     next_summary = now + 1.0
+                    if cfg.exit_with_parent and os.getppid() != parent:
+                        _log(f"onboard truck {cfg.truck}: the starting process is gone; stopping")
+                        break
                 next_tick += period
                 wait = next_tick - time.monotonic()
                 if wait > 0:

@@ -51,6 +51,8 @@ class RuntimeConfig:
     """Stop after this long (bench runs); None runs until SIGINT/SIGTERM."""
     verbose: bool = False
     """Log every decision on stderr, not only vetoes and service events."""
+    exit_with_parent: bool = False
+    """Stop (brake, disarm) when the process that started this one goes away (the SIL's children)."""
 
     @property
     def pub_path(self) -> Path:
@@ -88,6 +90,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="write a JSON summary (decisions, vetoes, loop jitter, memory) every second and at exit")
     p.add_argument("--max-seconds", type=float, metavar="S", help="stop after S seconds (default: run until signalled)")
     p.add_argument("--verbose", action="store_true", help="log every decision, not only vetoes and service events")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop (brake and disarm) when the starting process exits (used by coophaul sim)")
 
 
 def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
@@ -115,4 +119,5 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
         summary=args.summary,
         max_seconds=args.max_seconds,
         verbose=args.verbose,
+        exit_with_parent=args.exit_with_parent,
     )

@@ -17,6 +17,7 @@ import pytest
 from firmware_sim.firmware import TruckFirmware
 from firmware_sim.world import World
 from onboard.actions import WAIT
+from onboard.capacity_hold import held
 from onboard.drive_profile import DriveProfile
 from onboard.links.base import Link, Role
 from onboard.links.can_link import CanLink
@@ -123,17 +124,17 @@ def test_a_move_into_a_one_truck_cell_waits_while_it_is_occupied() -> None:
     j2, lane4, q = NODE["J2"], G.edge_cells[2][4], NODE["Q"]
     to = lambda a, b: 1 + [int(c) for c in G.neighbors[a]].index(b)  # noqa: E731
     core, peers = _core_with_peer(NODE["L"], WAIT)  # the peer is being loaded
-    assert core._held(j2, NODE["L"], peers)
+    assert held(SITE, core.truck, j2, NODE["L"], peers)
     core, peers = _core_with_peer(NODE["L"], to(NODE["L"], j2))  # it leaves towards us: still wait
-    assert core._held(j2, NODE["L"], peers)
+    assert held(SITE, core.truck, j2, NODE["L"], peers)
     core, peers = _core_with_peer(NODE["L"], to(NODE["L"], q))  # it leaves the other way: follow it in
-    assert not core._held(j2, NODE["L"], peers)
+    assert not held(SITE, core.truck, j2, NODE["L"], peers)
     core, peers = _core_with_peer(j2, to(j2, lane4))  # it is at the junction: the excavator is free
-    assert not core._held(j2, NODE["L"], peers)
+    assert not held(SITE, core.truck, j2, NODE["L"], peers)
     core, peers = _core_with_peer(NODE["Q"], to(q, NODE["L"]), me=1)  # both entering: the lower id goes first
-    assert core._held(j2, NODE["L"], peers)
+    assert held(SITE, core.truck, j2, NODE["L"], peers)
     core, peers = _core_with_peer(NODE["Q"], to(q, NODE["L"]), me=0)
-    assert not core._held(j2, NODE["L"], peers)
+    assert not held(SITE, core.truck, j2, NODE["L"], peers)
 
 
 class _Waits:

@@ -50,7 +50,7 @@ def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[
         assert rt["send_errors"] == 0
     stats = result["link_stats"]
     assert all(v["delivered"] > 100 for s in stats["runtimes"].values() for v in s.values())
-    assert stats["monitor"]["delivered"] > 100
+    assert stats["firmware"] and all(v["delivered"] > 100 for v in stats["firmware"].values())
 
 
 def _world(sil: Sil) -> list[dict[str, Any]]:
@@ -65,7 +65,8 @@ def _vetoes(sil: Sil, truck: int) -> list[str]:
 def test_estop_stops_every_truck_and_a_dead_peer_stops_the_other(greedy_bundle: tuple[Path, Path, Path], link: str,
                                                                   tmp_path: Path) -> None:
     bundle, _, pub = greedy_bundle
-    config = SilConfig(bundle, link=link, pub=pub, timeout_s=120.0, speedup=SPEEDUP, workdir=tmp_path / "sil")
+    config = SilConfig(bundle, link=link, pub=pub, timeout_s=120.0, speedup=SPEEDUP, workdir=tmp_path / "sil",
+                       monitor=True)
     with Sil(config, _say) as sil:
         assert sil.wait_until(lambda: sil.operating() and all(t["odometer_m"] > 1.0 for t in _world(sil)), 60.0,
                               "trucks under way")

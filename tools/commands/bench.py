@@ -1,13 +1,14 @@
-"""``coophaul bench env|...``: benchmarks that print JSON (figures go in BENCHMARKS.md)."""
+"""``coophaul bench env|train|onboard|sim``: benchmarks that print JSON (figures go in BENCHMARKS.md)."""
 
 from __future__ import annotations
 
 import argparse
 import json
+from pathlib import Path
 
 from onboard.errors import CoophaulError
 
-SUITES = ("env", "train")
+SUITES = ("env", "train", "onboard", "sim")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -17,13 +18,24 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Benchmarks, each measured against its baseline in the same run. env: agent-steps/s of the "
         "vectorized environment at B = 1, 64, 1024, 4096 against the PettingZoo wrapper stepping one environment "
         "at a time. train: seconds per training iteration for 1 and 64 batched swarms, and one swarm trained to "
-        "the default budget.",
+        "the default budget. onboard: the truck runtime's decision latency (fix update + observation + ONNX actor + "
+        "safety check, p50/p99 over --decisions decisions), its 50 Hz loop jitter and resident memory measured in "
+        "real runtime processes of a SIL left running --jitter-seconds, and with --fuzz the link decoders and the "
+        "bundle loader under fuzzing. sim: one SIL test task per link (wall time, decision steps, vetoes).",
     )
     p.add_argument("suite", nargs="?", default="env", help=f"which benchmark ({', '.join(SUITES)}; default env)")
     p.add_argument("--site", default="default", help="site to benchmark on")
     p.add_argument("--seconds", type=float, default=2.0, help="seconds per measured point")
     p.add_argument("--config", default="maximum-fee0", help="training config for the train benchmark")
     p.add_argument("--quick", action="store_true", help="train: skip the full one-swarm training run")
+    p.add_argument("--decisions", type=int, default=10_000, help="onboard: decisions to time (default 10000)")
+    p.add_argument("--jitter-seconds", type=float, default=30.0, help="onboard: seconds of loop to measure")
+    p.add_argument("--link", choices=("can", "mavlink"), help="onboard: the SIL's link (default mavlink); "
+                   "sim: only this link (default both)")
+    p.add_argument("--fuzz", action="store_true", help="onboard: also fuzz the link decoders and the bundle loader")
+    p.add_argument("--bundle", type=Path, help="sim: the bundle to drive with (default: a random-weight actor)")
+    p.add_argument("--pub", type=Path, help="sim: the bundle's signing.pub")
+    p.add_argument("--speedup", type=float, default=6.0, help="sim: drive profile speed-up (default 6)")
     p.add_argument("--json", action="store_true", help="print JSON only")
     p.set_defaults(func=cmd_bench)
 
@@ -34,8 +46,18 @@ def cmd_bench(args: argparse.Namespace) -> int:
     from rich.console import Console
 
     console = Console(stderr=True)
-    with console.status(f"benchmarking {args.suite}..."):
-        if args.suite == "env":
+    with console.status(f"benchmarking {args.suite}...") as status:
+        if args.suite in ("onboard", "sim"):
+            from tools.bench import onboard_bench
+
+            if args.suite == "onboard":
+                result = onboard_bench.run(site=args.site, decisions=args.decisions,
+                                           jitter_seconds=args.jitter_seconds, link=args.link or "mavlink",
+                                           with_fuzz=args.fuzz, progress=status.update)
+            else:
+                result = onboard_bench.run_sim(args.bundle, args.pub, (args.link,) if args.link else ("can", "mavlink"),
+                                               speedup=args.speedup, site=args.site, progress=status.update)
+        elif args.suite == "env":
             from tools.bench import env_bench
 
             result = env_bench.run(site=args.site, seconds=args.seconds)

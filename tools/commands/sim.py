@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import signal
 import sys
 from pathlib import Path
 
@@ -26,8 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--timeout", type=float, default=180.0, metavar="S", help="give up after S seconds (default 180)")
     p.add_argument("--pub", type=Path, metavar="PUBKEY",
                    help="the bundle's signing.pub; without it a copy is re-signed with a throwaway key for the run")
-    p.add_argument("--speedup", type=float, default=8.0, metavar="K",
-                   help="drive K times faster than the nominal RC truck, same paths (default 8: 0.25 s per "
+    p.add_argument("--speedup", type=float, default=6.0, metavar="K",
+                   help="drive K times faster than the nominal RC truck, same paths (default 6: 0.33 s per "
                    "decision step on the default site)")
     p.add_argument("--port-offset", type=int, metavar="N", help="MAVLink port shift (default: a free range)")
     p.add_argument("--fix-dropout", type=float, default=0.0, metavar="P", help="chance a position fix is lost")
@@ -36,8 +37,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_sim)
 
 
+def _interrupt(signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt  # unwinds through the SIL's clean-up, which stops every process it started
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
     from firmware_sim.sil import SilConfig, run_sil
+
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _interrupt)
 
     config = SilConfig(bundle=args.bundle, site=args.site, link=args.link, trucks=args.trucks, pub=args.pub,
                        timeout_s=args.timeout, speedup=args.speedup, port_offset=args.port_offset,

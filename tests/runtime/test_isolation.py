@@ -1,0 +1,105 @@
+"""The runtime is the leaf: it never loads torch, the trainer, the firmware simulation or the tools.
+
+Three checks of increasing strength: importing :mod:`onboard.runtime` leaves them out of
+``sys.modules``; a runtime process in which importing any of them *fails* still verifies its bundle,
+drives its loop and refuses a bad bundle; and, when ``COOPHAUL_ONBOARD_PYTHON`` names the
+interpreter of an onboard-only install (``pip install .[onboard]`` into a fresh venv, no torch),
+the runtime runs there. The SIL tests also read each runtime's own ``forbidden_modules`` report.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from onboard.bundle import install_bundle
+from onboard.runtime_stats import FORBIDDEN_PACKAGES
+from onboard.site import load_site
+
+from .conftest import REPO, run_python
+
+# Makes every import of a forbidden package raise, then runs the runtime's main with the given argv.
+BLOCKED_MAIN = """
+import importlib.abc, sys
+BLOCKED = {blocked!r}
+class Block(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name.split('.')[0] in BLOCKED:
+            raise ImportError(f'blocked in the onboard runtime: {{name}}')
+        return None
+sys.meta_path.insert(0, Block())
+from onboard.runtime import main
+sys.exit(main({argv!r}))
+"""
+
+
+def test_importing_the_runtime_loads_none_of_the_other_packages() -> None:
+    code = ("import sys, json; import onboard.runtime, onboard.links.can_link, onboard.links.mavlink_link, "
+            "onboard.policy, onboard.bundle; print(json.dumps(sorted(m for m in sys.modules)))")
+    proc = run_python(["-c", code])
+    assert proc.returncode == 0, proc.stderr
+    loaded = {m.split(".")[0] for m in json.loads(proc.stdout)}
+    assert not loaded & set(FORBIDDEN_PACKAGES)
+    assert "onnxruntime" in loaded  # and it did load what it needs
+
+
+@pytest.fixture(scope="module")
+def root(greedy_bundle: tuple[Path, Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
+    bundle, _, pub = greedy_bundle
+    r = tmp_path_factory.mktemp("iso") / "root"
+    install_bundle(bundle, r, 0, pub, load_site("default").sha256)
+    return r
+
+
+def _blocked_run(argv: list[str]) -> subprocess.CompletedProcess[str]:
+    return run_python(["-c", BLOCKED_MAIN.format(blocked=FORBIDDEN_PACKAGES, argv=argv)])
+
+
+def test_the_runtime_runs_where_the_other_packages_cannot_be_imported(root: Path, tmp_path: Path,
+                                                                      greedy_bundle: tuple[Path, Path, Path]) -> None:
+    summary = tmp_path / "s.json"
+    proc = _blocked_run(["--root", str(root), "--truck", "0", "--pub", str(greedy_bundle[2]), "--link", "can",
+                         "--can-interface", "virtual", "--max-seconds", "1.5", "--summary", str(summary)])
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads(summary.read_text())
+    assert s["ticks"] > 20 and s["forbidden_modules"] == []
+    # the refusal path too
+    proc = _blocked_run(["--root", str(tmp_path / "empty"), "--truck", "0", "--pub", str(greedy_bundle[2]),
+                         "--link", "can", "--can-interface", "virtual"])
+    assert proc.returncode == 2 and "no bundle installed" in proc.stderr
+
+
+def test_the_blocker_itself_blocks() -> None:
+    """The control: the same finder does stop an import of torch (so the test above can fail)."""
+    code = BLOCKED_MAIN.split("from onboard.runtime")[0].format(blocked=FORBIDDEN_PACKAGES) + "import torch\n"
+    proc = run_python(["-c", code])
+    assert proc.returncode != 0 and "blocked in the onboard runtime: torch" in proc.stderr
+
+
+@pytest.mark.skipif(not os.environ.get("COOPHAUL_ONBOARD_PYTHON"),
+                    reason="set COOPHAUL_ONBOARD_PYTHON to the python of an onboard-only install to run this")
+def test_the_runtime_runs_in_an_onboard_only_install(root: Path, tmp_path: Path,
+                                                      greedy_bundle: tuple[Path, Path, Path]) -> None:
+    python = os.environ["COOPHAUL_ONBOARD_PYTHON"]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    no_torch = subprocess.run([python, "-c", "import torch"], capture_output=True, text=True, env=env, cwd="/")
+    assert no_torch.returncode != 0  # really an install without torch
+    summary = tmp_path / "s.json"
+    proc = subprocess.run([python, "-m", "onboard.runtime", "--root", str(root), "--truck", "0", "--pub",
+                           str(greedy_bundle[2]), "--link", "can", "--can-interface", "virtual", "--max-seconds", "1.5",
+                           "--summary", str(summary)], capture_output=True, text=True, env=env, cwd="/", timeout=60)
+    assert proc.returncode == 0, proc.stderr
+    assert json.loads(summary.read_text())["ticks"] > 20
+    assert str(REPO) not in subprocess.run([python, "-c", "import onboard; print(onboard.__file__)"],
+                                           capture_output=True, text=True, env=env, cwd="/").stdout
+
+
+def test_python_m_onboard_runtime_help_explains_itself() -> None:
+    proc = run_python(["-m", "onboard.runtime", "--help"])
+    assert proc.returncode == 0 and "--root" in proc.stdout and "refusing" in proc.stdout
+    assert sys.executable  # the same interpreter the fixtures use

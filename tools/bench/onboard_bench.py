@@ -1,0 +1,212 @@
+"""The onboard runtime's budgets, measured: decision latency, loop jitter, memory; the decoders under fuzz.
+
+* **Decision latency** — in process, on the real code path: a position fix into the pose filter
+  (EKF predict + gated update), then one :meth:`TruckRuntime.tick` that takes a decision
+  (map-matching, the observation from :func:`onboard.observation.encode_for_truck`, the ONNX
+  actor on one thread, the capacity hold, pure pursuit, the safety check). The actor is exported
+  by the real export tool from a randomly initialised actor of the default training width, so
+  the model is the size a trained one has. Timed with ``perf_counter`` per decision.
+* **Loop jitter and memory** — from real runtime processes: a SIL (world + one runtime process
+  per truck) left running for ``jitter_seconds`` after start-up; each runtime records how late
+  every 50 Hz tick woke against its monotonic schedule, and its resident set size.
+* **Fuzz** (``--fuzz``) — :func:`onboard.links.fuzz.run_fuzz` over both decoders and
+  :func:`onboard.bundle.fuzz_bundle_loader`.
+
+The machine's load is reported with the figures: this is a shared 2-core machine.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import platform
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from onboard.actions import n_actions
+from onboard.drive_profile import DriveProfile
+from onboard.messages import FirmwareStatus, PositionFix, TruckState
+from onboard.observation import encode_for_truck, site_obs_dim
+from onboard.site import Site, load_site
+from onboard.task_belief import TaskBelief
+
+Progress = Callable[[str], None]
+
+
+def random_bundle(work: Path, site_name: str = "default", hidden: int = 64, seed: int = 0) -> tuple[Path, Path]:
+    """Export a bundle from a randomly initialised actor with the real export tool; returns (bundle, signing.pub)."""
+    import torch
+
+    from tools.commands.keys import load_signing_key, new_keypair
+    from trainer.export import write_bundle
+    from trainer.nets import BatchedMLP
+
+    site = load_site(site_name)
+    run = work / "run"
+    run.mkdir(parents=True)
+    n, d, a = site.n_trucks, site_obs_dim(site), n_actions(site)
+    gens = [torch.Generator().manual_seed(seed * 100 + i) for i in range(n)]
+    net = BatchedMLP(n, [d, hidden, hidden, a], generators=gens)
+    meta = {"config": {"site": site_name, "hidden": hidden}, "seeds": [seed], "site": site.name,
+            "site_sha256": site.sha256, "config_digest": "bench-random", "code_version": "bench", "trucks": n,
+            "obs_dim": d, "n_actions": a}
+    (run / "run.json").write_text(json.dumps(meta))
+    torch.save({"actor": net.state_dict(), "header": {"seeds": [seed]}}, run / "actors.pt")
+    priv, pub, _ = new_keypair(work / "keys")
+    write_bundle(run, work / "bundle", load_signing_key(priv), swarm=0)
+    return work / "bundle", pub
+
+
+def _percentiles(us: np.ndarray) -> dict[str, float]:
+    p50, p99, p999 = np.percentile(us, [50, 99, 99.9])
+    return {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "p99.9": round(float(p999), 1),
+            "max": round(float(us.max()), 1), "n": int(us.size)}
+
+
+def decision_latency(site: Site, model: Path, decisions: int = 10_000, seed: int = 0) -> dict[str, Any]:
+    """Per-decision wall time (µs) of fix update + a deciding tick, over ``decisions`` decisions."""
+    from onboard.policy import OnnxActor
+    from onboard.runtime import TruckRuntime
+
+    actor = OnnxActor(model)
+    core = TruckRuntime(site, 0, actor, DriveProfile(site, speedup=8.0))
+    rng = np.random.default_rng(seed)
+    g = site.graph
+    xy = g.cell_xy * site.scale_m
+    # a walk over the map's cells, the peer somewhere else, so decisions see varied observations
+    walk = rng.integers(0, g.n_cells, size=decisions + 64)
+    t = 100.0
+    for _ in range(20):  # bring it up: firmware armed, pose fixed, peer heard
+        t += 0.02
+        core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
+        core.on_message(PositionFix(0, float(xy[walk[0], 0]), float(xy[walk[0], 1]), 0.03), t)
+        core.on_message(TruckState(1, float(xy[walk[1], 0]), float(xy[walk[1], 1]), 0.0, 0.0, int(walk[1]), False,
+                                   False, 0, 0), t)
+        core.tick(t)
+    out = np.empty(decisions)
+    skipped = 0  # a tick whose fix map-matched off the map: timed, but it took no decision
+    parts = {"fix_update": [], "encode": [], "actor": []}
+    obs_cells = np.zeros(site.n_trucks, dtype=np.int64)
+    loaded = np.zeros(site.n_trucks, dtype=bool)
+    service = np.zeros(site.n_trucks, dtype=bool)
+    for i in range(decisions):
+        c, pc = int(walk[i + 2]), int(walk[i + 3])
+        t += 0.02
+        # the truck "is" at cell c (fix and map-match agree), so each decision is taken somewhere new
+        core.pose.reset(t - 0.001, float(xy[c, 0]), float(xy[c, 1]), 0.0, sigma_xy_m=0.02, sigma_heading_rad=0.05)
+        core.matcher.reset(c)
+        core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
+        core.on_message(TruckState(1, float(xy[pc, 0]), float(xy[pc, 1]), 0.0, 0.0, pc, bool(i & 1), False, 0, 0), t)
+        fix = PositionFix(0, float(xy[c, 0]) + 0.01, float(xy[c, 1]), 0.03)
+        core.task = TaskBelief()  # teleporting would otherwise "deliver" loads and end the task
+        core.force_decision()
+        t0 = time.perf_counter()
+        core.on_message(fix, t)
+        decided = core.tick(t).decided
+        out[i] = (time.perf_counter() - t0) * 1e6
+        skipped += not decided
+        if i % 10 == 0:  # the pieces on their own, for where the time goes
+            obs_cells[:] = (c, pc)
+            loaded[1] = bool(i & 1)
+            t1 = time.perf_counter()
+            obs = encode_for_truck(0, obs_cells, loaded, service, 5, site)
+            t2 = time.perf_counter()
+            actor.act(obs)
+            t3 = time.perf_counter()
+            core.pose.on_fix(fix, t + 0.001)
+            t4 = time.perf_counter()
+            parts["encode"].append((t2 - t1) * 1e6)
+            parts["actor"].append((t3 - t2) * 1e6)
+            parts["fix_update"].append((t4 - t3) * 1e6)
+    return {**_percentiles(out), "ticks_without_a_decision": skipped,
+            "parts_p50_us": {k: round(float(np.median(v)), 1) for k, v in parts.items()}}
+
+
+def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Progress) -> dict[str, Any]:
+    """Run a SIL for ``seconds`` after start-up and read the runtimes' own jitter and memory figures."""
+    from firmware_sim.sil import Sil, SilConfig
+
+    config = SilConfig(bundle=bundle, link=link, pub=pub, timeout_s=seconds + 60.0,
+                       stop_when_finished=False)
+    with Sil(config, progress) as sil:
+        sil.wait_until(sil.operating, 60.0, "starting")
+        t0 = time.monotonic()
+        sil.wait_until(lambda: False, seconds, f"measuring loop jitter for {seconds:g} s")
+        measured = time.monotonic() - t0
+        sil.stop()
+        result = sil.result()
+    rts = result["runtimes"]
+    return {
+        "link": link,
+        "measured_s": round(measured, 1),
+        "per_truck": [{"truck": r["truck"], "jitter_ms": r["jitter_ms"], "rss_mb": r["rss_mb"],
+                       "peak_rss_mb": r["peak_rss_mb"]} for r in rts],
+        "p99_ms": max((r["jitter_ms"] or {}).get("p99", math.nan) for r in rts),
+        "rss_mb": max(r["peak_rss_mb"] or math.nan for r in rts),
+        "task_finished_meanwhile": result["finished"],
+    }
+
+
+def fuzz(cases: int = 100_000, bundle_cases: int = 10_000, seed: int = 0) -> dict[str, Any]:
+    from onboard.bundle import fuzz_bundle_loader
+    from onboard.links.fuzz import run_fuzz
+
+    return {"links": run_fuzz(cases, seed), "bundle_loader": fuzz_bundle_loader(bundle_cases, seed)}
+
+
+def run(site: str = "default", decisions: int = 10_000, jitter_seconds: float = 30.0, link: str = "mavlink",
+        with_fuzz: bool = False, progress: Progress | None = None) -> dict[str, Any]:
+    say = progress or (lambda _m: None)
+    s = load_site(site)
+    load_before = os.getloadavg()
+    with tempfile.TemporaryDirectory(prefix="coophaul-bench-") as tmp:
+        say("exporting a random-weight actor")
+        bundle, pub = random_bundle(Path(tmp), site)
+        say(f"timing {decisions} decisions")
+        latency = decision_latency(s, bundle / "truck_0.onnx", decisions)
+        jitter = loop_jitter(bundle, pub, jitter_seconds, link, say)
+    result: dict[str, Any] = {
+        "decision_us": latency,
+        "jitter_ms": {"p99": jitter["p99_ms"], "link": link, "measured_s": jitter["measured_s"],
+                      "per_truck": jitter["per_truck"]},
+        "rss_mb": jitter["rss_mb"],
+        "targets": {"decision_p99_us": 200, "jitter_p99_ms": 2.0, "rss_mb": 150},
+        "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
+                    "loadavg_before": [round(x, 2) for x in load_before],
+                    "loadavg_after": [round(x, 2) for x in os.getloadavg()]},
+    }
+    if with_fuzz:
+        say("fuzzing the link decoders (100,000 cases) and the bundle loader (10,000)")
+        result["fuzz"] = fuzz()
+    return result
+
+
+def run_sim(bundle: Path | None = None, pub: Path | None = None, links: tuple[str, ...] = ("can", "mavlink"),
+            speedup: float = 6.0, timeout_s: float = 180.0, site: str = "default",
+            progress: Progress | None = None) -> dict[str, Any]:
+    """One SIL test task per link: wall time, decision steps, vetoes, separation. Without ``bundle`` a
+    random-weight actor drives (it will not finish the task: that run measures the SIL's costs only)."""
+    from firmware_sim.sil import SilConfig, run_sil
+
+    say = progress or (lambda _m: None)
+    out: dict[str, Any] = {"speedup": speedup, "loadavg_before": [round(x, 2) for x in os.getloadavg()]}
+    with tempfile.TemporaryDirectory(prefix="coophaul-bench-") as tmp:
+        if bundle is None:
+            say("no --bundle: exporting a random-weight actor (it is not expected to finish the task)")
+            bundle, pub = random_bundle(Path(tmp), site)
+            timeout_s = min(timeout_s, 40.0)
+        for link in links:
+            r = run_sil(SilConfig(bundle=bundle, site=site, link=link, pub=pub, timeout_s=timeout_s,
+                                  speedup=speedup), lambda m, link=link: say(f"{link}: {m}"))
+            out[link] = {k: r[k] for k in ("finished", "decision_steps", "wall_s", "episode_s", "step_s",
+                                           "loads_delivered", "vetoes", "collisions", "min_distance_m")}
+            out[link]["jitter_p99_ms"] = [(x["jitter_ms"] or {}).get("p99") for x in r["runtimes"]]
+            out[link]["rss_mb"] = [x["rss_mb"] for x in r["runtimes"]]
+    out["loadavg_after"] = [round(x, 2) for x in os.getloadavg()]
+    return out
