@@ -15,7 +15,8 @@ $(STAMP): pyproject.toml tools/setup.sh
 
 setup: $(STAMP)
 
-# The main job: a quick swarm on the default site, trained, exported, scored (torch and ONNX), run in the loop.
+# The main job: a quick swarm on the default site, trained, exported, scored (torch and ONNX), then run in the
+# loop: simulated firmware + one onboard runtime process per truck over CAN.
 demo: $(STAMP)
 	$(BIN)/coophaul site validate default
 	$(BIN)/coophaul site show default --out $(OUT)/default-map.png
@@ -25,6 +26,7 @@ demo: $(STAMP)
 	test -f $(OUT)/keys/signing.key || $(BIN)/coophaul keys new --out $(OUT)/keys
 	$(BIN)/coophaul export $(OUT)/demo-run --out $(OUT)/demo-bundle --key $(OUT)/keys/signing.key
 	$(BIN)/coophaul evaluate $(OUT)/demo-run --backend onnx --bundle $(OUT)/demo-bundle
+	$(BIN)/coophaul sim --bundle $(OUT)/demo-bundle --pub $(OUT)/keys/signing.pub --trucks 2 --link can
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
