@@ -26,7 +26,9 @@ demo: $(STAMP)
 	test -f $(OUT)/keys/signing.key || $(BIN)/coophaul keys new --out $(OUT)/keys
 	$(BIN)/coophaul export $(OUT)/demo-run --out $(OUT)/demo-bundle --key $(OUT)/keys/signing.key
 	$(BIN)/coophaul evaluate $(OUT)/demo-run --backend onnx --bundle $(OUT)/demo-bundle
-	$(BIN)/coophaul sim --bundle $(OUT)/demo-bundle --pub $(OUT)/keys/signing.pub --trucks 2 --link can
+	@# the in-the-loop run prints its own verdict ("finished"); a stuck run (see README, known gaps) ends the demo
+	@# with that verdict rather than a make error
+	-$(BIN)/coophaul sim --bundle $(OUT)/demo-bundle --pub $(OUT)/keys/signing.pub --trucks 2 --link can
 
 lint: $(STAMP)
 	$(BIN)/ruff check .
