@@ -21,11 +21,9 @@ import contextlib
 import json
 import os
 import queue
-import random
 import select
 import shutil
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -90,30 +88,6 @@ class SilConfig:
     monitor: bool = False
     """Open a ground-station link of the SIL's own (needed for :meth:`Sil.estop`). Off by default: decoding
     every frame of the bus costs the SIL a sixth of a core that the trucks' real-time loops can use."""
-
-
-def free_port_offset(trucks: int, rng: random.Random | None = None) -> int:
-    """A MAVLink port offset whose ports for ``trucks`` trucks are all free on 127.0.0.1 now."""
-    from onboard.links.mavlink_link import MavlinkPorts
-
-    rng = rng or random.Random()
-    for _ in range(200):
-        off = rng.randrange(1_000, 17_000)  # below the ephemeral range
-        ports = MavlinkPorts().shifted(off)
-        wanted = [ports.gcs] + [ports.firmware(t) for t in range(trucks)] + [ports.peer(t) for t in range(trucks)]
-        socks: list[socket.socket] = []
-        try:
-            for p in wanted:
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return off
-    raise SilError("no free UDP port range on 127.0.0.1")
 
 
 def resign_copy(bundle: Path, dest: Path, keydir: Path) -> Path:
@@ -237,6 +211,8 @@ class Sil:
             from onboard.links.mavlink_keys import generate_key, save_key
 
             key = save_key(self.dir / "fleet.key", generate_key())
+            from onboard.links.mavlink_link import free_port_offset  # pymavlink only for MAVLink runs
+
             self.port_offset = free_port_offset(n) if cfg.port_offset is None else cfg.port_offset
             world_args += ["--key", str(key), "--port-offset", str(self.port_offset)]
             runtime_args = [["--link", "mavlink", "--key", str(key), "--port-offset", str(self.port_offset)]

@@ -22,6 +22,7 @@ Everything binds and sends to ``ports.host`` (127.0.0.1 unless a user sets it).
 
 from __future__ import annotations
 
+import random
 import socket
 import struct
 import sys
@@ -72,6 +73,28 @@ class MavlinkPorts:
         return replace(
             self, firmware_base=self.firmware_base + offset, peer_base=self.peer_base + offset, gcs=self.gcs + offset
         )
+
+
+def free_port_offset(trucks: int, rng: random.Random | None = None) -> int:
+    """An offset for :class:`MavlinkPorts` whose ports for ``trucks`` trucks are all free on 127.0.0.1 now."""
+    rng = rng or random.Random()
+    for _ in range(200):
+        off = rng.randrange(1_000, 17_000)  # every port stays below Linux's ephemeral range (32768+)
+        ports = MavlinkPorts().shifted(off)
+        wanted = [ports.gcs] + [ports.firmware(t) for t in range(trucks)] + [ports.peer(t) for t in range(trucks)]
+        socks: list[socket.socket] = []
+        try:
+            for p in wanted:
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                socks.append(s)
+                s.bind(("127.0.0.1", p))
+        except OSError:
+            continue
+        finally:
+            for s in socks:
+                s.close()
+        return off
+    raise LinkInitError("no free UDP port range on 127.0.0.1")
 
 
 @dataclass(frozen=True)

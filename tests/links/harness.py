@@ -14,7 +14,6 @@ import math
 import os
 import random
 import select
-import socket
 import subprocess
 import sys
 import time
@@ -33,6 +32,7 @@ from onboard.links.mavlink_codec import DEFAULT_MAX_COUNTER_DELTA as MAV_MAX_DEL
 from onboard.links.mavlink_codec import MavlinkEncoder
 from onboard.links.mavlink_dialect import mavlink2 as mav
 from onboard.links.mavlink_link import MavlinkLink, MavlinkPorts
+from onboard.links.mavlink_link import free_port_offset as mavlink_free_port_offset
 from onboard.messages import ArmCommand, DriveCommand, EStop, FirmwareStatus, Message, PositionFix, TruckState
 
 REPO = Path(__file__).resolve().parents[2]
@@ -88,27 +88,9 @@ def quiesce(link: Link, quiet_s: float = 0.3, timeout: float = 10.0) -> None:
             last, since = link.stats.frames, time.monotonic()
 
 
-def free_port_offset(trucks: int = 3, rng: random.Random | None = None) -> int:
+def free_port_offset(trucks: int = 3) -> int:
     """An offset for :class:`MavlinkPorts` whose ports for ``trucks`` trucks are all free right now."""
-    rng = rng or random.Random()
-    base = MavlinkPorts()
-    for _ in range(200):
-        off = rng.randrange(1_000, 18_000)  # every port stays below Linux's ephemeral range (32768+)
-        ports = base.shifted(off)
-        wanted = [ports.gcs] + [ports.firmware(t) for t in range(trucks)] + [ports.peer(t) for t in range(trucks)]
-        socks = []
-        try:
-            for p in wanted:
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return off
-    raise RuntimeError("no free UDP port range on 127.0.0.1")
+    return mavlink_free_port_offset(trucks)
 
 
 class SlcanHubProcess:
