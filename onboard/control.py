@@ -102,7 +102,7 @@ class FollowerConfig:
         return replace(scaled, **overrides)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
 class PathSetpoint:
     """Where the truck is relative to its current flow-line segment."""
 
@@ -131,8 +131,10 @@ class PathFollower:
         self.truck = truck
         self.geometry = geometry or TruckGeometry()
         self.config = config or FollowerConfig.for_site(site)
-        self._nbr = site.graph.neighbors
-        self._xy = site.graph.cell_xy * site.scale_m
+        # plain Python lists: read once per decision, where numpy scalar indexing costs more than the maths
+        self._nbr: list[list[int]] = site.graph.neighbors.tolist()
+        self._n_exits = site.graph.neighbors.shape[1]
+        self._xy: list[tuple[float, float]] = [(float(x), float(y)) for x, y in site.graph.cell_xy * site.scale_m]
         self.from_cell = -1
         self.target_cell = -1
         self.reverse = False
@@ -140,13 +142,13 @@ class PathFollower:
 
     def target_of(self, cell: int, action: int) -> int:
         """The cell ``action`` leads to from ``cell`` (itself for a wait or a missing exit)."""
-        if not 0 <= cell < self._nbr.shape[0]:
+        if not 0 <= cell < len(self._nbr):
             raise ValueError(f"cell: {cell} is not a cell of site {self.site.name!r} (off the map?)")
-        if not 0 <= action <= self._nbr.shape[1]:
-            raise ValueError(f"action: {action} is not in 0..{self._nbr.shape[1]}")
+        if not 0 <= action <= self._n_exits:
+            raise ValueError(f"action: {action} is not in 0..{self._n_exits}")
         if action == WAIT:
             return cell
-        nb = int(self._nbr[cell, action - 1])
+        nb = self._nbr[cell][action - 1]
         return cell if nb < 0 else nb
 
     @property
@@ -181,8 +183,7 @@ class PathFollower:
 
         The seam for a follower that places trucks beside the flow line (keeping right on a wide road).
         """
-        (ax, ay), (bx, by) = self._xy[cell], self._xy[target]
-        return (float(ax), float(ay)), (float(bx), float(by))
+        return self._xy[cell], self._xy[target]
 
     def setpoint(self, x_m: float, y_m: float) -> PathSetpoint:
         rx, ry = x_m - self._ax, y_m - self._ay

@@ -26,8 +26,6 @@ import math
 from dataclasses import dataclass, replace
 from functools import cached_property
 
-import numpy as np
-
 from onboard.control import FollowerConfig, PathFollower, TruckGeometry
 from onboard.site import Site
 
@@ -108,7 +106,7 @@ class KeepRightFollower(PathFollower):
     ) -> None:
         super().__init__(site, truck, geometry, config)
         self.offset_m = offset_m
-        self._wide = np.asarray(site.graph.capacity > 1)
+        self._wide: list[bool] = (site.graph.capacity > 1).tolist()
 
     def segment_endpoints(self, cell: int, target: int) -> tuple[tuple[float, float], tuple[float, float]]:
         (ax, ay), (bx, by) = super().segment_endpoints(cell, target)

@@ -35,9 +35,14 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
-from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter
 
-from onboard.messages import FirmwareStatus, PositionFix, TruckState, stale_after_s
+from onboard.filterpy_lazy import defer_filterpy_extras
+
+defer_filterpy_extras()  # before filterpy: keeps scipy.stats and scipy.ndimage (~43 MB) out of the runtime
+
+from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter  # noqa: E402
+
+from onboard.messages import FirmwareStatus, PositionFix, TruckState, stale_after_s  # noqa: E402
 
 
 def wrap_angle(a: float) -> float:
@@ -371,7 +376,7 @@ class PeerTrackerConfig:
     it: the peer's own filter re-initialised, and its word beats our extrapolation."""
 
 
-@dataclass(frozen=True)
+@dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
 class PeerEstimate:
     """A peer's state predicted to the time asked for."""
 

@@ -17,7 +17,6 @@ likewise for leaving and re-entering the map.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -27,7 +26,7 @@ from onboard.site import Site
 OFF_MAP = -1
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
 class MatchResult:
     """Where a position lies on the flow lines."""
 
@@ -68,19 +67,18 @@ class MapMatcher:
                 du.append(hi - lo)
         p0a, p1a = np.asarray(p0), np.asarray(p1)
         d = p1a - p0a
-        self._x0 = np.ascontiguousarray(p0a[:, 0])
-        self._y0 = np.ascontiguousarray(p0a[:, 1])
-        self._dx = np.ascontiguousarray(d[:, 0])
-        self._dy = np.ascontiguousarray(d[:, 1])
-        self._inv_len2 = 1.0 / np.maximum((d * d).sum(axis=1), 1e-12)
+        # Points as complex numbers x + iy: a projection is then one product with the conjugate.
+        self._z0 = np.ascontiguousarray(p0a[:, 0] + 1j * p0a[:, 1])
+        self._dz = np.ascontiguousarray(d[:, 0] + 1j * d[:, 1])
+        self._dz_conj_scaled = np.conj(self._dz) / np.maximum((d * d).sum(axis=1), 1e-12)
         self._seg_cell = np.asarray(cell, dtype=np.int64)
         self._seg_edge = np.asarray(edge, dtype=np.int64)
         self._seg_u0 = np.asarray(u0)
         self._seg_du = np.asarray(du)
         self._cell_segs = [np.flatnonzero(self._seg_cell == c) for c in range(g.n_cells)]
         n = len(cell)
-        self._rx, self._ry = np.empty(n), np.empty(n)
-        self._t, self._tmp, self._d2 = np.empty(n), np.empty(n), np.empty(n)
+        self._r, self._w = np.empty(n, dtype=complex), np.empty(n, dtype=complex)
+        self._t, self._dist = np.empty(n), np.empty(n)
         self._cell = OFF_MAP
 
     @property
@@ -97,43 +95,37 @@ class MapMatcher:
         self._cell = cell
 
     def _distances(self, x_m: float, y_m: float) -> None:
-        rx, ry, t, tmp, d2 = self._rx, self._ry, self._t, self._tmp, self._d2
-        np.subtract(x_m, self._x0, out=rx)
-        np.subtract(y_m, self._y0, out=ry)
-        np.multiply(rx, self._dx, out=t)
-        np.multiply(ry, self._dy, out=tmp)
-        np.add(t, tmp, out=t)
-        np.multiply(t, self._inv_len2, out=t)
-        np.clip(t, 0.0, 1.0, out=t)
-        np.multiply(t, self._dx, out=tmp)
-        np.subtract(rx, tmp, out=rx)
-        np.multiply(t, self._dy, out=tmp)
-        np.subtract(ry, tmp, out=ry)
-        np.multiply(rx, rx, out=d2)
-        np.multiply(ry, ry, out=tmp)
-        np.add(d2, tmp, out=d2)
+        """Fill ``_t`` (clamped progress along each piece, 0..1) and ``_dist`` (metres to each piece)."""
+        r, w, t = self._r, self._w, self._t
+        np.subtract(complex(x_m, y_m), self._z0, out=r)  # from each piece's start to the point
+        np.multiply(r, self._dz_conj_scaled, out=w)  # real part: projection onto the piece, in lengths
+        np.maximum(w.real, 0.0, out=t)  # clamped to the piece (two ufuncs: half np.clip's cost)
+        np.minimum(t, 1.0, out=t)
+        np.multiply(t, self._dz, out=w)  # the nearest point of the piece, from its start
+        np.subtract(r, w, out=r)
+        np.abs(r, out=self._dist)
 
     def _result(self, seg: int, cell: int) -> MatchResult:
         return MatchResult(
             cell=cell,
             edge=int(self._seg_edge[seg]),
             progress=float(self._seg_u0[seg] + self._t[seg] * self._seg_du[seg]),
-            distance_m=math.sqrt(float(self._d2[seg])),
+            distance_m=float(self._dist[seg]),
         )
 
     def locate(self, x_m: float, y_m: float) -> MatchResult:
         """The nearest cell, without hysteresis and without changing :attr:`cell`."""
         self._distances(x_m, y_m)
-        seg = int(self._d2.argmin())
-        dist = math.sqrt(float(self._d2[seg]))
+        seg = int(self._dist.argmin())
+        dist = float(self._dist[seg])
         return self._result(seg, int(self._seg_cell[seg]) if dist <= self.off_map_m else OFF_MAP)
 
     def match(self, x_m: float, y_m: float) -> MatchResult:
         """The cell at ``(x_m, y_m)``, sticking to the previous one within the hysteresis margin."""
         self._distances(x_m, y_m)
-        d2 = self._d2
-        seg = int(d2.argmin())
-        best = math.sqrt(float(d2[seg]))
+        dist = self._dist
+        seg = int(dist.argmin())
+        best = float(dist[seg])
         cur = self._cell
         if cur == OFF_MAP:
             if best > self.off_map_m - self.hysteresis_m:
@@ -144,8 +136,8 @@ class MapMatcher:
         cell = int(self._seg_cell[seg])
         if cur not in (OFF_MAP, cell):
             segs = self._cell_segs[cur]
-            k = int(segs[d2[segs].argmin()])
-            if math.sqrt(float(d2[k])) <= best + self.hysteresis_m:
+            k = int(segs[dist[segs].argmin()])
+            if float(dist[k]) <= best + self.hysteresis_m:
                 return self._result(k, cur)
         self._cell = cell
         return self._result(seg, cell)

@@ -20,6 +20,8 @@ the loads remaining (from the dump count peers broadcast).
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
 from onboard.site import Site
@@ -73,23 +75,64 @@ def encode(
     return out.reshape(n, *lead, dim)
 
 
+class TruckObservation:
+    """One truck's observation built in place: the onboard form of :func:`encode`.
+
+    The same layout, written into one preallocated ``(obs_dim,)`` float32 buffer (pass
+    ``out`` to build straight into, say, the actor's bound input), so a decision costs a
+    handful of element writes instead of a batched encode. Equal to ``encode(...)[truck]``
+    element for element (tested on every shipped site).
+    """
+
+    __slots__ = ("_blocks", "buf", "n_cells", "target_loads")
+
+    def __init__(self, truck: int, n_trucks: int, n_cells: int, target_loads: int,
+                 out: np.ndarray | None = None) -> None:
+        if not 0 <= truck < n_trucks:
+            raise ValueError(f"truck: {truck} is not in 0..{n_trucks - 1}")
+        dim = obs_dim(n_cells, n_trucks)
+        if out is None:
+            out = np.zeros(dim, dtype=np.float32)
+        elif out.shape != (dim,) or out.dtype != np.float32:
+            raise ValueError(f"out: expected a ({dim},) float32 buffer, got {out.shape} {out.dtype}")
+        self.buf = out
+        self.n_cells = n_cells
+        self.target_loads = target_loads
+        width = n_cells + PER_TRUCK_EXTRA
+        # (source truck, block start) in the observer's order: itself, then i+1, i+2, ... (mod N)
+        self._blocks = tuple(((truck + j) % n_trucks, j * width) for j in range(n_trucks))
+
+    def build(self, cells: Sequence[int], loaded: Sequence[bool], in_service: Sequence[bool],
+              loads_remaining: int) -> np.ndarray:
+        """Write the observation for truck-id-ordered ``cells``/``loaded``/``in_service``; returns the buffer."""
+        buf, n_cells = self.buf, self.n_cells
+        buf.fill(0.0)
+        for src, base in self._blocks:
+            c = cells[src]
+            if not 0 <= c < n_cells:
+                raise ValueError(f"cells: truck {src} is in cell {c}, not in 0..{n_cells - 1}")
+            buf[base + c] = 1.0
+            buf[base + n_cells] = loaded[src]
+            buf[base + n_cells + 1] = in_service[src]
+        buf[-1] = loads_remaining / self.target_loads
+        return buf
+
+
 def encode_for_truck(
     truck: int,
-    cells: np.ndarray,
-    loaded: np.ndarray,
-    in_service: np.ndarray,
+    cells: Sequence[int],
+    loaded: Sequence[bool],
+    in_service: Sequence[bool],
     loads_remaining: int,
     site: Site,
 ) -> np.ndarray:
-    """One truck's observation ``(obs_dim,)``, as the onboard runtime builds it.
+    """One truck's observation ``(obs_dim,)`` (a new array), as the onboard runtime builds it.
 
-    ``cells``, ``loaded``, ``in_service``: ``(N,)`` in truck-id order.
+    ``cells``, ``loaded``, ``in_service``: ``(N,)`` in truck-id order. A caller deciding
+    repeatedly keeps a :class:`TruckObservation` instead.
     """
-    obs = encode(
-        np.asarray(cells), np.asarray(loaded), np.asarray(in_service),
-        np.asarray(loads_remaining), site.task.target_loads, site.graph.n_cells,
-    )
-    return obs[truck]
+    enc = TruckObservation(truck, site.n_trucks, site.graph.n_cells, site.task.target_loads)
+    return enc.build(cells, loaded, in_service, int(loads_remaining))
 
 
 def decode(obs: np.ndarray, n_cells: int, n_trucks: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:

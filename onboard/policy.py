@@ -63,6 +63,16 @@ class OnnxActor:
         self.obs_dim = dim
         n = outputs[0].shape[-1]
         self.n_actions = n if isinstance(n, int) else len(json.loads(self.metadata.get("action_names", "[]")))
+        # The one-observation path binds preallocated buffers once (onnxruntime IOBinding): a decision
+        # then costs one run on memory already in place, not the generic feed-dict call.
+        self._in = np.zeros((1, dim), dtype=np.float32)
+        self._out = np.zeros((1, self.n_actions), dtype=np.float32)
+        self._binding = self.session.io_binding()
+        self._binding.bind_cpu_input("obs", self._in)
+        self._binding.bind_output("probs", "cpu", 0, np.float32, self._out.shape, self._out.ctypes.data)
+        self.input = self._in[0]
+        """The bound input row: an observation built here (e.g. by
+        :class:`onboard.observation.TruckObservation`) is acted on without a copy."""
 
     def probs(self, obs: np.ndarray) -> np.ndarray:
         """Action probabilities: ``(obs_dim,) -> (n_actions,)`` or ``(B, obs_dim) -> (B, n_actions)``."""
@@ -76,10 +86,13 @@ class OnnxActor:
         return p[0] if single else p
 
     def act(self, obs: np.ndarray) -> int:
-        """The greedy action for one observation ``(obs_dim,)``."""
-        if np.ndim(obs) != 1:
-            raise PolicyError(f"obs: act takes one observation (obs_dim,), got shape {tuple(np.shape(obs))}")
-        return int(np.argmax(self.probs(obs)))
+        """The greedy action for one observation ``(obs_dim,)``, through the bound buffers."""
+        if obs is not self.input:
+            if np.shape(obs) != (self.obs_dim,):
+                raise PolicyError(f"obs: act takes one observation ({self.obs_dim},), got shape {tuple(np.shape(obs))}")
+            np.copyto(self.input, obs, casting="same_kind")
+        self.session.run_with_iobinding(self._binding)
+        return int(self._out.argmax())
 
     def actions(self, obs: np.ndarray) -> np.ndarray:
         """Greedy actions ``(B,)`` int64 for a batch ``(B, obs_dim)``."""

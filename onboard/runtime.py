@@ -14,7 +14,7 @@ When a decision is due (DESIGN.md: one per decision step, the time to cover one 
 nominal speed): on arriving at the target cell; every step while waiting (and while in service
 at the excavator or the fill area, which is a wait); and when a move has been vetoed for a whole
 step — the environment's "a blocked move is a wait", after which the truck decides again. The
-observation is :func:`onboard.observation.encode_for_truck` of its own decision cell and load
+observation is :class:`onboard.observation.TruckObservation` of its own decision cell and load
 belief (:mod:`onboard.task_belief`), its peers' broadcast cells and loads, and the loads
 remaining from everyone's broadcast ``delivered`` counts. Once no load remains the truck holds.
 A chosen move into a one-truck cell that a peer occupies waits (:mod:`onboard.capacity_hold`), and
@@ -62,9 +62,9 @@ from onboard.messages import (
     TruckState,
     period_s,
 )
-from onboard.observation import LAYOUT_VERSION, encode_for_truck, site_obs_dim
+from onboard.observation import LAYOUT_VERSION, TruckObservation, site_obs_dim
 from onboard.runtime_config import RuntimeConfig, add_arguments, config_from_args
-from onboard.runtime_stats import Samples, VetoLog, forbidden_modules_loaded, rss_mb
+from onboard.runtime_stats import Samples, VetoLog, forbidden_modules_loaded, rss_mb, settle_heap
 from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer
 from onboard.site import Site, load_site
 from onboard.task_belief import TaskBelief
@@ -82,7 +82,7 @@ class Actor(Protocol):
     def act(self, obs: np.ndarray) -> int: ...
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
 class TickResult:
     """What one control tick wants sent, and what it decided."""
 
@@ -123,7 +123,7 @@ class TruckRuntime:
         self.step_s = self.profile.step_s
         self._at_node_m = AT_NODE_UNITS * s
         start = site.node_index[site.starts[truck]]
-        self._start_cells = np.asarray([site.node_index[site.starts[p]] for p in range(site.n_trucks)], dtype=np.int64)
+        self._start_cells = [site.node_index[site.starts[p]] for p in range(site.n_trucks)]
         self._centres = [cell_centre_m(site, c) for c in range(site.graph.n_cells)]
         self.cell = start  # map-matched cell (OFF_MAP when off every flow line)
         self.move_from = self.move_to = start
@@ -145,9 +145,14 @@ class TruckRuntime:
         self._t_state = -math.inf
         self._t_arm = -math.inf
         self._state_period = period_s(TruckState)
-        self._cells = np.zeros(site.n_trucks, dtype=np.int64)
-        self._loaded = np.zeros(site.n_trucks, dtype=bool)
-        self._service = np.zeros(site.n_trucks, dtype=bool)
+        self._cells = [0] * site.n_trucks
+        self._loaded = [False] * site.n_trucks
+        self._service = [False] * site.n_trucks
+        # Built in place, straight into the actor's bound input where it has one (OnnxActor does).
+        bound = getattr(actor, "input", None)
+        fits = isinstance(bound, np.ndarray) and bound.shape == (site_obs_dim(site),) and bound.dtype == np.float32
+        self._obs = TruckObservation(truck, site.n_trucks, site.graph.n_cells, site.task.target_loads,
+                                     out=bound if fits else None)
         self._stop = DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=True)
 
     # ------------------------------------------------------------------ inputs
@@ -254,12 +259,13 @@ class TruckRuntime:
         event = self.task.on_decision(self.site, cell, math.hypot(x - cx, y - cy) <= self._at_node_m)
         remaining = self.site.task.target_loads - self.task.delivered
         cells, loaded, service = self._cells, self._loaded, self._service
-        cells[:] = self._start_cells  # a peer not heard from yet is where it starts
-        loaded[:] = False
-        service[:] = False
+        n_trucks = len(cells)
+        for i in range(n_trucks):
+            cells[i], loaded[i], service[i] = self._start_cells[i], False, False  # not heard yet: at its start
+        n_cells = self.site.graph.n_cells
         for p in peers:
             s = p.state
-            if 0 <= s.truck < cells.shape[0] and 0 <= s.cell < self.site.graph.n_cells:
+            if 0 <= s.truck < n_trucks and 0 <= s.cell < n_cells:
                 cells[s.truck], loaded[s.truck], service[s.truck] = s.cell, s.loaded, s.in_service
                 remaining -= s.delivered
         if remaining <= 0:
@@ -271,7 +277,7 @@ class TruckRuntime:
             self.move_from = self.move_to = cell
             return "done"
         cells[self.truck], loaded[self.truck], service[self.truck] = cell, self.task.loaded, self.task.in_service
-        obs = encode_for_truck(self.truck, cells, loaded, service, remaining, self.site)
+        obs = self._obs.build(cells, loaded, service, remaining)
         action = WAIT if self.task.in_service else int(self.actor.act(obs))
         self._hold_spot = None
         wanted = self.follower.target_of(cell, action) if action != WAIT else cell
@@ -420,6 +426,7 @@ class RuntimeLoop:
         next_tick = t_start
         next_summary = t_start + 1.0
         parent = os.getppid()
+        settle_heap()
         try:
             while not self._stop:
                 now = time.monotonic()

@@ -6,6 +6,7 @@ the tests read one summary format (:meth:`RuntimeStats.as_dict`).
 
 from __future__ import annotations
 
+import gc
 import sys
 from collections import deque
 from collections.abc import Iterable
@@ -20,6 +21,15 @@ def forbidden_modules_loaded(modules: Iterable[str] | None = None) -> list[str]:
     """Top-level packages of :data:`FORBIDDEN_PACKAGES` present in ``sys.modules``."""
     names = sys.modules if modules is None else modules
     return sorted({m.split(".")[0] for m in names if m.split(".")[0] in FORBIDDEN_PACKAGES})
+
+
+def settle_heap() -> None:
+    """Collect once, then move every object alive after start-up out of the collector's sight
+    (``gc.freeze``): the site, the filters and the model are never garbage, and a full
+    collection that walked them would be a pause in the 50 Hz loop. Short-lived objects of
+    each tick are still collected as usual."""
+    gc.collect()
+    gc.freeze()
 
 
 def rss_mb() -> tuple[float, float]:

@@ -69,7 +69,7 @@ class SafetyConfig:
     """Below this speed a peer with no move in progress counts as stopped."""
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
 class OwnState:
     """What the layer needs to know about its own truck at ``now``."""
 
@@ -89,7 +89,7 @@ class OwnState:
         return cls(x, y, h, pose.position_sigma(), pose.fix_age(now), cell, move_from, move_to)
 
 
-@dataclass(frozen=True, slots=True)
+@dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
 class SafetyDecision:
     command: DriveCommand  # what goes to the firmware
     reasons: tuple[Veto, ...] = field(default=())  # every active veto, in Veto order

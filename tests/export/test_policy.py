@@ -43,6 +43,23 @@ def test_probs_act_and_actions_shapes(bundle: Path) -> None:
         actor.act(obs)
 
 
+def test_bound_one_observation_path_matches_the_generic_run(bundle: Path) -> None:
+    """act() runs on IOBinding buffers; it must see every new observation, copied in or built in place."""
+    actor = OnnxActor(bundle / "truck_0.onnx")
+    d = site_obs_dim(SITE)
+    obs = np.random.default_rng(1).random((2000, d)).astype(np.float32)
+    obs[::2] = (obs[::2] > 0.9).astype(np.float32)  # one-hot-like rows too, as the encoder writes
+    want = actor.probs(obs).argmax(-1)
+    assert len(set(want.tolist())) > 1  # the check below could not tell a stuck output from a right one
+    assert [actor.act(o) for o in obs] == want.tolist()
+    got = []
+    for o in obs:
+        actor.input[:] = o  # built in the bound row itself: no copy on act
+        got.append(actor.act(actor.input))
+    assert got == want.tolist()
+    assert actor.act(obs[3].astype(np.float64)) == want[3]
+
+
 def test_actor_checks_metadata_and_refuses_a_broken_model(bundle: Path, tmp_path: Path) -> None:
     OnnxActor(bundle / "truck_1.onnx", expect={"truck_id": "1", "site_sha256": SITE.sha256})
     with pytest.raises(PolicyError, match="metadata truck_id is '1', expected '0'"):

@@ -48,6 +48,37 @@ def test_importing_the_runtime_loads_none_of_the_other_packages() -> None:
     assert "onnxruntime" in loaded  # and it did load what it needs
 
 
+LAZY_FILTERPY = """
+import json, sys
+import numpy as np
+import onboard.runtime
+held = sorted(m for m in ("scipy.stats", "scipy.ndimage") if m in sys.modules)
+from filterpy.kalman import KalmanFilter
+kf = KalmanFilter(dim_x=2, dim_z=1)
+kf.x = np.array([[0.1], [0.0]]); kf.H = np.array([[1.0, 0.0]]); kf.R *= 0.5
+kf.predict(); kf.update(np.array([[0.7]]))
+import filterpy.discrete_bayes as db
+print(json.dumps({"held": held, "ll": kf.log_likelihood, "stats_now": "scipy.stats" in sys.modules,
+                  "normalize": db.normalize(np.array([1.0, 3.0])).tolist()}))
+"""
+
+
+def test_filterpy_loads_without_scipy_stats_and_stays_whole() -> None:
+    """The runtime keeps scipy.stats and scipy.ndimage out (onboard.filterpy_lazy), yet filterpy's
+    every function still works: the stand-ins load the real modules on first use."""
+    proc = run_python(["-c", LAZY_FILTERPY])
+    assert proc.returncode == 0, proc.stderr
+    got = json.loads(proc.stdout)
+    assert got["held"] == []
+    assert got["stats_now"]  # log_likelihood needed it, and loaded it
+    assert got["normalize"] == [0.25, 0.75]
+    # the same filter with filterpy imported the ordinary way gives the same log-likelihood
+    plain = run_python(["-c", LAZY_FILTERPY.replace("import onboard.runtime", "import filterpy")])
+    assert plain.returncode == 0, plain.stderr
+    assert got["ll"] == json.loads(plain.stdout)["ll"]
+    assert json.loads(plain.stdout)["held"] == ["scipy.ndimage", "scipy.stats"]  # what is being avoided
+
+
 @pytest.fixture(scope="module")
 def root(greedy_bundle: tuple[Path, Path, Path], tmp_path_factory: pytest.TempPathFactory) -> Path:
     bundle, _, pub = greedy_bundle

@@ -1,11 +1,11 @@
 """The onboard runtime's budgets, measured: decision latency, loop jitter, memory; the decoders under fuzz.
 
-* **Decision latency** — in process, on the real code path: a position fix into the pose filter
-  (EKF predict + gated update), then one :meth:`TruckRuntime.tick` that takes a decision
-  (map-matching, the observation from :func:`onboard.observation.encode_for_truck`, the ONNX
-  actor on one thread, the capacity hold, pure pursuit, the safety check). The actor is exported
-  by the real export tool from a randomly initialised actor of the default training width, so
-  the model is the size a trained one has. Timed with ``perf_counter`` per decision.
+* **Decision latency** — :mod:`tools.bench.decision_latency`, in a fresh interpreter holding only
+  the onboard runtime, on the real code path: a position fix into the pose filter, then one
+  :meth:`TruckRuntime.tick` that takes a decision (map-matching, peers, the observation built in
+  place, the ONNX actor on one thread, the capacity hold, pure pursuit, the safety check). The
+  actor is exported by the real export tool from a randomly initialised actor of the default
+  training width, so the model is the size a trained one has. Timed with ``perf_counter``.
 * **Loop jitter and memory** — from real runtime processes: a SIL (world + one runtime process
   per truck) left running for ``jitter_seconds`` after start-up; each runtime records how late
   every 50 Hz tick woke against its monotonic schedule, and its resident set size.
@@ -21,20 +21,20 @@ import json
 import math
 import os
 import platform
+import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from onboard.actions import n_actions
-from onboard.drive_profile import DriveProfile
-from onboard.messages import FirmwareStatus, PositionFix, TruckState
-from onboard.observation import encode_for_truck, site_obs_dim
-from onboard.site import Site, load_site
-from onboard.task_belief import TaskBelief
+from onboard.errors import CoophaulError
+from onboard.observation import site_obs_dim
+from onboard.site import load_site
+
+REPO = Path(__file__).resolve().parents[2]
 
 Progress = Callable[[str], None]
 
@@ -63,69 +63,16 @@ def random_bundle(work: Path, site_name: str = "default", hidden: int = 64, seed
     return work / "bundle", pub
 
 
-def _percentiles(us: np.ndarray) -> dict[str, float]:
-    p50, p99, p999 = np.percentile(us, [50, 99, 99.9])
-    return {"p50": round(float(p50), 1), "p99": round(float(p99), 1), "p99.9": round(float(p999), 1),
-            "max": round(float(us.max()), 1), "n": int(us.size)}
-
-
-def decision_latency(site: Site, model: Path, decisions: int = 10_000, seed: int = 0) -> dict[str, Any]:
-    """Per-decision wall time (µs) of fix update + a deciding tick, over ``decisions`` decisions."""
-    from onboard.policy import OnnxActor
-    from onboard.runtime import TruckRuntime
-
-    actor = OnnxActor(model)
-    core = TruckRuntime(site, 0, actor, DriveProfile(site, speedup=8.0))
-    rng = np.random.default_rng(seed)
-    g = site.graph
-    xy = g.cell_xy * site.scale_m
-    # a walk over the map's cells, the peer somewhere else, so decisions see varied observations
-    walk = rng.integers(0, g.n_cells, size=decisions + 64)
-    t = 100.0
-    for _ in range(20):  # bring it up: firmware armed, pose fixed, peer heard
-        t += 0.02
-        core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
-        core.on_message(PositionFix(0, float(xy[walk[0], 0]), float(xy[walk[0], 1]), 0.03), t)
-        core.on_message(TruckState(1, float(xy[walk[1], 0]), float(xy[walk[1], 1]), 0.0, 0.0, int(walk[1]), False,
-                                   False, 0, 0), t)
-        core.tick(t)
-    out = np.empty(decisions)
-    skipped = 0  # a tick whose fix map-matched off the map: timed, but it took no decision
-    parts = {"fix_update": [], "encode": [], "actor": []}
-    obs_cells = np.zeros(site.n_trucks, dtype=np.int64)
-    loaded = np.zeros(site.n_trucks, dtype=bool)
-    service = np.zeros(site.n_trucks, dtype=bool)
-    for i in range(decisions):
-        c, pc = int(walk[i + 2]), int(walk[i + 3])
-        t += 0.02
-        # the truck "is" at cell c (fix and map-match agree), so each decision is taken somewhere new
-        core.pose.reset(t - 0.001, float(xy[c, 0]), float(xy[c, 1]), 0.0, sigma_xy_m=0.02, sigma_heading_rad=0.05)
-        core.matcher.reset(c)
-        core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
-        core.on_message(TruckState(1, float(xy[pc, 0]), float(xy[pc, 1]), 0.0, 0.0, pc, bool(i & 1), False, 0, 0), t)
-        fix = PositionFix(0, float(xy[c, 0]) + 0.01, float(xy[c, 1]), 0.03)
-        core.task = TaskBelief()  # teleporting would otherwise "deliver" loads and end the task
-        core.force_decision()
-        t0 = time.perf_counter()
-        core.on_message(fix, t)
-        decided = core.tick(t).decided
-        out[i] = (time.perf_counter() - t0) * 1e6
-        skipped += not decided
-        if i % 10 == 0:  # the pieces on their own, for where the time goes
-            obs_cells[:] = (c, pc)
-            loaded[1] = bool(i & 1)
-            t1 = time.perf_counter()
-            obs = encode_for_truck(0, obs_cells, loaded, service, 5, site)
-            t2 = time.perf_counter()
-            actor.act(obs)
-            t3 = time.perf_counter()
-            core.pose.on_fix(fix, t + 0.001)
-            t4 = time.perf_counter()
-            parts["encode"].append((t2 - t1) * 1e6)
-            parts["actor"].append((t3 - t2) * 1e6)
-            parts["fix_update"].append((t4 - t3) * 1e6)
-    return {**_percentiles(out), "ticks_without_a_decision": skipped,
-            "parts_p50_us": {k: round(float(np.median(v)), 1) for k, v in parts.items()}}
+def decision_latency(site: str, model: Path, decisions: int = 10_000, seed: int = 0) -> dict[str, Any]:
+    """Time ``decisions`` decisions in a fresh interpreter that loads only the onboard runtime
+    (:mod:`tools.bench.decision_latency`); returns its JSON."""
+    cmd = [sys.executable, "-m", "tools.bench.decision_latency", "--model", str(model), "--site", site,
+           "--decisions", str(decisions), "--seed", str(seed)]
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, check=False)
+    if done.returncode != 0:
+        last = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        raise CoophaulError(f"decision-latency process failed (exit {done.returncode}): {last}")
+    return json.loads(done.stdout)
 
 
 def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Progress) -> dict[str, Any]:
@@ -163,13 +110,13 @@ def fuzz(cases: int = 100_000, bundle_cases: int = 10_000, seed: int = 0) -> dic
 def run(site: str = "default", decisions: int = 10_000, jitter_seconds: float = 30.0, link: str = "mavlink",
         with_fuzz: bool = False, progress: Progress | None = None) -> dict[str, Any]:
     say = progress or (lambda _m: None)
-    s = load_site(site)
+    load_site(site)  # a bad site name fails here, in one line, before any work
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="coophaul-bench-") as tmp:
         say("exporting a random-weight actor")
         bundle, pub = random_bundle(Path(tmp), site)
         say(f"timing {decisions} decisions")
-        latency = decision_latency(s, bundle / "truck_0.onnx", decisions)
+        latency = decision_latency(site, bundle / "truck_0.onnx", decisions)
         jitter = loop_jitter(bundle, pub, jitter_seconds, link, say)
     result: dict[str, Any] = {
         "decision_us": latency,
