@@ -297,24 +297,28 @@ def verify_bundle(
     truck: int,
     site_sha256: str,
     layout_version: int = LAYOUT_VERSION,
+    *,
+    shape: tuple[int, int] | None = None,
 ) -> BundleInfo:
     """Check everything a truck must know before it runs a bundle; any doubt is a :class:`BundleError`.
 
     Order: signature over the raw manifest bytes, then the manifest's structure, then what it is
-    for (truck, site, observation layout), then the directory holds exactly the listed files with
-    the listed sizes and hashes.
+    for (truck, site, observation layout and, given ``shape`` = the site's ``(obs_dim, n_actions)``,
+    the actors' sizes), then the directory holds exactly the listed files with the listed sizes and
+    hashes.
     """
     path = Path(path)
     key = load_public_key(public_key)
     try:
-        return _verify(path, key, truck, site_sha256, layout_version)
+        return _verify(path, key, truck, site_sha256, layout_version, shape)
     except BundleError as exc:
         raise BundleError(f"{path}: {exc}") from None
     except OSError as exc:  # a file vanished or turned unreadable under us: still a refusal
         raise BundleError(f"{path}: cannot read bundle ({exc.strerror or type(exc).__name__})") from None
 
 
-def _verify(path: Path, key: Ed25519PublicKey, truck: int, site_sha256: str, layout_version: int) -> BundleInfo:
+def _verify(path: Path, key: Ed25519PublicKey, truck: int, site_sha256: str, layout_version: int,
+            shape: tuple[int, int] | None = None) -> BundleInfo:
     if not path.is_dir():
         raise BundleError("not a bundle directory")
     data = _read_small(path / MANIFEST, MAX_MANIFEST_BYTES, "not a bundle", "bundle")
@@ -332,6 +336,9 @@ def _verify(path: Path, key: Ed25519PublicKey, truck: int, site_sha256: str, lay
     if m["site_sha256"] != site_sha256:
         raise BundleError(f"bundle is for site {_short(m['site'])} (sha256 {m['site_sha256'][:12]}), "
                           f"this truck's site has sha256 {str(site_sha256)[:12]}")
+    if shape is not None and (m["obs_dim"], m["n_actions"]) != tuple(shape):
+        raise BundleError(f"bundle's actors take {m['obs_dim']!r} observation features and choose among "
+                          f"{m['n_actions']!r} actions; this site's take {shape[0]} and {shape[1]}")
     if str(truck) not in m["models"]:
         raise BundleError(f"no model for truck {truck} (the bundle holds trucks 0..{m['trucks'] - 1})")
     _check_files(path, m["files"])

@@ -7,11 +7,14 @@ between, and each one's safety layer would then veto the other for good. So the 
 (waits) a move into a cell that holds one truck while a peer is in it — unless that peer is leaving
 it away from us, which we may follow — or while a peer with a lower id is entering it too (the
 single-lane tie-break of :mod:`onboard.safety`). The policy decides again next step, as after any
-blocked move.
+blocked move. The check is made when the move is chosen and again at every tick until the truck is
+in the cell: a peer that arrives in it meanwhile (it decided earlier, or its broadcast was late) and is
+not leaving away from us turns our move into that wait, before the two meet nose to nose.
 
-A truck that waits at a junction for such a cell stands a little further back from it
-(:func:`hold_spot`): the occupant leaves past the junction, often swinging its nose across the
-spot the waiting truck arrived on (it backed in from there).
+A truck that waits at a junction for such a cell drives to a waiting spot (:func:`hold_spot`,
+:func:`approach`): the start of its own move's lane, a little further back. Not where it happened to
+stop: that is often the spot where the occupant, leaving, will arrive (the waiting truck backed out
+of the cell along the same lane), and two trucks would then stand nose to nose for good.
 """
 
 from __future__ import annotations
@@ -21,7 +24,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from onboard.control import FollowerConfig, PathFollower, cell_centre_m
+from onboard.control import FollowerConfig, PathFollower, TruckGeometry
 from onboard.estimation import PeerEstimate
 from onboard.messages import DriveCommand
 from onboard.site import Site
@@ -42,48 +45,71 @@ def _away(site: Site, target: int, p_to: int, cell: int) -> bool:
     return float(np.dot(xy[p_to] - xy[target], xy[target] - xy[cell])) > 0.0
 
 
-def held(site: Site, truck: int, cell: int, target: int, peers: Sequence[PeerEstimate]) -> bool:
-    """Whether truck ``truck``'s move ``cell -> target`` must wait for a one-truck cell to clear."""
-    cap = site.graph.capacity
-    if target == cell or cap[target] != 1:
+def occupied(site: Site, cell: int, target: int, peers: Sequence[PeerEstimate]) -> bool:
+    """Whether a fresh peer is in one-truck cell ``target`` and not leaving it away from a truck coming
+    from ``cell``."""
+    if target == cell or site.graph.capacity[target] != 1:
         return False
     n_cells = site.graph.n_cells
     for p in peers:
         s = p.state
-        if p.stale or not 0 <= s.cell < n_cells:
+        if p.stale or s.cell != target or not 0 <= s.cell < n_cells:
             continue
         p_to = peer_target(site, s.cell, s.action)
-        if s.cell == target:
-            leaving_ahead = p_to not in (target, cell) and _away(site, target, p_to, cell)
-            if not leaving_ahead:  # it stays, or comes our way: wait until it is out
-                return True
-        elif p_to == target and s.truck < truck:
+        leaving_ahead = p_to not in (target, cell) and _away(site, target, p_to, cell)
+        if not leaving_ahead:  # it stays, or comes our way: wait until it is out
             return True
     return False
 
 
-def hold_spot(site: Site, follower: PathFollower, cell: int, target: int) -> tuple[float, float, float] | None:
-    """Where to wait at junction ``cell`` for ``target``: ``(tx, ty, r)`` — at least ``r`` from ``target``'s
-    centre ``(tx, ty)``, ``HOLD_BACK_UNITS`` further than this move's keep-right spot. None off a junction."""
+def held(site: Site, truck: int, cell: int, target: int, peers: Sequence[PeerEstimate]) -> bool:
+    """Whether truck ``truck``'s move ``cell -> target`` must wait for a one-truck cell to clear: it is
+    :func:`occupied`, or a peer with a lower id is entering it too."""
+    if target == cell or site.graph.capacity[target] != 1:
+        return False
+    if occupied(site, cell, target, peers):
+        return True
+    n_cells = site.graph.n_cells
+    for p in peers:
+        s = p.state
+        if p.stale or not 0 <= s.cell < n_cells or s.cell == target:
+            continue
+        if s.truck < truck and peer_target(site, s.cell, s.action) == target:
+            return True
+    return False
+
+
+def hold_spot(site: Site, follower: PathFollower, cell: int, target: int) -> tuple[float, float] | None:
+    """Where to wait at junction ``cell`` for ``target``: the keep-right start of the move ``cell -> target``,
+    ``HOLD_BACK_UNITS`` further back along it — the lane of that move, clear of the spots where trucks
+    leaving ``target`` (or passing through) arrive. None off a junction (a one-truck cell: stay put)."""
     if site.graph.capacity[cell] <= 1:
         return None
-    (ax, ay), _ = follower.segment_endpoints(cell, target)
-    tx, ty = cell_centre_m(site, target)
-    return tx, ty, math.hypot(ax - tx, ay - ty) + HOLD_BACK_UNITS * site.scale_m
+    (ax, ay), (bx, by) = follower.segment_endpoints(cell, target)
+    length = math.hypot(bx - ax, by - ay)
+    if length == 0.0:
+        return None
+    back = HOLD_BACK_UNITS * site.scale_m / length
+    return ax - (bx - ax) * back, ay - (by - ay) * back
 
 
-def creep(truck: int, x: float, y: float, h: float, spot: tuple[float, float, float],
-          config: FollowerConfig) -> DriveCommand:
-    """Straight forward or back along the heading, slowly, until ``spot``'s distance from its centre."""
-    tx, ty, r = spot
-    dx, dy = x - tx, y - ty
+def approach(truck: int, x: float, y: float, h: float, spot: tuple[float, float], config: FollowerConfig,
+             geometry: TruckGeometry) -> DriveCommand:
+    """Slowly to ``spot`` (forward if it lies ahead, else in reverse), steering by pure pursuit onto it;
+    stands once within ``arrive_tol_m``."""
+    tx, ty = spot
+    dx, dy = tx - x, ty - y
     dist = math.hypot(dx, dy)
-    short = r - dist
-    if short <= config.stop_tol_m or dist == 0.0:
+    if dist <= config.arrive_tol_m:
         return DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=True)
-    gain = (math.cos(h) * dx + math.sin(h) * dy) / dist  # how much driving forward opens the distance
-    if abs(gain) < 0.3:  # sideways to it: a car cannot back off that way
-        return DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=True)
-    v = min(0.5 * config.nominal_speed_mps, math.sqrt(2.0 * config.approach_decel_mps2 * short / abs(gain)))
-    return DriveCommand(truck=truck, speed_mps=math.copysign(max(v, config.min_speed_mps), gain), steer_rad=0.0,
-                        enable=True)
+    ahead = math.cos(h) * dx + math.sin(h) * dy >= 0.0
+    hh = h if ahead else h + math.pi  # the direction the truck's motion points
+    alpha = math.atan2(dy, dx) - hh
+    alpha = math.atan2(math.sin(alpha), math.cos(alpha))
+    steer = math.atan2(2.0 * geometry.wheelbase_m * math.sin(alpha), max(dist, 1e-6))
+    if not ahead:
+        steer = -steer
+    steer = min(max(steer, -geometry.max_steer_rad), geometry.max_steer_rad)
+    v = min(0.5 * config.nominal_speed_mps, math.sqrt(2.0 * config.approach_decel_mps2 * dist))
+    v = max(v, config.min_speed_mps) * max(config.misalign_speed_floor, abs(math.cos(alpha)))
+    return DriveCommand(truck=truck, speed_mps=v if ahead else -v, steer_rad=steer, enable=True)

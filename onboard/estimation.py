@@ -188,6 +188,7 @@ class PoseFilter:
         self.consecutive_rejections = 0
         self.reinitialisations = 0
         self.last_mahalanobis_sq = 0.0
+        self.dead_reckoned_m = 0.0  # distance driven (odometry) since the last accepted fix
         self._t = 0.0  # time of the current estimate
         self._t_fix = -math.inf  # time of the last accepted fix
         self._t_odo = -math.inf
@@ -311,6 +312,7 @@ class PoseFilter:
             Q[2, 2] = sw2 * gwh * gwh + c.q_heading_rad2ps * dt
             Q[3, 3] = sv2
         self.ekf.predict(u=(self._odo_speed, self._odo_yaw_rate, dt, coast))
+        self.dead_reckoned_m += abs(x[3, 0] if coast else self._odo_speed) * dt
         self._t = now
 
     def on_fix(self, fix: PositionFix, now: float) -> bool:
@@ -343,6 +345,7 @@ class PoseFilter:
         return True
 
     def _accept(self, now: float) -> None:
+        self.dead_reckoned_m = 0.0
         self.accepted_fixes += 1
         self.consecutive_rejections = 0
         self._t_fix = now

@@ -39,14 +39,14 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Protocol
 
 import numpy as np
 
 from onboard.actions import WAIT, n_actions
-from onboard.capacity_hold import creep, held, hold_spot
+from onboard.capacity_hold import approach, held, hold_spot, occupied
 from onboard.control import cell_centre_m
 from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
@@ -73,6 +73,7 @@ from onboard.task_belief import TaskBelief
 OFF_MAP_UNITS = 0.8  # a truck keeping right at a junction stands 0.4 units off the line, plus estimate noise
 AT_NODE_UNITS = 0.3  # "standing at the node": close enough for the excavator to load it
 STUCK_STEPS = 6.0  # a move that has not arrived after this many steps is re-decided from where the truck is
+HOLD_MAX_OFF_LINE_UNITS = 0.7  # a truck drives to its waiting spot only while this close to a flow line
 ARM_PERIOD_S = period_s(ArmCommand)
 
 
@@ -118,6 +119,9 @@ class TruckRuntime:
         self.peers = PeerTracker(truck)
         self.matcher = MapMatcher(site, off_map_m=OFF_MAP_UNITS * s)
         self.follower = self.profile.make_follower(truck)
+        safety_config = safety_config or SafetyConfig()
+        if safety_config.brake_mps2 is None:  # brake as this truck brakes (its drive profile)
+            safety_config = replace(safety_config, brake_mps2=self.profile.geometry.max_brake_mps2)
         self.safety = SafetyLayer(site, truck, safety_config, expected_peers)
         self.task = TaskBelief()
         self.step_s = self.profile.step_s
@@ -130,7 +134,9 @@ class TruckRuntime:
         self.action = WAIT
         self.decisions = 0
         self.holds = 0  # decisions whose move waited for a one-truck cell to clear
-        self._hold_spot: tuple[float, float, float] | None = None
+        self.aborted_moves = 0  # of those, moves stopped on the way because a peer got into the cell first
+        self._hold_limit_m = HOLD_MAX_OFF_LINE_UNITS * site.scale_m
+        self._hold_spot: tuple[float, float] | None = None
         self.decisions_at_done: int | None = None
         self.task_done = False
         self.operating = False  # the safety layer has passed a command once: decisions may start
@@ -190,7 +196,8 @@ class TruckRuntime:
         pose = self.pose
         pose.predict(now)
         x, y, h, _ = pose.pose
-        self.cell = self.matcher.match(x, y).cell
+        match = self.matcher.match(x, y)
+        self.cell = match.cell
         peers = self.peers.estimates(now)
         arm = self._arm_command(now)
 
@@ -203,11 +210,14 @@ class TruckRuntime:
                 self.decision_us.add((time.perf_counter() - t0) * 1e6)
                 decided = True
 
+        if self.operating and not self.task_done and not self.follower.waiting:
+            self._recheck_hold(h, peers)
         moving = self.operating and not self.task_done and not self.follower.waiting
         if moving:
             proposed = self.follower.command(x, y, h)
-        elif self._hold_spot is not None and self.operating and not self.task_done:
-            proposed = creep(self.truck, x, y, h, self._hold_spot, self.follower.config)
+        elif (self._hold_spot is not None and self.operating and not self.task_done
+              and match.distance_m <= self._hold_limit_m):  # going to wait must not take it off the road
+            proposed = approach(self.truck, x, y, h, self._hold_spot, self.follower.config, self.follower.geometry)
         else:
             proposed = self._stop
         own = OwnState.from_filter(pose, now, self.cell, self.move_from, self.move_to)
@@ -220,6 +230,18 @@ class TruckRuntime:
         else:
             self._blocked_since = None
         return TickResult(decision.command, decision, arm, self._state_due(now, x, y, h), decided, event)
+
+    def _recheck_hold(self, h: float, peers: list[PeerEstimate]) -> None:
+        """Mid-move into a one-truck cell, before entering it: if a peer is now in it (and not leaving away
+        from us), the move becomes the wait it would have been (:mod:`onboard.capacity_hold`)."""
+        frm, to = self.move_from, self.move_to
+        if self.cell == to or not occupied(self.site, frm, to, peers):
+            return
+        self.holds += 1
+        self.aborted_moves += 1
+        self._hold_spot = hold_spot(self.site, self.follower, frm, to)
+        self.follower.set_action(frm, WAIT, h)
+        self.action, self.move_to = WAIT, frm
 
     def _arm_command(self, now: float) -> ArmCommand | None:
         """Ask the firmware to arm (1 Hz) until it first reports armed; enable our own gate once it has.
@@ -324,7 +346,8 @@ def load_actor(root: Path, pub: Path, truck: int, site: Site) -> tuple[Any, str]
     current = root / "current"
     if not current.exists():
         raise BundleError(f"{root}: no bundle installed ({current} missing; install one with `coophaul flash`)")
-    info = verify_bundle(current, pub, truck, site.sha256, LAYOUT_VERSION)
+    info = verify_bundle(current, pub, truck, site.sha256, LAYOUT_VERSION,
+                         shape=(site_obs_dim(site), n_actions(site)))
     actor = OnnxActor(info.model, expect={
         "truck_id": str(truck), "site_sha256": site.sha256, "observation_layout_version": str(LAYOUT_VERSION),
     })
@@ -522,6 +545,8 @@ class RuntimeLoop:
             "operating": core.operating,
             "decisions": core.decisions,
             "decisions_at_done": core.decisions_at_done,
+            "holds": core.holds,
+            "aborted_moves": core.aborted_moves,
             "task_done": core.task_done,
             "delivered": core.task.delivered,
             "loaded": core.task.loaded,

@@ -8,6 +8,13 @@ active :class:`Veto` — all of them, not the first, so a monitor shows the whol
 picture. The layer resumes by itself as soon as nothing vetoes, except for an
 e-stop, which stays latched until each source that engaged it releases it.
 
+Minimum separation is judged ahead of time: on the distance less the position
+uncertainty (k sigma), less what the gap will shrink by before our brakes have
+stopped us — both trucks' closing speeds over the reaction time, plus our own
+braking distance at our closing speed. Inside it, only a move that opens the gap
+may go on. Own position is stale when the filter is unsure, when no fix has been
+accepted lately, or when the truck has driven too far on odometry alone.
+
 Everything is a function of its inputs and ``now``: no clock is read here, so
 the runtime, the simulator and the tests see the same decisions.
 
@@ -33,6 +40,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from onboard.control import TruckGeometry
 from onboard.estimation import PeerEstimate, PoseFilter
 from onboard.messages import DriveCommand, EStop, FirmwareStatus, PositionFix, stale_after_s
 from onboard.site import Site
@@ -44,7 +52,7 @@ class Veto(StrEnum):
     NOT_ARMED = "not_armed"  # controls not enabled, or the firmware reports itself disarmed
     ESTOP = "estop"  # a latched e-stop, or the firmware reports its own
     FIRMWARE_TIMEOUT = "firmware_timeout"  # no fresh FirmwareStatus heartbeat
-    OWN_POSITION_STALE = "own_position_stale"  # filter not confident, or no recent fix
+    OWN_POSITION_STALE = "own_position_stale"  # filter not confident, no recent fix, or driven too far without
     OFF_MAP = "off_map"  # map-matching puts the truck off every flow line
     PEER_STALE = "peer_stale"  # an expected peer never heard from or not heard from lately
     MIN_SEPARATION = "min_separation"  # a peer too close and we are not moving away
@@ -63,10 +71,20 @@ class SafetyConfig:
     """Own position 1-sigma (worst axis) above which we do not drive."""
     max_fix_age_s: float = stale_after_s(PositionFix)
     """Without an accepted fix for this long, own position is stale however small its sigma."""
+    max_dead_reckoning_m: float = 0.6
+    """Nor may the truck drive farther than this on odometry alone since its last accepted fix: the
+    time limit alone lets a fast truck (or a sped-up simulation) cover metres on an estimate that the
+    fixes no longer confirm. Two fix periods at 3 m/s; at the RC truck's 0.5 m/s the time limit binds."""
     firmware_timeout_s: float = stale_after_s(FirmwareStatus)
     """A FirmwareStatus older than this is a lost heartbeat."""
     lane_speed_eps_mps: float = 0.05
     """Below this speed a peer with no move in progress counts as stopped."""
+    reaction_s: float = 0.04
+    """From a veto to the brakes acting: two 50 Hz control periods. The separation is judged on where
+    the trucks will be when our brakes bite, not where they are now."""
+    brake_mps2: float | None = None
+    """Our braking deceleration, for the stopping distance; None: the truck's own limit (the runtime
+    fills in its drive profile's ``max_brake_mps2``), else the RC truck's default."""
 
 
 @dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
@@ -81,12 +99,15 @@ class OwnState:
     cell: int  # map-matched cell, -1 (OFF_MAP) when off the map
     move_from: int  # the cell the current action was taken in
     move_to: int  # the cell it leads to (== move_from for a wait)
+    speed_mps: float = 0.0  # signed, forward positive (the filter's estimate)
+    dead_reckoned_m: float = 0.0  # driven on odometry alone since the last accepted fix
 
     @classmethod
     def from_filter(cls, pose: PoseFilter, now: float, cell: int, move_from: int, move_to: int) -> OwnState:
         """The runtime's usual source: the pose filter (predicted to ``now``) and the current move."""
-        x, y, h, _ = pose.pose
-        return cls(x, y, h, pose.position_sigma(), pose.fix_age(now), cell, move_from, move_to)
+        x, y, h, v = pose.pose
+        return cls(x, y, h, pose.position_sigma(), pose.fix_age(now), cell, move_from, move_to, v,
+                   pose.dead_reckoned_m)
 
 
 @dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
@@ -137,6 +158,8 @@ class SafetyLayer:
             n = math.hypot(bx - ax, by - ay)
             self._edge_dir.append(((bx - ax) / n, (by - ay) / n))
         self._brake = DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=False)
+        brake = self.config.brake_mps2
+        self._brake_mps2 = TruckGeometry().max_brake_mps2 if brake is None else brake
         self.armed = False
         self._estop_sources: set[int] = set()
         self._fw: FirmwareStatus | None = None
@@ -179,7 +202,8 @@ class SafetyLayer:
             reasons.append(Veto.ESTOP)
         if fw is None or now - self._fw_time > c.firmware_timeout_s:
             reasons.append(Veto.FIRMWARE_TIMEOUT)
-        if not own.position_sigma_m <= c.max_position_sigma_m or not own.fix_age_s <= c.max_fix_age_s:
+        if (not own.position_sigma_m <= c.max_position_sigma_m or not own.fix_age_s <= c.max_fix_age_s
+                or not own.dead_reckoned_m <= c.max_dead_reckoning_m):
             reasons.append(Veto.OWN_POSITION_STALE)
         if own.cell < 0:
             reasons.append(Veto.OFF_MAP)
@@ -196,14 +220,26 @@ class SafetyLayer:
         return SafetyDecision(proposed)
 
     def _too_close(self, own: OwnState, peer: PeerEstimate, proposed: DriveCommand) -> bool:
+        """Whether ``peer`` is, or will be by the time our brakes have stopped us, inside the minimum
+        separation — and ``proposed`` does not open the gap."""
         c = self.config
         rx, ry = own.x_m - peer.x_m, own.y_m - peer.y_m
+        d = math.hypot(rx, ry)
         margin = c.separation_sigma_k * math.hypot(own.position_sigma_m, peer.position_sigma_m)
-        if math.hypot(rx, ry) - margin >= c.min_separation_m:
+        ch, sh = math.cos(own.heading_rad), math.sin(own.heading_rad)
+        if d > 0.0:
+            ux, uy = rx / d, ry / d  # from the peer towards us
+            ours = max(0.0, -own.speed_mps * (ch * ux + sh * uy))  # how fast we close the gap now
+            theirs = max(0.0, peer.vx_mps * ux + peer.vy_mps * uy)  # how fast the peer does
+            # our reaction and braking distance, and the peer's travel meanwhile (its own layer brakes it)
+            closing = (ours + theirs) * c.reaction_s + ours * ours / (2.0 * self._brake_mps2)
+        else:
+            closing = 0.0
+        if d - margin - closing >= c.min_separation_m:
             return False
         # Too close: only a move that opens the gap may go on, else two close trucks lock up.
         v = proposed.speed_mps if proposed.enable else 0.0
-        away = v * (math.cos(own.heading_rad) * rx + math.sin(own.heading_rad) * ry)
+        away = v * (ch * rx + sh * ry)
         return away <= 0.0
 
     def _pos_on(self, edge: int, cell: int) -> int | None:

@@ -101,6 +101,18 @@ def test_verify_refuses_with_a_one_line_reason(case: str, bundle_copy: Path, key
     assert "\n" not in msg and msg.startswith(str(bundle_copy))
 
 
+def test_a_signed_manifest_claiming_other_actor_sizes_is_refused(bundle_copy: Path, keys: tuple[Path, Path]) -> None:
+    """Found by the manifest fuzz: a validly signed manifest whose obs_dim is not the site's verified."""
+    from onboard.actions import n_actions
+    from onboard.observation import site_obs_dim
+
+    shape = (site_obs_dim(SITE), n_actions(SITE))
+    verify_bundle(bundle_copy, keys[1], 0, SITE.sha256, shape=shape)
+    edit_manifest(bundle_copy, load_signing_key(keys[0]), lambda m: m.update(obs_dim=1))
+    with pytest.raises(BundleError, match=f"take 1 observation features .* this site's take {shape[0]} and"):
+        verify_bundle(bundle_copy, keys[1], 0, SITE.sha256, shape=shape)
+
+
 def test_a_wrong_public_key_is_refused_and_named(bundle: Path, tmp_path: Path) -> None:
     from tools.commands.keys import new_keypair
 

@@ -16,7 +16,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from onboard.actions import n_actions
 from onboard.bundle import BundleError, BundleInfo, fuzz_bundle_loader, scratch_dir, verify_bundle
+from onboard.observation import site_obs_dim
 from tests.export.conftest import SITE
 from tools.commands.keys import load_signing_key
 
@@ -45,7 +47,7 @@ def fresh(bundle: Path, scratch: Path) -> Path:
 def load(case: Path, pub: Path, truck: int = 0) -> BundleInfo | None:
     """None for a refusal; anything but BundleError propagates and fails the test."""
     try:
-        return verify_bundle(case, pub, truck, SITE.sha256)
+        return verify_bundle(case, pub, truck, SITE.sha256, shape=(site_obs_dim(SITE), n_actions(SITE)))
     except BundleError as exc:
         assert "\n" not in str(exc)
         return None

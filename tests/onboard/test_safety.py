@@ -262,6 +262,25 @@ class TestOwnPositionNoFixes(VetoContract):
         w.own = replace(w.own, fix_age_s=0.1)
 
 
+class TestOwnPositionDeadReckoning(VetoContract):
+    REASON = Veto.OWN_POSITION_STALE
+
+    def trigger(self, w: World) -> None:
+        w.own = replace(w.own, dead_reckoned_m=SafetyConfig().max_dead_reckoning_m + 0.05)  # fix recent, but far
+
+    def clear(self, w: World) -> None:
+        w.own = replace(w.own, dead_reckoned_m=0.1)
+
+    def test_the_filter_counts_odometry_since_the_last_fix(self) -> None:
+        pf = PoseFilter()
+        pf.on_fix(PositionFix(ME, 0.0, 0.0, 0.02), 0.0)
+        for k in range(1, 51):  # 1 s at 3 m/s on odometry, fixes lost
+            pf.on_odometry(3.0, 0.0, 0.02 * k)
+        assert pf.dead_reckoned_m == pytest.approx(2.94, abs=0.07)
+        pf.on_fix(PositionFix(ME, *pf.pose[:2], 0.02), 1.0)
+        assert pf.dead_reckoned_m == 0.0
+
+
 class TestOffMap(VetoContract):
     REASON = Veto.OFF_MAP
 
@@ -325,6 +344,32 @@ class TestMinSeparation(VetoContract):
         assert not w.decide().vetoed
         w.own = replace(w.own, position_sigma_m=0.1)  # 0.75 - 2 * hypot(0.1, ~0.05) < 0.6
         assert w.decide().reasons == (Veto.MIN_SEPARATION,)
+
+    def test_closing_speed_and_braking_distance_count_against_the_gap(self) -> None:
+        w = self.world()
+        w.peer_state(NODE["J1"], at=(w.own.x_m + 1.0, w.own.y_m))  # 1 m ahead, both standing: clear
+        assert not w.decide().vetoed
+        # we drive at it at 3 m/s: 0.12 m of reaction and 2.25 m of braking at the RC truck's 2 m/s²
+        w.own = replace(w.own, speed_mps=3.0)
+        assert w.decide().reasons == (Veto.MIN_SEPARATION,)
+        # a truck that brakes at 100 m/s² stops in 0.045 m: it may go on at 1 m
+        hard = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=100.0))
+        hard.arm()
+        hard.on_firmware(FirmwareStatus(ME, True, False, 0.5, 0.0, 7.4), w.now)
+        assert not hard.check(w.now, w.own, w.tracker.estimates(w.now), w.proposed).vetoed
+        # standing still, 0.8 m from a peer: clear while it stands, not while it comes at us at 3 m/s
+        w.own = replace(w.own, speed_mps=0.0)
+        w.peer_state(NODE["J1"], speed=0.0, heading=math.pi, at=(w.own.x_m + 0.8, w.own.y_m))
+        assert not w.decide().vetoed
+        w.peer_state(NODE["J1"], speed=3.0, heading=math.pi, at=(w.own.x_m + 0.8, w.own.y_m))
+        assert w.decide().reasons == (Veto.MIN_SEPARATION,)
+
+    def test_moving_away_fast_is_still_allowed(self) -> None:
+        w = self.world()
+        self.trigger(w)
+        w.own = replace(w.own, speed_mps=-2.0)  # already backing off, quickly
+        back_off = replace(w.proposed, speed_mps=-2.0)
+        assert w.decide(back_off).reasons == ()
 
     def test_a_stale_peer_is_not_trusted_for_separation(self) -> None:
         w = self.world()

@@ -21,7 +21,7 @@ from onboard.capacity_hold import held
 from onboard.drive_profile import DriveProfile
 from onboard.links.base import Link, Role
 from onboard.links.can_link import CanLink
-from onboard.messages import DriveCommand, FirmwareStatus, TruckState
+from onboard.messages import DriveCommand, FirmwareStatus, PositionFix, TruckState
 from onboard.policy import OnnxActor
 from onboard.runtime import TruckRuntime
 from onboard.site import load_site
@@ -156,3 +156,79 @@ def test_an_estop_stops_the_runtime_and_it_says_why() -> None:
     assert core.on_message(EStop(source=9, engaged=True), t) is True  # the caller may relay it
     r = core.tick(t + 0.02)
     assert r.drive.enable is False and [v.value for v in r.decision.reasons] == ["estop"]
+
+
+class _Always:
+    def __init__(self, action: int) -> None:
+        self.action = action
+
+    def act(self, obs: np.ndarray) -> int:
+        return self.action
+
+
+def _operating_at(core: TruckRuntime, cell: int, heading: float, t: float) -> float:
+    """Bring ``core`` up standing at ``cell``'s centre (armed, fixed, its peer heard); returns the time."""
+    x, y = G.cell_xy[cell] * SITE.scale_m
+    core.start(t)  # (at its start node) then placed where the test wants it
+    core.pose.reset(t, float(x), float(y), heading, sigma_xy_m=0.02, sigma_heading_rad=0.05)
+    core.matcher.reset(cell)
+    core.cell = core.move_from = core.move_to = cell
+    for _ in range(10):
+        t += 0.02
+        core.on_message(FirmwareStatus(core.truck, True, False, 0.0, 0.0, 7.4), t)
+        core.on_message(PositionFix(core.truck, float(x), float(y), 0.02), t)
+        core.tick(t)
+    return t
+
+
+def test_a_move_under_way_into_a_one_truck_cell_becomes_a_wait_when_a_peer_gets_there_first() -> None:
+    """Truck 0 sets off from J2 for the excavator while truck 1 is still on its way there from Q (it has the
+    right of way by id, so it goes); when truck 1's broadcast then shows it at the excavator, coming out
+    towards J2, truck 0 stops short of it and waits at its waiting spot instead of meeting it nose to nose."""
+    j2, ex, q = NODE["J2"], NODE["L"], NODE["Q"]
+    to = lambda a, b: 1 + [int(c) for c in G.neighbors[a]].index(b)  # noqa: E731
+    core = TruckRuntime(SITE, 0, _Always(to(j2, ex)), DriveProfile(SITE))
+    qx, qy = G.cell_xy[q] * SITE.scale_m
+    peer = TruckState(1, float(qx), float(qy), math.pi, 0.3, q, True, False, 0, to(q, ex))
+    core.peers.on_state(peer, 5.0)
+    t = _operating_at(core, j2, 0.0, 5.0)
+    core.peers.on_state(peer, t)
+    core.force_decision()
+    core.tick(t)
+    assert (core.move_from, core.move_to) == (j2, ex) and core.holds == 0  # entering is free: it goes
+    ex_x, ex_y = G.cell_xy[ex] * SITE.scale_m
+    core.peers.on_state(TruckState(1, float(ex_x), float(ex_y), math.pi, 0.0, ex, True, False, 0, to(ex, j2)), t)
+    r = core.tick(t + 0.02)
+    assert core.aborted_moves == 1 and core.holds == 1
+    assert (core.move_from, core.move_to, core.action) == (j2, j2, WAIT)
+    assert r.decision.command.speed_mps <= 0.0  # not on towards the excavator: standing, or backing to its spot
+    assert held(SITE, 0, j2, ex, core.peers.estimates(t + 0.02))  # the decision it will take again agrees
+
+
+def test_a_waiting_truck_drives_to_its_waiting_spot_and_stays_on_the_road() -> None:
+    from onboard.capacity_hold import approach, hold_spot
+    from onboard.control import BicycleState, simulate_step
+
+    profile = DriveProfile(SITE)
+    f = profile.make_follower(0)
+    j2, ex = NODE["J2"], NODE["L"]
+    spot = hold_spot(SITE, f, j2, ex)
+    assert spot is not None
+    (ax, ay), (bx, by) = f.segment_endpoints(j2, ex)
+    # on the move's own lane (keep right), a little further from the excavator than its start
+    assert math.dist(spot, (bx, by)) > math.dist((ax, ay), (bx, by))
+    assert hold_spot(SITE, f, ex, j2) is None  # a one-truck cell has no room to wait aside: stay put
+    # from the other side of the junction, facing away (it backed out of the excavator along the far lane)
+    jx, jy = G.cell_xy[j2] * SITE.scale_m
+    s = BicycleState(float(jx) - 0.25, float(jy) + 0.5, -1.1)
+    matcher_dist = []
+    from onboard.mapmatch import MapMatcher
+
+    m = MapMatcher(SITE)
+    for _ in range(1500):  # 30 s at 50 Hz
+        cmd = approach(0, s.x_m, s.y_m, s.heading_rad, spot, f.config, f.geometry)
+        s = simulate_step(s, cmd, 0.02, f.geometry)
+        matcher_dist.append(m.locate(s.x_m, s.y_m).distance_m)
+    assert math.dist((s.x_m, s.y_m), spot) <= f.config.arrive_tol_m + 0.02
+    assert abs(s.speed_mps) < 0.02
+    assert max(matcher_dist) < 0.8 * SITE.scale_m  # never off the map on the way
