@@ -26,8 +26,8 @@ demo: $(STAMP)
 	test -f $(OUT)/keys/signing.key || $(BIN)/coophaul keys new --out $(OUT)/keys
 	$(BIN)/coophaul export $(OUT)/demo-run --out $(OUT)/demo-bundle --key $(OUT)/keys/signing.key
 	$(BIN)/coophaul evaluate $(OUT)/demo-run --backend onnx --bundle $(OUT)/demo-bundle
-	@# the in-the-loop run prints its own verdict ("finished"); a stuck run (see README, known gaps) ends the demo
-	@# with that verdict rather than a make error
+	@# the in-the-loop run prints its own verdict ("finished"); the quick one-seed swarm does not always learn the
+	@# task (evaluate says so above), and then cannot finish in the loop either: that verdict ends the demo, not make
 	-$(BIN)/coophaul sim --bundle $(OUT)/demo-bundle --pub $(OUT)/keys/signing.pub --trucks 2 --link can
 
 lint: $(STAMP)

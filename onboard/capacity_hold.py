@@ -24,6 +24,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from onboard.actions import WAIT
 from onboard.control import FollowerConfig, PathFollower, TruckGeometry
 from onboard.estimation import PeerEstimate
 from onboard.messages import DriveCommand
@@ -113,3 +114,30 @@ def approach(truck: int, x: float, y: float, h: float, spot: tuple[float, float]
     v = min(0.5 * config.nominal_speed_mps, math.sqrt(2.0 * config.approach_decel_mps2 * dist))
     v = max(v, config.min_speed_mps) * max(config.misalign_speed_floor, abs(math.cos(alpha)))
     return DriveCommand(truck=truck, speed_mps=v if ahead else -v, steer_rad=steer, enable=True)
+
+
+def make_way(truck: int, x: float, y: float, h: float, peers: Sequence[PeerEstimate], config: FollowerConfig,
+             gap_m: float) -> DriveCommand | None:
+    """A waiting truck closer than ``gap_m`` to a peer that is trying to move drives straight away from it
+    (forward or in reverse, whichever opens the gap), slowly; None when no peer needs the room.
+
+    Waiting trucks stand where their last move ended; at a crowded junction that can be in the way of a
+    peer's next move, which the peer's safety layer then vetoes for good (the waiting truck never moves,
+    so nothing opens the gap). The environment has no such deadlock — a junction holds any number of
+    trucks — so the waiting truck, which loses nothing by moving a little, makes way. A peer that is
+    itself waiting is not made way for, so two waiting trucks do not push each other about.
+    """
+    for p in peers:
+        s = p.state
+        if p.stale or s.truck == truck or s.action == WAIT:
+            continue
+        dx, dy = x - p.x_m, y - p.y_m
+        d = math.hypot(dx, dy)
+        if d >= gap_m or d == 0.0:
+            continue
+        gain = (math.cos(h) * dx + math.sin(h) * dy) / d  # > 0: driving forward opens the gap
+        if abs(gain) < 0.3:  # sideways to it: a car cannot back off that way
+            return DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=True)
+        v = max(0.5 * config.nominal_speed_mps, config.min_speed_mps)
+        return DriveCommand(truck=truck, speed_mps=math.copysign(v, gain), steer_rad=0.0, enable=True)
+    return None

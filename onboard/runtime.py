@@ -17,7 +17,9 @@ step — the environment's "a blocked move is a wait", after which the truck dec
 observation is :class:`onboard.observation.TruckObservation` of its own decision cell and load
 belief (:mod:`onboard.task_belief`), its peers' broadcast cells and loads, and the loads
 remaining from everyone's broadcast ``delivered`` counts. Once no load remains the truck holds.
-A chosen move into a one-truck cell that a peer occupies waits (:mod:`onboard.capacity_hold`), and
+A chosen move into a one-truck cell that a peer occupies waits (:mod:`onboard.capacity_hold`; checked again
+every tick until the truck is in), a waiting truck stands on its own lane's waiting spot and makes way for a
+peer that is trying to move past it, and
 where a cell holds several trucks each keeps right of the flow line (:mod:`onboard.drive_profile`):
 the environment's cells made physical.
 
@@ -46,7 +48,7 @@ from typing import Any, Protocol
 import numpy as np
 
 from onboard.actions import WAIT, n_actions
-from onboard.capacity_hold import approach, held, hold_spot, occupied
+from onboard.capacity_hold import approach, held, hold_spot, make_way, occupied
 from onboard.control import cell_centre_m
 from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
@@ -74,6 +76,8 @@ OFF_MAP_UNITS = 0.8  # a truck keeping right at a junction stands 0.4 units off 
 AT_NODE_UNITS = 0.3  # "standing at the node": close enough for the excavator to load it
 STUCK_STEPS = 6.0  # a move that has not arrived after this many steps is re-decided from where the truck is
 HOLD_MAX_OFF_LINE_UNITS = 0.7  # a truck drives to its waiting spot only while this close to a flow line
+MAKE_WAY_EXTRA_M = 0.2  # a waiting truck makes way for a moving peer closer than min separation + this
+MAKE_WAY_LOOK_M = 0.15  # ... as long as the point this far along its way out is still on the road
 ARM_PERIOD_S = period_s(ArmCommand)
 
 
@@ -136,6 +140,9 @@ class TruckRuntime:
         self.holds = 0  # decisions whose move waited for a one-truck cell to clear
         self.aborted_moves = 0  # of those, moves stopped on the way because a peer got into the cell first
         self._hold_limit_m = HOLD_MAX_OFF_LINE_UNITS * site.scale_m
+        self._wide = (site.graph.capacity > 1).tolist()  # cells that hold several trucks
+        self._make_way_m = self.safety.config.min_separation_m + MAKE_WAY_EXTRA_M
+        self.made_way_ticks = 0  # ticks a waiting truck spent moving out of a peer's way
         self._hold_spot: tuple[float, float] | None = None
         self.decisions_at_done: int | None = None
         self.task_done = False
@@ -213,10 +220,20 @@ class TruckRuntime:
         if self.operating and not self.task_done and not self.follower.waiting:
             self._recheck_hold(h, peers)
         moving = self.operating and not self.task_done and not self.follower.waiting
+        # a waiting truck may move only where it stays on the road, and never in service or in a one-truck cell
+        may_shift = (self.operating and not self.task_done and not self.task.in_service and self.cell >= 0
+                     and self._wide[self.cell] and match.distance_m <= self._hold_limit_m)
+        room = make_way(self.truck, x, y, h, peers, self.follower.config, self._make_way_m) if may_shift else None
+        if room is not None and room.speed_mps != 0.0:  # only while the way out stays on the road
+            ahead = math.copysign(MAKE_WAY_LOOK_M, room.speed_mps)
+            if self.matcher.locate(x + ahead * math.cos(h), y + ahead * math.sin(h)).distance_m > self._hold_limit_m:
+                room = self._stop
         if moving:
             proposed = self.follower.command(x, y, h)
-        elif (self._hold_spot is not None and self.operating and not self.task_done
-              and match.distance_m <= self._hold_limit_m):  # going to wait must not take it off the road
+        elif room is not None:
+            proposed = room
+            self.made_way_ticks += 1
+        elif self._hold_spot is not None and may_shift:
             proposed = approach(self.truck, x, y, h, self._hold_spot, self.follower.config, self.follower.geometry)
         else:
             proposed = self._stop
@@ -547,6 +564,7 @@ class RuntimeLoop:
             "decisions_at_done": core.decisions_at_done,
             "holds": core.holds,
             "aborted_moves": core.aborted_moves,
+            "made_way_ticks": core.made_way_ticks,
             "task_done": core.task_done,
             "delivered": core.task.delivered,
             "loaded": core.task.loaded,

@@ -79,9 +79,10 @@ class SafetyConfig:
     """A FirmwareStatus older than this is a lost heartbeat."""
     lane_speed_eps_mps: float = 0.05
     """Below this speed a peer with no move in progress counts as stopped."""
-    reaction_s: float = 0.04
-    """From a veto to the brakes acting: two 50 Hz control periods. The separation is judged on where
-    the trucks will be when our brakes bite, not where they are now."""
+    reaction_s: float = 0.06
+    """From a veto to the brakes acting: the tick that sees it, the command's way to the firmware and
+    the firmware's own 50 Hz tick — three control periods. The separation is judged on where the
+    trucks will be when our brakes bite, not where they are now."""
     brake_mps2: float | None = None
     """Our braking deceleration, for the stopping distance; None: the truck's own limit (the runtime
     fills in its drive profile's ``max_brake_mps2``), else the RC truck's default."""

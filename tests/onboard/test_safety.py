@@ -349,10 +349,10 @@ class TestMinSeparation(VetoContract):
         w = self.world()
         w.peer_state(NODE["J1"], at=(w.own.x_m + 1.0, w.own.y_m))  # 1 m ahead, both standing: clear
         assert not w.decide().vetoed
-        # we drive at it at 3 m/s: 0.12 m of reaction and 2.25 m of braking at the RC truck's 2 m/s²
+        # we drive at it at 3 m/s: 0.18 m of reaction and 2.25 m of braking at the RC truck's 2 m/s²
         w.own = replace(w.own, speed_mps=3.0)
         assert w.decide().reasons == (Veto.MIN_SEPARATION,)
-        # a truck that brakes at 100 m/s² stops in 0.045 m: it may go on at 1 m
+        # a truck that brakes at 100 m/s² stops in 0.045 m (0.225 m with the reaction): it may go on at 1 m
         hard = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=100.0))
         hard.arm()
         hard.on_firmware(FirmwareStatus(ME, True, False, 0.5, 0.0, 7.4), w.now)

@@ -232,3 +232,28 @@ def test_a_waiting_truck_drives_to_its_waiting_spot_and_stays_on_the_road() -> N
     assert math.dist((s.x_m, s.y_m), spot) <= f.config.arrive_tol_m + 0.02
     assert abs(s.speed_mps) < 0.02
     assert max(matcher_dist) < 0.8 * SITE.scale_m  # never off the map on the way
+
+
+def test_a_waiting_truck_makes_way_for_a_peer_that_wants_to_move_and_only_then() -> None:
+    from onboard.capacity_hold import make_way
+    from onboard.estimation import PeerTracker
+
+    f = DriveProfile(SITE).make_follower(0)
+    tracker = PeerTracker(0)
+
+    def peer_at(x: float, y: float, action: int) -> list:
+        tracker.on_state(TruckState(1, x, y, 0.0, 0.0, NODE["J1"], False, False, 0, action), 1.0)
+        return tracker.estimates(1.0)
+
+    # we wait at (2, 0.4) facing east; a peer 0.6 m south-west of us wants to move: drive on, away from it
+    cmd = make_way(0, 2.0, 0.4, 0.0, peer_at(1.6, -0.05, 1), f.config, 0.8)
+    assert cmd is not None and cmd.enable and cmd.speed_mps > 0.0 and cmd.steer_rad == 0.0
+    # facing west it backs off instead
+    cmd = make_way(0, 2.0, 0.4, math.pi, peer_at(1.6, -0.05, 1), f.config, 0.8)
+    assert cmd is not None and cmd.speed_mps < 0.0
+    # sideways to it a car cannot open the gap: it stands (still a command, so nothing else moves it)
+    cmd = make_way(0, 2.0, 0.4, -math.pi / 2 + 0.1, peer_at(1.4, 0.4, 1), f.config, 0.8)  # facing south, peer west
+    assert cmd is not None and cmd.speed_mps == 0.0
+    assert make_way(0, 2.0, 0.4, 0.0, peer_at(1.6, -0.05, WAIT), f.config, 0.8) is None  # it waits too
+    assert make_way(0, 2.0, 0.4, 0.0, peer_at(1.0, -0.05, 1), f.config, 0.8) is None  # far enough already
+

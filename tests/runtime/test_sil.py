@@ -20,7 +20,6 @@ from firmware_sim.sil import Sil, SilConfig, run_sil
 
 SPEEDUP = 6.0  # 0.33 s per decision step: a test task in about half a minute
 LINKS = ["can", "mavlink"]
-ATTEMPTS = 2
 
 
 def _say(msg: str) -> None:
@@ -31,14 +30,8 @@ def _say(msg: str) -> None:
 def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[Path, Path, Path], link: str,
                                                            tmp_path: Path) -> None:
     bundle, _, pub = greedy_bundle
-    # Known defect (issue 4 note): now and then two trucks stand in a mutual minimum-separation standoff. One
-    # second attempt is allowed for that case only; the attempt that counts must pass every assertion below.
-    for attempt in range(ATTEMPTS):
-        result = run_sil(SilConfig(bundle, link=link, pub=pub, timeout_s=150.0, speedup=SPEEDUP,
-                                   workdir=tmp_path / f"sil-{attempt}"), _say)
-        if result["finished"] or "min_separation" not in result["vetoes"]:
-            break
-        _say(f"{link}: attempt {attempt + 1} stood in a min-separation standoff; trying again")
+    result = run_sil(SilConfig(bundle, link=link, pub=pub, timeout_s=150.0, speedup=SPEEDUP, workdir=tmp_path / "sil"),
+                     _say)
     _say(f"{link}: finished {result['finished']} in {result['decision_steps']} decision steps, {result['wall_s']} s, "
          f"vetoes {result['vetoes']}, closest {result['min_distance_m']} m")
     for key in ("site", "link", "trucks", "finished", "decision_steps", "wall_s", "loads_delivered", "vetoes",
