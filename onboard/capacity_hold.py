@@ -25,7 +25,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from onboard.actions import WAIT
-from onboard.control import FollowerConfig, PathFollower, TruckGeometry
+from onboard.control import FollowerConfig, PathFollower, TruckGeometry, pursuit_steer
 from onboard.estimation import PeerEstimate
 from onboard.messages import DriveCommand
 from onboard.site import Site
@@ -104,13 +104,7 @@ def approach(truck: int, x: float, y: float, h: float, spot: tuple[float, float]
     if dist <= config.arrive_tol_m:
         return DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=True)
     ahead = math.cos(h) * dx + math.sin(h) * dy >= 0.0
-    hh = h if ahead else h + math.pi  # the direction the truck's motion points
-    alpha = math.atan2(dy, dx) - hh
-    alpha = math.atan2(math.sin(alpha), math.cos(alpha))
-    steer = math.atan2(2.0 * geometry.wheelbase_m * math.sin(alpha), max(dist, 1e-6))
-    if not ahead:
-        steer = -steer
-    steer = min(max(steer, -geometry.max_steer_rad), geometry.max_steer_rad)
+    steer, alpha = pursuit_steer(x, y, h, tx, ty, not ahead, geometry)
     v = min(0.5 * config.nominal_speed_mps, math.sqrt(2.0 * config.approach_decel_mps2 * dist))
     v = max(v, config.min_speed_mps) * max(config.misalign_speed_floor, abs(math.cos(alpha)))
     return DriveCommand(truck=truck, speed_mps=v if ahead else -v, steer_rad=steer, enable=True)

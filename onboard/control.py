@@ -40,6 +40,19 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def pursuit_steer(x_m: float, y_m: float, heading_rad: float, goal_x_m: float, goal_y_m: float, reverse: bool,
+                  geometry: TruckGeometry) -> tuple[float, float]:
+    """Pure pursuit onto a goal point from the rear-axle pose: ``(steer_rad, alpha)``, where ``alpha`` is
+    the goal's bearing off the direction of motion (the heading, turned round when ``reverse``)."""
+    h = heading_rad + math.pi if reverse else heading_rad
+    gx, gy = goal_x_m - x_m, goal_y_m - y_m
+    alpha = _wrap(math.atan2(gy, gx) - h)
+    steer = math.atan2(2.0 * geometry.wheelbase_m * math.sin(alpha), max(math.hypot(gx, gy), 1e-6))
+    if reverse:
+        steer = -steer
+    return min(max(steer, -geometry.max_steer_rad), geometry.max_steer_rad), alpha
+
+
 @dataclass(frozen=True)
 class TruckGeometry:
     """The truck as a kinematic bicycle, reference point at the rear axle."""
@@ -212,16 +225,9 @@ class PathFollower:
         """Pure-pursuit speed and steering from the estimated rear-axle pose."""
         if self.waiting:
             return DriveCommand(truck=self.truck, speed_mps=0.0, steer_rad=0.0, enable=True)
-        c, geo = self.config, self.geometry
+        c = self.config
         sp = self.setpoint(x_m, y_m)
-        h = heading_rad + math.pi if self.reverse else heading_rad
-        gx, gy = sp.goal_x_m - x_m, sp.goal_y_m - y_m
-        alpha = _wrap(math.atan2(gy, gx) - h)
-        ld = max(math.hypot(gx, gy), 1e-6)
-        steer = math.atan2(2.0 * geo.wheelbase_m * math.sin(alpha), ld)
-        if self.reverse:
-            steer = -steer
-        steer = min(max(steer, -geo.max_steer_rad), geo.max_steer_rad)
+        steer, alpha = pursuit_steer(x_m, y_m, heading_rad, sp.goal_x_m, sp.goal_y_m, self.reverse, self.geometry)
         go = sp.remaining_m - c.stop_tol_m
         if go <= 0.0:
             speed = 0.0

@@ -220,23 +220,8 @@ class TruckRuntime:
         if self.operating and not self.task_done and not self.follower.waiting:
             self._recheck_hold(h, peers)
         moving = self.operating and not self.task_done and not self.follower.waiting
-        # a waiting truck may move only where it stays on the road, and never in service or in a one-truck cell
-        may_shift = (self.operating and not self.task_done and not self.task.in_service and self.cell >= 0
-                     and self._wide[self.cell] and match.distance_m <= self._hold_limit_m)
-        room = make_way(self.truck, x, y, h, peers, self.follower.config, self._make_way_m) if may_shift else None
-        if room is not None and room.speed_mps != 0.0:  # only while the way out stays on the road
-            ahead = math.copysign(MAKE_WAY_LOOK_M, room.speed_mps)
-            if self.matcher.locate(x + ahead * math.cos(h), y + ahead * math.sin(h)).distance_m > self._hold_limit_m:
-                room = self._stop
-        if moving:
-            proposed = self.follower.command(x, y, h)
-        elif room is not None:
-            proposed = room
-            self.made_way_ticks += 1
-        elif self._hold_spot is not None and may_shift:
-            proposed = approach(self.truck, x, y, h, self._hold_spot, self.follower.config, self.follower.geometry)
-        else:
-            proposed = self._stop
+        proposed = (self.follower.command(x, y, h) if moving
+                    else self._waiting_command(x, y, h, match.distance_m, peers))
         own = OwnState.from_filter(pose, now, self.cell, self.move_from, self.move_to)
         decision = self.safety.check(now, own, peers, proposed)
         if not decision.vetoed:
@@ -247,6 +232,27 @@ class TruckRuntime:
         else:
             self._blocked_since = None
         return TickResult(decision.command, decision, arm, self._state_due(now, x, y, h), decided, event)
+
+    def _waiting_command(self, x: float, y: float, h: float, off_line_m: float,
+                         peers: list[PeerEstimate]) -> DriveCommand:
+        """What a truck that is not on a move does: make way for a moving peer, else go to its waiting spot,
+        else stand. It may move only where it stays on the road, and never in service or in a one-truck cell."""
+        may_shift = (self.operating and not self.task_done and not self.task.in_service and self.cell >= 0
+                     and self._wide[self.cell] and off_line_m <= self._hold_limit_m)
+        if not may_shift:
+            return self._stop
+        room = make_way(self.truck, x, y, h, peers, self.follower.config, self._make_way_m)
+        if room is not None:
+            self.made_way_ticks += 1
+            if room.speed_mps != 0.0:  # only while the way out stays on the road
+                ahead = math.copysign(MAKE_WAY_LOOK_M, room.speed_mps)
+                out = self.matcher.locate(x + ahead * math.cos(h), y + ahead * math.sin(h))
+                if out.distance_m > self._hold_limit_m:
+                    return self._stop
+            return room
+        if self._hold_spot is not None:
+            return approach(self.truck, x, y, h, self._hold_spot, self.follower.config, self.follower.geometry)
+        return self._stop
 
     def _recheck_hold(self, h: float, peers: list[PeerEstimate]) -> None:
         """Mid-move into a one-truck cell, before entering it: if a peer is now in it (and not leaving away
