@@ -49,7 +49,7 @@ from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey, Ed25519PublicKey
 
 from onboard.errors import CoophaulError
-from onboard.observation import LAYOUT_VERSION
+from onboard.observation import LAYOUT_VERSION, ActorIO
 
 FORMAT = 1
 KIND = "coophaul-bundle"
@@ -298,19 +298,19 @@ def verify_bundle(
     site_sha256: str,
     layout_version: int = LAYOUT_VERSION,
     *,
-    shape: tuple[int, int] | None = None,
+    actor_io: ActorIO | None = None,
 ) -> BundleInfo:
     """Check everything a truck must know before it runs a bundle; any doubt is a :class:`BundleError`.
 
     Order: signature over the raw manifest bytes, then the manifest's structure, then what it is
-    for (truck, site, observation layout and, given ``shape`` = the site's ``(obs_dim, n_actions)``,
-    the actors' sizes), then the directory holds exactly the listed files with the listed sizes and
-    hashes.
+    for (truck, site, observation layout and, given ``actor_io`` (:func:`onboard.observation.actor_io`
+    of the truck's site), the actors' observation size and action names), then the directory holds
+    exactly the listed files with the listed sizes and hashes.
     """
     path = Path(path)
     key = load_public_key(public_key)
     try:
-        return _verify(path, key, truck, site_sha256, layout_version, shape)
+        return _verify(path, key, truck, site_sha256, layout_version, actor_io)
     except BundleError as exc:
         raise BundleError(f"{path}: {exc}") from None
     except OSError as exc:  # a file vanished or turned unreadable under us: still a refusal
@@ -318,7 +318,7 @@ def verify_bundle(
 
 
 def _verify(path: Path, key: Ed25519PublicKey, truck: int, site_sha256: str, layout_version: int,
-            shape: tuple[int, int] | None = None) -> BundleInfo:
+            actor_io: ActorIO | None = None) -> BundleInfo:
     if not path.is_dir():
         raise BundleError("not a bundle directory")
     data = _read_small(path / MANIFEST, MAX_MANIFEST_BYTES, "not a bundle", "bundle")
@@ -336,9 +336,13 @@ def _verify(path: Path, key: Ed25519PublicKey, truck: int, site_sha256: str, lay
     if m["site_sha256"] != site_sha256:
         raise BundleError(f"bundle is for site {_short(m['site'])} (sha256 {m['site_sha256'][:12]}), "
                           f"this truck's site has sha256 {str(site_sha256)[:12]}")
-    if shape is not None and (m["obs_dim"], m["n_actions"]) != tuple(shape):
+    if actor_io is not None and (m["obs_dim"], m["n_actions"]) != (actor_io.obs_dim, actor_io.n_actions):
         raise BundleError(f"bundle's actors take {m['obs_dim']!r} observation features and choose among "
-                          f"{m['n_actions']!r} actions; this site's take {shape[0]} and {shape[1]}")
+                          f"{m['n_actions']!r} actions; this site's take {actor_io.obs_dim} and {actor_io.n_actions}")
+    if actor_io is not None and tuple(m["action_names"]) != actor_io.action_names:
+        k = next(i for i, (a, b) in enumerate(zip(m["action_names"], actor_io.action_names, strict=True)) if a != b)
+        raise BundleError(f"bundle's action {k} is {_short(m['action_names'][k])}, "
+                          f"this site's action {k} is {actor_io.action_names[k]!r}")
     if str(truck) not in m["models"]:
         raise BundleError(f"no model for truck {truck} (the bundle holds trucks 0..{m['trucks'] - 1})")
     _check_files(path, m["files"])

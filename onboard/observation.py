@@ -21,9 +21,11 @@ the loads remaining (from the dump count peers broadcast).
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
+from onboard.actions import action_names
 from onboard.site import Site
 
 LAYOUT_VERSION = 1
@@ -36,6 +38,22 @@ def obs_dim(n_cells: int, n_trucks: int) -> int:
 
 def site_obs_dim(site: Site) -> int:
     return obs_dim(site.graph.n_cells, site.n_trucks)
+
+
+@dataclass(frozen=True)
+class ActorIO:
+    """What an actor for a site takes and gives: its observation size and its actions, by name and order."""
+
+    obs_dim: int
+    action_names: tuple[str, ...]
+
+    @property
+    def n_actions(self) -> int:
+        return len(self.action_names)
+
+
+def actor_io(site: Site) -> ActorIO:
+    return ActorIO(site_obs_dim(site), tuple(action_names(site)))
 
 
 def encode(

@@ -64,7 +64,7 @@ from onboard.messages import (
     TruckState,
     period_s,
 )
-from onboard.observation import LAYOUT_VERSION, TruckObservation, site_obs_dim
+from onboard.observation import LAYOUT_VERSION, TruckObservation, actor_io, site_obs_dim
 from onboard.runtime_config import RuntimeConfig, add_arguments, config_from_args
 from onboard.runtime_stats import Samples, VetoLog, forbidden_modules_loaded, rss_mb, settle_heap
 from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer
@@ -369,10 +369,11 @@ def load_actor(root: Path, pub: Path, truck: int, site: Site) -> tuple[Any, str]
     current = root / "current"
     if not current.exists():
         raise BundleError(f"{root}: no bundle installed ({current} missing; install one with `coophaul flash`)")
-    info = verify_bundle(current, pub, truck, site.sha256, LAYOUT_VERSION,
-                         shape=(site_obs_dim(site), n_actions(site)))
+    io = actor_io(site)
+    info = verify_bundle(current, pub, truck, site.sha256, LAYOUT_VERSION, actor_io=io)
     actor = OnnxActor(info.model, expect={
         "truck_id": str(truck), "site_sha256": site.sha256, "observation_layout_version": str(LAYOUT_VERSION),
+        "action_names": json.dumps(list(io.action_names)),
     })
     if actor.obs_dim != site_obs_dim(site) or actor.n_actions != n_actions(site):
         raise PolicyError(f"{info.model}: takes {actor.obs_dim} features and gives {actor.n_actions} actions; site "

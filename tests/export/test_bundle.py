@@ -16,7 +16,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 import onboard.bundle as ob
 from onboard.bundle import BundleError, current_bundle, install_bundle, rollback, verify_bundle
-from onboard.observation import LAYOUT_VERSION
+from onboard.observation import LAYOUT_VERSION, actor_io
 from tests.export.conftest import SITE
 from tools.commands.keys import load_signing_key
 
@@ -103,14 +103,23 @@ def test_verify_refuses_with_a_one_line_reason(case: str, bundle_copy: Path, key
 
 def test_a_signed_manifest_claiming_other_actor_sizes_is_refused(bundle_copy: Path, keys: tuple[Path, Path]) -> None:
     """Found by the manifest fuzz: a validly signed manifest whose obs_dim is not the site's verified."""
-    from onboard.actions import n_actions
-    from onboard.observation import site_obs_dim
-
-    shape = (site_obs_dim(SITE), n_actions(SITE))
-    verify_bundle(bundle_copy, keys[1], 0, SITE.sha256, shape=shape)
+    io = actor_io(SITE)
+    verify_bundle(bundle_copy, keys[1], 0, SITE.sha256, actor_io=io)
     edit_manifest(bundle_copy, load_signing_key(keys[0]), lambda m: m.update(obs_dim=1))
-    with pytest.raises(BundleError, match=f"take 1 observation features .* this site's take {shape[0]} and"):
-        verify_bundle(bundle_copy, keys[1], 0, SITE.sha256, shape=shape)
+    with pytest.raises(BundleError, match=f"take 1 observation features .* this site's take {io.obs_dim} and"):
+        verify_bundle(bundle_copy, keys[1], 0, SITE.sha256, actor_io=io)
+
+
+def test_a_signed_manifest_naming_other_actions_is_refused(bundle_copy: Path, keys: tuple[Path, Path]) -> None:
+    """Found by the manifest fuzz in CI: ``action_names: ['', '', '', '']`` (right count, wrong names) verified."""
+    io = actor_io(SITE)
+    edit_manifest(bundle_copy, load_signing_key(keys[0]), lambda m: m.update(action_names=[""] * io.n_actions))
+    with pytest.raises(BundleError, match="bundle's action 0 is '', this site's action 0 is 'wait'"):
+        verify_bundle(bundle_copy, keys[1], 0, SITE.sha256, actor_io=io)
+    swapped = [io.action_names[0], *reversed(io.action_names[1:])]
+    edit_manifest(bundle_copy, load_signing_key(keys[0]), lambda m: m.update(action_names=swapped))
+    with pytest.raises(BundleError, match="bundle's action 1 is 'exit_"):
+        verify_bundle(bundle_copy, keys[1], 0, SITE.sha256, actor_io=io)
 
 
 def test_a_wrong_public_key_is_refused_and_named(bundle: Path, tmp_path: Path) -> None:

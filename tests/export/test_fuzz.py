@@ -7,22 +7,24 @@ checks; unsigned ones must always be refused.
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from onboard.actions import n_actions
 from onboard.bundle import BundleError, BundleInfo, fuzz_bundle_loader, scratch_dir, verify_bundle
-from onboard.observation import site_obs_dim
+from onboard.observation import actor_io
 from tests.export.conftest import SITE
 from tools.commands.keys import load_signing_key
 
-FUZZ = settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+# COOPHAUL_FUZZ_EXAMPLES=5000 for a longer search than CI's
+FUZZ = settings(max_examples=int(os.environ.get("COOPHAUL_FUZZ_EXAMPLES", "300")), deadline=None,
+                suppress_health_check=[HealthCheck.function_scoped_fixture])
 json_values = st.recursive(
     st.none() | st.booleans() | st.integers() | st.floats(allow_nan=False) | st.text(max_size=20),
     lambda inner: st.lists(inner, max_size=4) | st.dictionaries(st.text(max_size=8), inner, max_size=4),
@@ -47,7 +49,7 @@ def fresh(bundle: Path, scratch: Path) -> Path:
 def load(case: Path, pub: Path, truck: int = 0) -> BundleInfo | None:
     """None for a refusal; anything but BundleError propagates and fails the test."""
     try:
-        return verify_bundle(case, pub, truck, SITE.sha256, shape=(site_obs_dim(SITE), n_actions(SITE)))
+        return verify_bundle(case, pub, truck, SITE.sha256, actor_io=actor_io(SITE))
     except BundleError as exc:
         assert "\n" not in str(exc)
         return None
@@ -91,6 +93,7 @@ def test_signed_garbage_manifests_never_crash_the_parser(bundle: Path, keys: tup
 @given(field=st.sampled_from(["format", "kind", "site", "site_sha256", "trucks", "layout_version", "obs_dim",
                               "n_actions", "action_names", "models", "files", "created"]),
        value=json_values, drop=st.booleans())
+@example(field="action_names", value=["", "", "", ""], drop=False)  # found in CI: right count, wrong names
 def test_signed_manifests_with_wrong_types_are_refused(bundle: Path, keys: tuple[Path, Path], scratch: Path,
                                                        field: str, value: object, drop: bool) -> None:
     case = fresh(bundle, scratch)

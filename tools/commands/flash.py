@@ -24,10 +24,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from onboard.actions import n_actions
 from onboard.bundle import install_bundle, load_public_key, verify_bundle
 from onboard.errors import CoophaulError
-from onboard.observation import site_obs_dim
+from onboard.observation import actor_io
 from onboard.site import load_site
 
 SSH_TIMEOUT_S = 300  # one ssh/scp step; a bundle is a few hundred KB
@@ -109,7 +108,7 @@ def cmd_flash(args: argparse.Namespace) -> int:
     console = Console(stderr=True)
     with console.status("verifying the bundle...") as status:
         # refuse here, before anything is sent
-        info = verify_bundle(args.bundle, pub, args.truck, site.sha256, shape=(site_obs_dim(site), n_actions(site)))
+        info = verify_bundle(args.bundle, pub, args.truck, site.sha256, actor_io=actor_io(site))
         if args.target.startswith("ssh://"):
             result = flash_ssh(args, SshTarget.parse(args.target), site.sha256, status.update)
         elif "://" in args.target:
