@@ -40,6 +40,16 @@ def _wrap(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def arc_offset(heading_rad: float, curvature_per_m: float, s_m: float) -> tuple[float, float]:
+    """Where a kinematic bicycle at constant curvature ends up after driving ``s_m`` (signed: negative
+    in reverse) from heading ``heading_rad``, relative to where it started."""
+    h = heading_rad
+    if abs(curvature_per_m) < 1e-9:
+        return s_m * math.cos(h), s_m * math.sin(h)
+    k = curvature_per_m
+    return (math.sin(h + k * s_m) - math.sin(h)) / k, (math.cos(h) - math.cos(h + k * s_m)) / k
+
+
 def pursuit_steer(x_m: float, y_m: float, heading_rad: float, goal_x_m: float, goal_y_m: float, reverse: bool,
                   geometry: TruckGeometry) -> tuple[float, float]:
     """Pure pursuit onto a goal point from the rear-axle pose: ``(steer_rad, alpha)``, where ``alpha`` is

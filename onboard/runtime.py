@@ -67,8 +67,9 @@ from onboard.messages import (
 from onboard.observation import LAYOUT_VERSION, TruckObservation, actor_io, site_obs_dim
 from onboard.runtime_config import RuntimeConfig, add_arguments, config_from_args
 from onboard.runtime_stats import Samples, VetoLog, forbidden_modules_loaded, rss_mb, settle_heap
-from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer
+from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer, Veto
 from onboard.site import Site, load_site
+from onboard.standoff import ESCAPE_AFTER_STEPS, ESCAPE_EXTRA_M, close_peers, escape_command
 from onboard.task_belief import TaskBelief
 
 # Distances in map units (scaled by the site's scale_m).
@@ -126,6 +127,8 @@ class TruckRuntime:
         safety_config = safety_config or SafetyConfig()
         if safety_config.brake_mps2 is None:  # brake as this truck brakes (its drive profile)
             safety_config = replace(safety_config, brake_mps2=self.profile.geometry.max_brake_mps2)
+        if safety_config.slow_speed_mps is None:  # a quarter of this truck's nominal speed
+            safety_config = replace(safety_config, slow_speed_mps=0.25 * self.profile.follower.nominal_speed_mps)
         self.safety = SafetyLayer(site, truck, safety_config, expected_peers)
         self.task = TaskBelief()
         self.step_s = self.profile.step_s
@@ -143,6 +146,11 @@ class TruckRuntime:
         self._wide = (site.graph.capacity > 1).tolist()  # cells that hold several trucks
         self._make_way_m = self.safety.config.min_separation_m + MAKE_WAY_EXTRA_M
         self.made_way_ticks = 0  # ticks a waiting truck spent moving out of a peer's way
+        self._escape_clear_m = self.safety.config.min_separation_m + ESCAPE_EXTRA_M
+        self._escaping = False  # backing out of a standoff (onboard.standoff)
+        self._separation_since: float | None = None  # our move vetoed for minimum separation alone since
+        self.escapes = 0  # standoffs backed out of
+        self.escape_ticks = 0  # ticks spent doing it
         self._hold_spot: tuple[float, float] | None = None
         self.decisions_at_done: int | None = None
         self.task_done = False
@@ -224,6 +232,9 @@ class TruckRuntime:
                     else self._waiting_command(x, y, h, match.distance_m, peers))
         own = OwnState.from_filter(pose, now, self.cell, self.move_from, self.move_to)
         decision = self.safety.check(now, own, peers, proposed)
+        escape = self._standoff_command(now, own, peers, decision) if moving else self._end_escape()
+        if escape is not None:
+            decision = self.safety.check(now, own, peers, escape)
         if not decision.vetoed:
             self.operating = True
         if moving and decision.vetoed:
@@ -253,6 +264,33 @@ class TruckRuntime:
         if self._hold_spot is not None:
             return approach(self.truck, x, y, h, self._hold_spot, self.follower.config, self.follower.geometry)
         return self._stop
+
+    def _standoff_command(self, now: float, own: OwnState, peers: list[PeerEstimate],
+                          decision: SafetyDecision) -> DriveCommand | None:
+        """A move vetoed for minimum separation alone for a step backs out of the standoff
+        (:mod:`onboard.standoff`): the escape arc for this tick, or None to follow the move."""
+        if not self._escaping:
+            if decision.reasons != (Veto.MIN_SEPARATION,):
+                self._separation_since = None
+                return None
+            if self._separation_since is None:
+                self._separation_since = now
+            if now - self._separation_since < ESCAPE_AFTER_STEPS * self.step_s:
+                return None
+        close = close_peers(own, peers, self.truck, self._escape_clear_m)
+        cmd = escape_command(self.truck, own, close, self.safety, self.matcher, self.follower.config,
+                             self.follower.geometry, self._hold_limit_m) if close else None
+        if cmd is None:
+            return self._end_escape()
+        if not self._escaping:
+            self._escaping = True
+            self.escapes += 1
+        self.escape_ticks += 1
+        return cmd
+
+    def _end_escape(self) -> None:
+        self._escaping = False
+        self._separation_since = None
 
     def _recheck_hold(self, h: float, peers: list[PeerEstimate]) -> None:
         """Mid-move into a one-truck cell, before entering it: if a peer is now in it (and not leaving away
@@ -572,6 +610,8 @@ class RuntimeLoop:
             "holds": core.holds,
             "aborted_moves": core.aborted_moves,
             "made_way_ticks": core.made_way_ticks,
+            "standoff_escapes": core.escapes,
+            "standoff_escape_ticks": core.escape_ticks,
             "task_done": core.task_done,
             "delivered": core.task.delivered,
             "loaded": core.task.loaded,

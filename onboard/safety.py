@@ -12,8 +12,18 @@ Minimum separation is judged ahead of time: on the distance less the position
 uncertainty (k sigma), less what the gap will shrink by before our brakes have
 stopped us — both trucks' closing speeds over the reaction time, plus our own
 braking distance at our closing speed. Inside it, only a move that opens the gap
-may go on. Own position is stale when the filter is unsure, when no fix has been
-accepted lately, or when the truck has driven too far on odometry alone.
+may go on: judged on the arc the proposed speed and steering drive over the next
+``escape_arc_m`` (a kinematic bicycle at that steering angle), which must end
+farther from the peer and never come more than ``escape_dip_m`` closer on the way.
+The instantaneous closing rate alone would lock up a car-like truck that stands
+inside the separation at an angle: it cannot turn without first driving a little
+across the gap, and so two such trucks would stand for good.
+
+Within ``slow_zone_m`` of a peer, the speed is capped (no veto): close manoeuvres are
+slow ones, so that what the peers broadcast at 10 Hz stays close to where they are.
+
+Own position is stale when the filter is unsure, when no fix has been accepted
+lately, or when the truck has driven too far on odometry alone.
 
 Everything is a function of its inputs and ``now``: no clock is read here, so
 the runtime, the simulator and the tests see the same decisions.
@@ -40,7 +50,7 @@ from enum import StrEnum
 
 import numpy as np
 
-from onboard.control import TruckGeometry
+from onboard.control import TruckGeometry, arc_offset
 from onboard.estimation import PeerEstimate, PoseFilter
 from onboard.messages import DriveCommand, EStop, FirmwareStatus, PositionFix, stale_after_s
 from onboard.site import Site
@@ -83,6 +93,19 @@ class SafetyConfig:
     """From a veto to the brakes acting: the tick that sees it, the command's way to the firmware and
     the firmware's own 50 Hz tick — three control periods. The separation is judged on where the
     trucks will be when our brakes bite, not where they are now."""
+    escape_arc_m: float = 0.2
+    """Inside the separation, a move is judged on the arc it drives over this distance (about a third
+    of a quarter turn at full lock for the RC truck)."""
+    escape_dip_m: float = 0.01
+    """How much closer than now the escape arc may pass on its way to a wider gap."""
+    slow_zone_m: float = 0.8
+    """Within this distance of a fresh peer (rear axle to rear axle) the layer caps our speed at
+    ``slow_speed_mps``: the slow-down field of a protective-field scanner, before the stop field of
+    the minimum separation. Close to a peer, what we know of it is a tenth of a second old and its
+    manoeuvres (a reverse, a turn at full lock) are not in its velocity."""
+    slow_speed_mps: float | None = None
+    """The cap in the slow zone; None: the runtime fills in a quarter of its nominal speed, else
+    0.125 m/s (a quarter of the RC truck's)."""
     brake_mps2: float | None = None
     """Our braking deceleration, for the stopping distance; None: the truck's own limit (the runtime
     fills in its drive profile's ``max_brake_mps2``), else the RC truck's default."""
@@ -161,6 +184,9 @@ class SafetyLayer:
         self._brake = DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=False)
         brake = self.config.brake_mps2
         self._brake_mps2 = TruckGeometry().max_brake_mps2 if brake is None else brake
+        slow = self.config.slow_speed_mps
+        self._slow_mps = 0.125 if slow is None else slow
+        self._wheelbase_m = TruckGeometry().wheelbase_m  # lengths are the truck's at any speed-up
         self.armed = False
         self._estop_sources: set[int] = set()
         self._fw: FirmwareStatus | None = None
@@ -218,7 +244,14 @@ class SafetyLayer:
             reasons.append(Veto.SINGLE_LANE)
         if reasons:
             return SafetyDecision(self._brake, tuple(reasons))
+        if abs(proposed.speed_mps) > self._slow_mps and self._in_slow_zone(own, fresh):
+            return SafetyDecision(DriveCommand(proposed.truck, math.copysign(self._slow_mps, proposed.speed_mps),
+                                               proposed.steer_rad, proposed.enable))
         return SafetyDecision(proposed)
+
+    def _in_slow_zone(self, own: OwnState, fresh: Sequence[PeerEstimate]) -> bool:
+        zone = self.config.slow_zone_m
+        return any(math.hypot(own.x_m - p.x_m, own.y_m - p.y_m) < zone for p in fresh)
 
     def _too_close(self, own: OwnState, peer: PeerEstimate, proposed: DriveCommand) -> bool:
         """Whether ``peer`` is, or will be by the time our brakes have stopped us, inside the minimum
@@ -239,9 +272,34 @@ class SafetyLayer:
         if d - margin - closing >= c.min_separation_m:
             return False
         # Too close: only a move that opens the gap may go on, else two close trucks lock up.
+        return not self._escapes(own, peer, rx, ry, d, proposed)
+
+    def opens_gap(self, own: OwnState, peer: PeerEstimate, command: DriveCommand) -> bool:
+        """Whether ``command`` is a move this layer lets go on inside the separation from ``peer``."""
+        rx, ry = own.x_m - peer.x_m, own.y_m - peer.y_m
+        return self._escapes(own, peer, rx, ry, math.hypot(rx, ry), command)
+
+    def _escapes(self, own: OwnState, peer: PeerEstimate, rx: float, ry: float, d: float,
+                 proposed: DriveCommand) -> bool:
+        """Whether the arc ``proposed`` drives over the next ``escape_arc_m`` ends farther from the peer
+        (``rx, ry``: from the peer to us, ``d`` its length) without passing closer than ``d - escape_dip_m``
+        on the way — the peer going on at its estimated velocity meanwhile."""
         v = proposed.speed_mps if proposed.enable else 0.0
-        away = v * (ch * rx + sh * ry)
-        return away <= 0.0
+        if v == 0.0:
+            return False
+        c = self.config
+        end = math.copysign(c.escape_arc_m, v)  # signed arc length: backwards for a reverse
+        curvature = math.tan(proposed.steer_rad) / self._wheelbase_m
+        duration = c.escape_arc_m / abs(v)
+        floor = d - c.escape_dip_m
+        dist = d
+        for k in (1, 2, 3, 4):
+            dx, dy = arc_offset(own.heading_rad, curvature, end * k / 4)
+            t = duration * k / 4
+            dist = math.hypot(rx + dx - peer.vx_mps * t, ry + dy - peer.vy_mps * t)
+            if dist < floor:
+                return False
+        return dist > d
 
     def _pos_on(self, edge: int, cell: int) -> int | None:
         """Progress of ``cell`` along ``edge`` in units, ``None`` if it is not on the edge."""

@@ -336,7 +336,7 @@ class TestMinSeparation(VetoContract):
         self.trigger(w)
         back_off = replace(w.proposed, speed_mps=-0.3)
         d = w.decide(back_off)
-        assert d.reasons == () and d.command == back_off
+        assert d.reasons == () and d.command == replace(back_off, speed_mps=-0.125)  # at the slow-zone cap
 
     def test_uncertainty_counts_against_the_gap(self) -> None:
         w = self.world()
@@ -370,6 +370,47 @@ class TestMinSeparation(VetoContract):
         w.own = replace(w.own, speed_mps=-2.0)  # already backing off, quickly
         back_off = replace(w.proposed, speed_mps=-2.0)
         assert w.decide(back_off).reasons == ()
+
+    def test_a_truck_standing_at_an_angle_may_turn_its_way_out(self) -> None:
+        """The in-the-loop standoff: both trucks inside the separation at J1, truck 0 facing a little
+        towards its peer's side. Straight on closes the gap first; at full lock it opens it."""
+        w = self.world()
+        w.own = replace(w.own, x_m=2.366, y_m=-0.093, heading_rad=-1.693, cell=NODE["J1"])
+        w.peer_state(NODE["J1"], at=(1.756, -0.183))  # 0.617 m west, a little south
+        straight = replace(w.proposed, speed_mps=0.3, steer_rad=0.0)
+        assert w.decide(straight).reasons == (Veto.MIN_SEPARATION,)
+        turn_away = replace(straight, steer_rad=0.6)  # left: towards the east, away from the peer
+        assert w.decide(turn_away).reasons == ()
+        turn_in = replace(straight, steer_rad=-0.6)
+        assert w.decide(turn_in).reasons == (Veto.MIN_SEPARATION,)
+
+    def test_across_the_gap_is_allowed_but_not_standing_still(self) -> None:
+        w = self.world()
+        w.peer_state(NODE["J1"], at=(w.own.x_m, w.own.y_m + 0.4))  # beside us, and we drive across
+        across = replace(w.proposed, steer_rad=0.0)
+        assert w.decide(across).reasons == ()
+        assert w.decide(replace(across, speed_mps=0.0)).reasons == (Veto.MIN_SEPARATION,)
+        assert w.decide(replace(across, enable=False)).reasons == (Veto.MIN_SEPARATION,)
+
+    def test_an_arc_that_swings_closer_before_it_opens_the_gap_is_vetoed(self) -> None:
+        w = self.world()
+        w.peer_state(NODE["J1"], at=(w.own.x_m + 0.1, w.own.y_m + 0.45))  # ahead on our left
+        # full left lock: the arc comes round towards the peer (several cm closer) before it would leave
+        assert w.decide(replace(w.proposed, steer_rad=0.6)).reasons == (Veto.MIN_SEPARATION,)
+        assert w.decide(replace(w.proposed, steer_rad=-0.6)).reasons == ()  # right: away at once
+
+    def test_near_a_peer_the_speed_is_capped_without_a_veto(self) -> None:
+        w = self.world()
+        w.peer_state(NODE["J1"], at=(w.own.x_m - 0.75, w.own.y_m))  # 0.75 m behind: in the slow zone
+        fast = replace(w.proposed, speed_mps=0.5)
+        d = w.decide(fast)
+        assert d.reasons == () and d.command == replace(fast, speed_mps=0.125)
+        assert w.decide(replace(fast, speed_mps=0.1)).command.speed_mps == 0.1  # under the cap: as proposed
+        w.peer_state(NODE["J1"], at=(w.own.x_m - 0.85, w.own.y_m))  # out of the zone (0.8 m)
+        assert w.decide(fast).command == fast
+        w.peer_state(NODE["J1"], at=(w.own.x_m - 0.75, w.own.y_m))
+        w.advance(stale_after_s(TruckState) + 0.1, peer=False)  # a stale peer: a veto, not a cap
+        assert w.decide(fast).reasons == (Veto.PEER_STALE,)
 
     def test_a_stale_peer_is_not_trusted_for_separation(self) -> None:
         w = self.world()

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import uuid
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -257,3 +258,39 @@ def test_a_waiting_truck_makes_way_for_a_peer_that_wants_to_move_and_only_then()
     assert make_way(0, 2.0, 0.4, 0.0, peer_at(1.6, -0.05, WAIT), f.config, 0.8) is None  # it waits too
     assert make_way(0, 2.0, 0.4, 0.0, peer_at(1.0, -0.05, 1), f.config, 0.8) is None  # far enough already
 
+
+
+def test_a_move_vetoed_for_minimum_separation_backs_out_of_the_standoff_after_a_step() -> None:
+    """Truck 0 at J1 sets off down the road to J3; a peer stands 0.45 m ahead on it, itself on a move.
+    For one decision step the safety layer brakes truck 0; then it backs out — slowly, in reverse, on
+    an arc the layer lets through."""
+    j1 = NODE["J1"]
+    j13 = next(c for c in range(G.n_cells) if G.cell_name(SITE, c) == "J1-J3@1")  # first cell towards J3
+    to = lambda a, b: 1 + [int(c) for c in G.neighbors[a]].index(b)  # noqa: E731
+    core = TruckRuntime(SITE, 0, _Always(to(j1, j13)), DriveProfile(SITE))
+    x, y = (float(v) for v in G.cell_xy[j1] * SITE.scale_m)
+    (ex, ey) = (float(v) for v in G.cell_xy[j13] * SITE.scale_m)
+    h = math.atan2(ey - y, ex - x)
+    peer = TruckState(1, x + 0.45 * math.cos(h), y + 0.45 * math.sin(h), h, 0.0, j1, False, False, 0, to(j1, j13))
+    qx, qy = (float(v) for v in G.cell_xy[NODE["Q"]] * SITE.scale_m)
+    core.peers.on_state(replace(peer, x_m=qx, y_m=qy, cell=NODE["Q"]), 5.0)  # far away while it comes up
+    t = _operating_at(core, j1, h, 5.0)
+    core.force_decision()
+    steps = int(core.step_s / 0.02)
+    vetoed, backing = 0, []
+    for i in range(2 * steps):
+        t += 0.02
+        if i % 5 == 0:
+            core.peers.on_state(peer, t)
+        gap = 0.45 - 0.02 * sum(backing)  # where it would be had it backed out at the commanded speed
+        core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
+        core.on_message(PositionFix(0, x - (gap - 0.45) * math.cos(h), y - (gap - 0.45) * math.sin(h), 0.02), t)
+        r = core.tick(t)
+        if r.decision.vetoed:
+            assert not backing and r.decision.reasons == ("min_separation",)
+            vetoed += 1
+        elif core.escape_ticks and r.drive.speed_mps != 0.0:
+            assert r.drive.enable and r.drive.speed_mps < 0.0  # reverse: away from the peer ahead
+            assert abs(r.drive.speed_mps) <= 0.25 * core.follower.config.nominal_speed_mps + 1e-9
+            backing.append(r.drive.speed_mps)
+    assert vetoed >= steps - 1 and backing and core.escapes >= 1

@@ -1,0 +1,66 @@
+"""Getting out of a standoff: two trucks on their moves, each inside the other's minimum separation.
+
+The safety layer lets a truck inside the separation make only a move that opens the gap
+(:meth:`onboard.safety.SafetyLayer.opens_gap`). Pure pursuit towards the move's target often is not
+one: at a junction two car-like trucks can stand each in the other's way — one wants to go where the
+other stands, and neither can turn on the spot — and then both stand for good, since nothing else
+moves them. The environment has no such state: a junction holds any number of trucks.
+
+So a truck whose move has been vetoed for minimum separation alone for a while *backs out*: among
+slow arcs forward and in reverse at full lock either way and straight, it drives the one that the
+safety layer accepts, that keeps it on the road, and that ends farthest from the nearest peer, until
+the gap is ``clear_m`` or it has no such arc left; then it resumes its move. Each truck decides this
+alone, from the same peer estimates it brakes on; two trucks backing out of each other's way both open
+the gap. No arc is invented that the layer would veto: the layer still judges every command.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+from onboard.control import FollowerConfig, TruckGeometry, arc_offset
+from onboard.estimation import PeerEstimate
+from onboard.mapmatch import MapMatcher
+from onboard.messages import DriveCommand
+from onboard.safety import OwnState, SafetyLayer
+
+ESCAPE_AFTER_STEPS = 1.0  # a move vetoed for minimum separation this many decision steps backs out
+ESCAPE_EXTRA_M = 0.2  # ... until the nearest peer is min separation + this away
+ESCAPE_SPEED_FRACTION = 0.25  # ... at this fraction of the nominal speed
+
+
+def close_peers(own: OwnState, peers: Sequence[PeerEstimate], truck: int, within_m: float) -> list[PeerEstimate]:
+    """The fresh peers nearer than ``within_m``."""
+    return [p for p in peers if not p.stale and p.truck != truck
+            and math.hypot(own.x_m - p.x_m, own.y_m - p.y_m) < within_m]
+
+
+def escape_command(
+    truck: int,
+    own: OwnState,
+    close: Sequence[PeerEstimate],
+    safety: SafetyLayer,
+    matcher: MapMatcher,
+    config: FollowerConfig,
+    geometry: TruckGeometry,
+    max_off_road_m: float,
+) -> DriveCommand | None:
+    """The slow arc that opens the gap to every peer in ``close`` most while ending on the road
+    (within ``max_off_road_m`` of a flow line), or None when no arc does."""
+    v = max(ESCAPE_SPEED_FRACTION * config.nominal_speed_mps, config.min_speed_mps)
+    look = safety.config.escape_arc_m
+    best, best_gap = None, -math.inf
+    for direction in (1.0, -1.0):
+        for steer in (0.0, geometry.max_steer_rad, -geometry.max_steer_rad):
+            cmd = DriveCommand(truck=truck, speed_mps=direction * v, steer_rad=steer, enable=True)
+            if not all(safety.opens_gap(own, p, cmd) for p in close):
+                continue
+            dx, dy = arc_offset(own.heading_rad, math.tan(steer) / geometry.wheelbase_m, direction * look)
+            ex, ey = own.x_m + dx, own.y_m + dy
+            if matcher.locate(ex, ey).distance_m > max_off_road_m:
+                continue
+            gap = min(math.hypot(ex - p.x_m, ey - p.y_m) for p in close)
+            if gap > best_gap:
+                best, best_gap = cmd, gap
+    return best
