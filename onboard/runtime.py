@@ -47,7 +47,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from onboard.actions import WAIT, n_actions
+from onboard.actions import WAIT
 from onboard.capacity_hold import approach, held, hold_spot, make_way, occupied
 from onboard.control import cell_centre_m
 from onboard.drive_profile import DriveProfile
@@ -413,9 +413,9 @@ def load_actor(root: Path, pub: Path, truck: int, site: Site) -> tuple[Any, str]
         "truck_id": str(truck), "site_sha256": site.sha256, "observation_layout_version": str(LAYOUT_VERSION),
         "action_names": json.dumps(list(io.action_names)),
     })
-    if actor.obs_dim != site_obs_dim(site) or actor.n_actions != n_actions(site):
+    if actor.obs_dim != io.obs_dim or actor.n_actions != io.n_actions:
         raise PolicyError(f"{info.model}: takes {actor.obs_dim} features and gives {actor.n_actions} actions; site "
-                          f"{site.name!r} needs {site_obs_dim(site)} and {n_actions(site)}")
+                          f"{site.name!r} needs {io.obs_dim} and {io.n_actions}")
     return actor, info.bundle_id
 
 

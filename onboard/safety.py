@@ -279,6 +279,12 @@ class SafetyLayer:
         rx, ry = own.x_m - peer.x_m, own.y_m - peer.y_m
         return self._escapes(own, peer, rx, ry, math.hypot(rx, ry), command)
 
+    def arc_end(self, own: OwnState, command: DriveCommand) -> tuple[float, float]:
+        """Where ``command``'s arc (the one :meth:`opens_gap` judges) takes us after ``escape_arc_m``."""
+        end = math.copysign(self.config.escape_arc_m, command.speed_mps)
+        dx, dy = arc_offset(own.heading_rad, math.tan(command.steer_rad) / self._wheelbase_m, end)
+        return own.x_m + dx, own.y_m + dy
+
     def _escapes(self, own: OwnState, peer: PeerEstimate, rx: float, ry: float, d: float,
                  proposed: DriveCommand) -> bool:
         """Whether the arc ``proposed`` drives over the next ``escape_arc_m`` ends farther from the peer

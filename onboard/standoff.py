@@ -19,7 +19,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from onboard.control import FollowerConfig, TruckGeometry, arc_offset
+from onboard.control import FollowerConfig, TruckGeometry
 from onboard.estimation import PeerEstimate
 from onboard.mapmatch import MapMatcher
 from onboard.messages import DriveCommand
@@ -49,15 +49,13 @@ def escape_command(
     """The slow arc that opens the gap to every peer in ``close`` most while ending on the road
     (within ``max_off_road_m`` of a flow line), or None when no arc does."""
     v = max(ESCAPE_SPEED_FRACTION * config.nominal_speed_mps, config.min_speed_mps)
-    look = safety.config.escape_arc_m
     best, best_gap = None, -math.inf
     for direction in (1.0, -1.0):
         for steer in (0.0, geometry.max_steer_rad, -geometry.max_steer_rad):
             cmd = DriveCommand(truck=truck, speed_mps=direction * v, steer_rad=steer, enable=True)
             if not all(safety.opens_gap(own, p, cmd) for p in close):
                 continue
-            dx, dy = arc_offset(own.heading_rad, math.tan(steer) / geometry.wheelbase_m, direction * look)
-            ex, ey = own.x_m + dx, own.y_m + dy
+            ex, ey = safety.arc_end(own, cmd)
             if matcher.locate(ex, ey).distance_m > max_off_road_m:
                 continue
             gap = min(math.hypot(ex - p.x_m, ey - p.y_m) for p in close)
