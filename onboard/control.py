@@ -236,9 +236,12 @@ class PathFollower:
         if self.waiting:
             return DriveCommand(truck=self.truck, speed_mps=0.0, steer_rad=0.0, enable=True)
         c = self.config
-        sp = self.setpoint(x_m, y_m)
-        steer, alpha = pursuit_steer(x_m, y_m, heading_rad, sp.goal_x_m, sp.goal_y_m, self.reverse, self.geometry)
-        go = sp.remaining_m - c.stop_tol_m
+        ux, uy = self._ux, self._uy
+        along = (x_m - self._ax) * ux + (y_m - self._ay) * uy  # :meth:`setpoint`, inline: once per tick
+        sg = along + c.lookahead_m
+        steer, alpha = pursuit_steer(x_m, y_m, heading_rad, self._ax + sg * ux, self._ay + sg * uy, self.reverse,
+                                     self.geometry)
+        go = self._len - along - c.stop_tol_m
         if go <= 0.0:
             speed = 0.0
         else:

@@ -107,8 +107,15 @@ class KeepRightFollower(PathFollower):
         super().__init__(site, truck, geometry, config)
         self.offset_m = offset_m
         self._wide: list[bool] = (site.graph.capacity > 1).tolist()
+        self._segments: dict[tuple[int, int], tuple[tuple[float, float], tuple[float, float]]] = {}
 
     def segment_endpoints(self, cell: int, target: int) -> tuple[tuple[float, float], tuple[float, float]]:
+        seg = self._segments.get((cell, target))
+        if seg is None:  # a few dozen moves on a site: each worked out once
+            seg = self._segments[cell, target] = self._kept_right(cell, target)
+        return seg
+
+    def _kept_right(self, cell: int, target: int) -> tuple[tuple[float, float], tuple[float, float]]:
         (ax, ay), (bx, by) = super().segment_endpoints(cell, target)
         length = math.hypot(bx - ax, by - ay)
         if length == 0.0 or self.offset_m == 0.0:

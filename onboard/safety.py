@@ -165,17 +165,20 @@ class SafetyLayer:
         others = range(site.n_trucks) if expected_peers is None else expected_peers
         self.expected_peers = tuple(sorted(p for p in others if p != truck))
         g = site.graph
-        self._nbr = g.neighbors
-        self._single = g.single_link
-        self._cell_edge = g.cell_edge
-        self._progress = g.cell_progress
-        # link_edge[c1, c2]: the edge the link c1-c2 lies on (-1 if not adjacent)
-        self._link_edge = np.full((g.n_cells, g.n_cells), -1, dtype=np.int32)
+        # the graph's tables as plain lists: read every tick, where numpy scalar indexing costs more than the rule
+        self._nbr: list[list[int]] = g.neighbors.tolist()
+        self._n_cells, self._n_exits = g.neighbors.shape
+        self._single: list[list[bool]] = g.single_link.tolist()
+        self._cell_edge: list[int] = g.cell_edge.tolist()
+        self._progress: list[int] = [int(u) for u in g.cell_progress.tolist()]
+        # link_edge[c1][c2]: the edge the link c1-c2 lies on (-1 if not adjacent)
+        link_edge = np.full((g.n_cells, g.n_cells), -1, dtype=np.int32)
         self._edge_ends: list[tuple[int, int, int]] = []  # (from cell, to cell, length)
         for e_i, chain in enumerate(g.edge_cells):
             for c1, c2 in itertools.pairwise(chain):
-                self._link_edge[c1, c2] = self._link_edge[c2, c1] = e_i
-            self._edge_ends.append((chain[0], chain[-1], len(chain) - 1))
+                link_edge[c1, c2] = link_edge[c2, c1] = e_i
+            self._edge_ends.append((int(chain[0]), int(chain[-1]), len(chain) - 1))
+        self._link_edge: list[list[int]] = link_edge.tolist()
         self._edge_dir = []  # unit vector from ``from`` to ``to``, map frame
         for e in site.edges:
             (ax, ay), (bx, by) = site.nodes[site.node_index[e.a]].xy, site.nodes[site.node_index[e.b]].xy
@@ -234,12 +237,13 @@ class SafetyLayer:
             reasons.append(Veto.OWN_POSITION_STALE)
         if own.cell < 0:
             reasons.append(Veto.OFF_MAP)
-        by_id = {p.truck: p for p in peers}
         fresh = [p for p in peers if not p.stale and p.truck != self.truck]
-        if any(t not in by_id or by_id[t].stale for t in self.expected_peers):
+        if not {p.truck for p in fresh}.issuperset(self.expected_peers):  # one never heard from, or stale
             reasons.append(Veto.PEER_STALE)
-        if any(self._too_close(own, p, proposed) for p in fresh):
-            reasons.append(Veto.MIN_SEPARATION)
+        for p in fresh:
+            if self._too_close(own, p, proposed):
+                reasons.append(Veto.MIN_SEPARATION)
+                break
         if self._single_lane_blocked(own, fresh):
             reasons.append(Veto.SINGLE_LANE)
         if reasons:
@@ -310,7 +314,7 @@ class SafetyLayer:
     def _pos_on(self, edge: int, cell: int) -> int | None:
         """Progress of ``cell`` along ``edge`` in units, ``None`` if it is not on the edge."""
         if self._cell_edge[cell] == edge:
-            return int(self._progress[cell])
+            return self._progress[cell]
         a, b, length = self._edge_ends[edge]
         if cell == a:
             return 0
@@ -320,17 +324,17 @@ class SafetyLayer:
 
     def _peer_target(self, p: PeerEstimate) -> int:
         cell, action = p.state.cell, p.state.action
-        if 1 <= action <= self._nbr.shape[1]:
-            nb = int(self._nbr[cell, action - 1])
+        if 1 <= action <= self._n_exits:
+            nb = self._nbr[cell][action - 1]
             if nb >= 0:
                 return nb
         return cell
 
     def _single_lane_blocked(self, own: OwnState, fresh: Sequence[PeerEstimate]) -> bool:
         c, t = own.move_from, own.move_to
-        if c < 0 or t < 0 or c == t or not self._single[c, t]:
+        if c < 0 or t < 0 or c == t or not self._single[c][t]:
             return False
-        edge = int(self._link_edge[c, t])
+        edge = self._link_edge[c][t]
         pc, pt = self._pos_on(edge, c), self._pos_on(edge, t)
         assert pc is not None and pt is not None
         ours = 1 if pt > pc else -1
@@ -338,11 +342,11 @@ class SafetyLayer:
         ex, ey = self._edge_dir[edge]
         for p in fresh:
             p_cell = p.state.cell
-            if not 0 <= p_cell < self._nbr.shape[0]:
+            if not 0 <= p_cell < self._n_cells:
                 continue
             p_to = self._peer_target(p)
             interior = self._cell_edge[p_cell] == edge
-            if not interior and self._link_edge[p_cell, p_to] != edge:
+            if not interior and self._link_edge[p_cell][p_to] != edge:
                 continue  # not on this edge
             q_from, q_to = self._pos_on(edge, p_cell), self._pos_on(edge, p_to)
             if q_to is not None and q_from is not None and q_to != q_from:

@@ -135,3 +135,28 @@ def test_matches_the_brute_force_rule(name: str, x: float, y: float) -> None:
     assume(min(u_frac, 1 - u_frac) > 1e-6)  # exactly on a cell boundary
     assert r.cell == cell
     assert r.distance_m == pytest.approx(d, abs=1e-9)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.sampled_from(SHIPPED), st.integers(0, 2**32 - 1), st.sampled_from([0.01, 0.1, 0.4]))
+def test_the_broad_phase_grid_gives_what_measuring_every_piece_gives(name: str, seed: int, step_m: float) -> None:
+    """A walk on and off the flow lines: the grid matcher and the full pass agree on every match (cell,
+    hysteresis held or not, edge, progress, distance) and every locate."""
+    site = SITES[name]
+    grid, full = MapMatcher(site), MapMatcher(site, broad_phase=False)
+    assert grid._buckets and not full._buckets
+    rng = np.random.default_rng(seed)
+    xy = site.graph.cell_xy * site.scale_m
+    x, y = xy[rng.integers(len(xy))]
+    for _ in range(60):
+        x, y = float(x + rng.normal(0, step_m)), float(y + rng.normal(0, step_m))
+        if rng.random() < 0.05:  # a jump, sometimes far off the map
+            x, y = xy[rng.integers(len(xy))] + rng.normal(0, 1.0, size=2) * site.scale_m
+            x, y = float(x), float(y)
+        a, b = grid.match(x, y), full.match(x, y)
+        assert (a.cell, a.edge) == (b.cell, b.edge)
+        assert a.progress == pytest.approx(b.progress, abs=1e-9)
+        assert a.distance_m == pytest.approx(b.distance_m, abs=1e-9)
+        la, lb = grid.locate(x, y), full.locate(x, y)
+        assert (la.cell, la.edge) == (lb.cell, lb.edge)
+        assert la.distance_m == pytest.approx(lb.distance_m, abs=1e-9)
