@@ -12,10 +12,10 @@ Two choices that a straight reading of "pure pursuit" leaves open:
 * The goal point is taken on the segment's *extension* past the target, so the
   look-ahead never shrinks to zero on arrival (which would make steering
   twitch); speed, not the goal point, is what brings the truck to a stop.
-* A target behind the truck (more than ``max_forward_turn_rad`` off its
-  heading) is reached in reverse. Backing off on a road — the only way to leave
-  a single-lane standoff or a load point — is an ordinary action, and a car-like
-  truck cannot turn on the spot. Reverse pure pursuit is forward pure pursuit
+* A target behind the truck (the goal point more than ``max_forward_turn_rad``
+  off its heading when the move starts) is reached in reverse. Backing off on a
+  road — the only way to leave a single-lane standoff or a load point — is an
+  ordinary action, and a car-like truck cannot turn on the spot. Reverse pure pursuit is forward pure pursuit
   with the heading turned by pi and the steering sign flipped, which is exact
   for the kinematic bicycle.
 
@@ -102,7 +102,8 @@ class FollowerConfig:
     sharper than its turning circle allows cannot be on the line yet, and the next segment
     starts from the cell centre again, so the error does not accumulate."""
     max_forward_turn_rad: float = math.pi / 2
-    """A segment more than this off the heading is driven in reverse."""
+    """A move whose way ahead (see :meth:`PathFollower.set_action`) is more than this off the heading
+    is driven in reverse."""
     reverse_speed_scale: float = 1.0
     """Reverse speed as a fraction of forward speed."""
     misalign_speed_floor: float = 0.3
@@ -178,8 +179,17 @@ class PathFollower:
     def waiting(self) -> bool:
         return self.target_cell < 0 or self.target_cell == self.from_cell
 
-    def set_action(self, cell: int, action: int, heading_rad: float) -> int:
+    def set_action(self, cell: int, action: int, heading_rad: float, x_m: float | None = None,
+                   y_m: float | None = None) -> int:
         """Start executing ``action`` from ``cell``; returns the target cell.
+
+        The gear: reverse when the way ahead is more than ``max_forward_turn_rad`` off the heading.
+        Given the truck's position, the way ahead is the bearing of the pure-pursuit goal point from
+        it — what the truck will steer for; without, the segment's direction. They differ when the
+        truck stands off the segment's start: a truck that turned half-way into another move (say,
+        facing south 0.4 m below a junction) and is now sent west along the line would find the
+        segment only 76° off its nose, yet the point it must steer for 117° behind it — forward, it
+        would loop out on its turning circle, off the road; in reverse it backs onto the line.
 
         Repeating the move already in progress keeps its gear, so a policy that
         re-decides mid-move does not make the truck hunt between forward and reverse.
@@ -193,8 +203,14 @@ class PathFollower:
         length = math.hypot(dx, dy)
         self._ax, self._ay, self._len = float(ax), float(ay), length
         if length > 0.0:
-            self._ux, self._uy = dx / length, dy / length
-            off = math.cos(heading_rad) * self._ux + math.sin(heading_rad) * self._uy
+            ux, uy = self._ux, self._uy = dx / length, dy / length
+            wx, wy = ux, uy  # the way ahead: the segment's direction, or towards the goal point
+            if x_m is not None and y_m is not None:
+                sg = (x_m - ax) * ux + (y_m - ay) * uy + self.config.lookahead_m
+                gx, gy = ax + sg * ux - x_m, ay + sg * uy - y_m
+                if math.hypot(gx, gy) > 1e-9:
+                    wx, wy = gx, gy
+            off = (math.cos(heading_rad) * wx + math.sin(heading_rad) * wy) / math.hypot(wx, wy)
             self.reverse = off < math.cos(self.config.max_forward_turn_rad)
         else:
             self._ux, self._uy = math.cos(heading_rad), math.sin(heading_rad)

@@ -369,7 +369,7 @@ class TruckRuntime:
             self.holds += 1
             self._hold_spot = hold_spot(self.site, self.follower, cell, wanted)
         previous = (self.move_from, self.move_to)
-        target = self.follower.set_action(cell, action, h)
+        target = self.follower.set_action(cell, action, h, x, y)
         self.action, self.move_from, self.move_to = action, cell, target
         if (cell, target) != previous:
             self._t_move = now

@@ -20,6 +20,7 @@ from onboard.control import (
     cell_centre_m,
     simulate_step,
 )
+from onboard.drive_profile import DriveProfile
 from onboard.estimation import PoseFilter
 from onboard.mapmatch import MapMatcher
 from onboard.messages import DriveCommand, PositionFix
@@ -261,3 +262,39 @@ def test_the_onboard_modules_stay_a_leaf() -> None:
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.strip() == ""
+
+
+def drive_move(follower: PathFollower, state: BicycleState, geo: TruckGeometry, seconds: float = 12.0
+               ) -> tuple[BicycleState, float]:
+    """Close the loop on ground truth until the move arrives; returns the end state and the farthest
+    the truck got from every flow line."""
+    oracle = MapMatcher(DEFAULT, off_map_m=math.inf)
+    worst = 0.0
+    for _ in range(round(seconds / DT)):
+        if follower.arrived(state.x_m, state.y_m):
+            break
+        state = simulate_step(state, follower.command(state.x_m, state.y_m, state.heading_rad), DT, geo)
+        worst = max(worst, oracle.locate(state.x_m, state.y_m).distance_m)
+    return state, worst
+
+
+def test_the_gear_follows_the_goal_point_when_the_truck_stands_off_the_line() -> None:
+    """Seen in the loop: a loaded truck half-way into a turn towards J3 (0.44 m below J1, facing
+    south-south-west) is sent west to D instead. The segment is 76° off its nose, the point it must
+    steer for 117°: forward it loops out on its turning circle and leaves the road (it stood there,
+    off the map, for good); in reverse it backs onto the line and reaches D."""
+    profile = DriveProfile(DEFAULT)  # the runtime's follower: keeping right where the road is wide
+    geo = profile.geometry
+    j1, d = cell("J1"), cell("D")
+    x, y, h = 2.28, -0.44, -1.82
+    f = profile.make_follower(0)
+    f.set_action(j1, action_to(j1, d), h, x, y)
+    assert f.reverse
+    end, worst = drive_move(f, BicycleState(x, y, h), geo)
+    assert f.arrived(end.x_m, end.y_m)
+    assert worst < 0.5  # the runtime's off-map distance is 0.8 units
+    blind = profile.make_follower(0)  # the segment's direction alone: forward
+    blind.set_action(j1, action_to(j1, d), h)
+    assert not blind.reverse
+    end, worst_blind = drive_move(blind, BicycleState(x, y, h), geo)
+    assert worst_blind > 0.8 and not blind.arrived(end.x_m, end.y_m)
