@@ -33,6 +33,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--port-offset", type=int, metavar="N", help="MAVLink port shift (default: a free range)")
     p.add_argument("--fix-dropout", type=float, default=0.0, metavar="P", help="chance a position fix is lost")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep roots, logs and summaries in DIR")
+    p.add_argument("--lockstep", type=int, metavar="SEEDS",
+                   help="instead of processes and links, run the fleet in one process on a simulated clock "
+                   "(firmware_sim.lockstep: deterministic, ~100x real time) for SEEDS sensor-noise seeds from "
+                   "--seed, and print each run and the finish rate; --pub is required, --timeout is simulated "
+                   "seconds")
+    p.add_argument("--seed", type=int, default=0, metavar="S", help="first seed of --lockstep (default 0)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON line")
     p.set_defaults(func=cmd_sim)
 
@@ -41,7 +47,33 @@ def _interrupt(signum: int, _frame: object) -> None:
     raise KeyboardInterrupt  # unwinds through the SIL's clean-up, which stops every process it started
 
 
+def cmd_lockstep(args: argparse.Namespace) -> int:
+    from firmware_sim.firmware import FirmwareConfig
+    from firmware_sim.lockstep import LockstepResult, bundle_actors, run_seeds
+    from onboard.errors import CoophaulError
+    from onboard.site import load_site
+
+    if args.lockstep < 1:
+        raise CoophaulError(f"--lockstep: {args.lockstep} seeds; give at least 1")
+    if args.pub is None:
+        raise CoophaulError("--lockstep: needs --pub, the bundle's signing.pub (its actors are verified as on a truck)")
+    site = load_site(args.site)
+    actors = bundle_actors(args.bundle, site, args.pub, args.trucks)
+
+    def say(r: LockstepResult) -> None:
+        print(f"coophaul sim: seed {r.seed}: {'finished' if r.finished else 'NOT finished'} "
+              f"{r.delivered}/{r.target_loads} loads, {r.decision_steps} decision steps, {r.sim_s:.1f} s simulated, "
+              f"closest {r.min_distance_m:.3f} m, {r.collisions} violations", file=sys.stderr, flush=True)
+
+    result = run_seeds(site, actors, range(args.seed, args.seed + args.lockstep), speedup=args.speedup,
+                       timeout_s=args.timeout, firmware=FirmwareConfig(fix_dropout=args.fix_dropout), progress=say)
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    return 0 if result["finished"] == result["seeds"] else 1
+
+
 def cmd_sim(args: argparse.Namespace) -> int:
+    if args.lockstep is not None:
+        return cmd_lockstep(args)
     from firmware_sim.sil import SilConfig, run_sil
 
     for sig in (signal.SIGTERM, signal.SIGHUP):

@@ -1,0 +1,135 @@
+"""The whole fleet in one process on one simulated clock: deterministic, and faster than real time.
+
+The SIL (:mod:`firmware_sim.sil`) runs every truck as its own process, talking over real links in
+real time; what it finds cannot be replayed. Here the same pieces — the world (:class:`World`),
+each truck's firmware (:class:`TruckFirmware`: arming, watchdog, noisy odometry and fixes,
+outliers) and each truck's :class:`~onboard.runtime.TruckRuntime` with its own actor — step together
+at the control rate, without links: what a truck or its firmware sends reaches its addressees at
+the next tick (one control period of latency, a quiet bus). The same seed gives the same run, bit
+for bit, so a failure found here is replayed here; a run of seeds measures how often the runtime's
+rules bring a swarm home.
+"""
+
+from __future__ import annotations
+
+import os
+from collections import Counter
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+
+from firmware_sim.firmware import FirmwareConfig, TruckFirmware
+from firmware_sim.world import World
+from onboard.bundle import PublicKeyLike, verify_bundle
+from onboard.drive_profile import DriveProfile
+from onboard.messages import FirmwareStatus, Message, PositionFix, period_s
+from onboard.observation import LAYOUT_VERSION, actor_io
+from onboard.policy import OnnxActor
+from onboard.runtime import Actor, TruckRuntime
+from onboard.site import Site
+
+CONTROL_DT_S = 0.02  # the runtime's and the firmware's 50 Hz
+T0_S = 100.0  # the simulated clock's start (any monotonic base)
+
+
+@dataclass
+class LockstepResult:
+    """One run: what the world saw (ground truth) and what the trucks did."""
+
+    seed: int
+    finished: bool
+    delivered: int
+    target_loads: int
+    decision_steps: int  # the most decisions any truck took until the task was done (or the run ended)
+    sim_s: float  # simulated seconds
+    collisions: int  # approaches closer than the minimum separation, on ground truth
+    min_distance_m: float
+    vetoes: dict[str, int] = field(default_factory=dict)  # control ticks vetoed, by reason, all trucks
+
+    def as_dict(self) -> dict[str, object]:
+        return {"seed": self.seed, "finished": self.finished, "delivered": self.delivered,
+                "target_loads": self.target_loads, "decision_steps": self.decision_steps,
+                "sim_s": round(self.sim_s, 2), "collisions": self.collisions,
+                "min_distance_m": round(self.min_distance_m, 3), "vetoes": self.vetoes}
+
+
+def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup: float = 6.0,
+                 timeout_s: float = 120.0, firmware: FirmwareConfig | None = None) -> LockstepResult:
+    """Run ``actors`` (truck ``i`` runs ``actors[i]``) on ``site`` until the task is done or ``timeout_s``
+    simulated seconds have passed."""
+    n = len(actors)
+    if not 1 <= n <= site.n_trucks:
+        raise ValueError(f"actors: site {site.name!r} has {site.n_trucks} trucks, got {n} actors")
+    profile = DriveProfile(site, speedup=speedup)
+    world = World(site, profile, n)
+    fws = [TruckFirmware(i, scale_m=site.scale_m, speedup=speedup, config=firmware, seed=seed) for i in range(n)]
+    cores = [TruckRuntime(site, i, actors[i], profile, expected_peers=range(n)) for i in range(n)]
+    fix_every = round(period_s(PositionFix) / CONTROL_DT_S)
+    status_every = round(period_s(FirmwareStatus) / CONTROL_DT_S)
+    inbox: list[list[Message]] = [[] for _ in range(n)]  # to each runtime, delivered at the next tick
+    vetoes: Counter[str] = Counter()
+    tick = 0
+    while not world.finished and world.t < timeout_s:
+        now = T0_S + tick * CONTROL_DT_S
+        for i, core in enumerate(cores):
+            for msg in inbox[i]:
+                core.on_message(msg, now)
+            inbox[i] = []
+        results = [core.tick(now) for core in cores]
+        for i, res in enumerate(results):
+            fws[i].on_message(res.drive, now)
+            if res.arm is not None:
+                fws[i].on_message(res.arm, now)
+            if res.state is not None:
+                for j in range(n):
+                    if j != i:
+                        inbox[j].append(res.state)
+            vetoes.update(v.value for v in res.decision.reasons)
+        world.step([fw.applied(now) for fw in fws], CONTROL_DT_S)
+        for i, fw in enumerate(fws):
+            truth = world.trucks[i].state
+            if tick % status_every == 0:
+                inbox[i].append(fw.status(truth))
+            if tick % fix_every == i % fix_every:  # staggered, as the SIL's firmware server sends them
+                fix = fw.fix(truth)
+                if fix is not None:
+                    inbox[i].append(fix)
+        tick += 1
+    steps = max((c.decisions_at_done if c.decisions_at_done is not None else c.decisions) for c in cores)
+    return LockstepResult(seed, world.finished, world.delivered, world.target_loads, steps, world.t,
+                          world.collisions, world.min_distance_m, dict(sorted(vetoes.items())))
+
+
+
+def bundle_actors(bundle: str | os.PathLike, site: Site, public_key: PublicKeyLike, trucks: int | None = None
+                  ) -> list[OnnxActor]:
+    """Each truck's actor from ``bundle``, verified as the truck would verify it (signature, hashes, truck,
+    site, observation layout and the site's action names)."""
+    n = site.n_trucks if trucks is None else trucks
+    io = actor_io(site)
+    actors = []
+    for i in range(n):
+        info = verify_bundle(bundle, public_key, i, site.sha256, LAYOUT_VERSION, actor_io=io)
+        actors.append(OnnxActor(info.model, expect={"truck_id": str(i), "site_sha256": site.sha256}))
+    return actors
+
+
+def run_seeds(site: Site, actors: Sequence[Actor], seeds: Sequence[int], *, speedup: float = 6.0,
+              timeout_s: float = 120.0, firmware: FirmwareConfig | None = None,
+              progress: Callable[[LockstepResult], None] | None = None) -> dict[str, object]:
+    """:func:`run_lockstep` for each seed; the runs and their summary (finish rate, steps, separation)."""
+    runs = []
+    for seed in seeds:
+        r = run_lockstep(site, actors, seed=seed, speedup=speedup, timeout_s=timeout_s, firmware=firmware)
+        runs.append(r)
+        if progress is not None:
+            progress(r)
+    done = sorted(r.decision_steps for r in runs if r.finished)
+    return {
+        "site": site.name, "trucks": len(actors), "speedup": speedup, "seeds": len(runs),
+        "finished": sum(r.finished for r in runs),
+        "decision_steps_median": done[len(done) // 2] if done else None,
+        "decision_steps_range": [done[0], done[-1]] if done else None,
+        "runs_with_violations": sum(r.collisions > 0 for r in runs),
+        "min_distance_m": round(min(r.min_distance_m for r in runs), 3) if runs else None,
+        "runs": [r.as_dict() for r in runs],
+    }

@@ -1,0 +1,69 @@
+"""The fleet in lockstep: real runtimes, real firmware logic, real ONNX actors, one simulated clock.
+
+Deterministic (the same seed gives the same run), so it pins what the SIL can only sample: the
+greedy imitation must bring the swarm home from every seed without a separation violation, and a
+run replays exactly.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from firmware_sim.firmware import FirmwareConfig
+from firmware_sim.lockstep import run_lockstep
+from onboard.policy import OnnxActor
+from onboard.site import load_site
+
+SITE = load_site("default")
+
+
+@pytest.fixture(scope="module")
+def actors(greedy_bundle: tuple[Path, Path, Path]) -> list[OnnxActor]:
+    bundle, _, _ = greedy_bundle
+    return [OnnxActor(bundle / f"truck_{i}.onnx") for i in range(SITE.n_trucks)]
+
+
+def test_a_run_replays_exactly(actors: list[OnnxActor]) -> None:
+    a, b = (run_lockstep(SITE, actors, seed=3, timeout_s=20.0) for _ in range(2))
+    assert a == b
+    assert a.delivered > 0  # it got somewhere in 20 simulated seconds
+    other = run_lockstep(SITE, actors, seed=4, timeout_s=20.0)
+    assert other.min_distance_m != a.min_distance_m  # the seed is the sensors' noise: another run
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_the_greedy_swarm_finishes_from_every_seed_without_a_violation(actors: list[OnnxActor], seed: int) -> None:
+    r = run_lockstep(SITE, actors, seed=seed)
+    assert r.finished and r.delivered == SITE.task.target_loads, r.as_dict()
+    assert r.collisions == 0 and r.min_distance_m >= 0.6, r.as_dict()
+    assert r.decision_steps <= 100, r.as_dict()  # the environment's greedy dispatcher needs 69; measured 79-83
+
+
+def test_lost_fixes_and_outliers_slow_it_down_but_it_still_finishes(actors: list[OnnxActor]) -> None:
+    """A fifth of the fixes lost and one in twenty a jump of 1-2 units: the filter gates the jumps and
+    coasts over the gaps."""
+    r = run_lockstep(SITE, actors, seed=1, firmware=FirmwareConfig(fix_dropout=0.2, outlier_probability=0.05))
+    assert r.finished and r.collisions == 0, r.as_dict()
+
+
+def test_the_cli_runs_seeds_in_lockstep_and_refuses_an_unverified_bundle(greedy_bundle: tuple[Path, Path, Path],
+                                                                          tmp_path: Path) -> None:
+    bundle, _, pub = greedy_bundle
+    cmd = [sys.executable, "-m", "tools", "sim", "--bundle", str(bundle), "--lockstep", "2", "--seed", "5"]
+    proc = subprocess.run([*cmd, "--pub", str(pub), "--json"], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    out = json.loads(proc.stdout)
+    assert out["seeds"] == 2 and out["finished"] == 2 and [r["seed"] for r in out["runs"]] == [5, 6]
+    assert "seed 5: finished 8/8 loads" in proc.stderr
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=60)  # no --pub
+    assert proc.returncode == 2 and proc.stderr.strip().count("\n") == 0 and "--pub" in proc.stderr
+    subprocess.run([sys.executable, "-m", "tools", "keys", "new", "--out", str(tmp_path)], check=True,
+                   capture_output=True, timeout=60)
+    other = next(tmp_path.glob("*.pub"))
+    proc = subprocess.run([*cmd, "--pub", str(other)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and "signature does not verify" in proc.stderr
