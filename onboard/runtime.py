@@ -70,6 +70,7 @@ from onboard.runtime_stats import Samples, VetoLog, forbidden_modules_loaded, rs
 from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer, Veto
 from onboard.site import Site, load_site
 from onboard.standoff import ESCAPE_AFTER_STEPS, ESCAPE_EXTRA_M, close_peers, escape_command
+from onboard.standstill import StandstillBreaker
 from onboard.task_belief import TaskBelief
 
 # Distances in map units (scaled by the site's scale_m).
@@ -175,6 +176,8 @@ class TruckRuntime:
         self._obs = TruckObservation(truck, site.n_trucks, site.graph.n_cells, site.task.target_loads,
                                      out=bound if fits else None)
         self._stop = DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=True)
+        self.standstill = StandstillBreaker(truck)  # onboard.standstill: out of a wait the policy would keep
+        self._probs = getattr(actor, "probs", None)
 
     # ------------------------------------------------------------------ inputs
 
@@ -361,7 +364,11 @@ class TruckRuntime:
             return "done"
         cells[self.truck], loaded[self.truck], service[self.truck] = cell, self.task.loaded, self.task.in_service
         obs = self._obs.build(cells, loaded, service, remaining)
-        action = WAIT if self.task.in_service else int(self.actor.act(obs))
+        if self.task.in_service:
+            action = WAIT
+        else:
+            action = int(self.actor.act(obs))
+            action = self.standstill.choose(obs, action, self.follower.target_of(cell, action) == cell, self._probs)
         self._hold_spot = None
         wanted = self.follower.target_of(cell, action) if action != WAIT else cell
         if wanted != cell and held(self.site, self.truck, cell, wanted, peers):
@@ -611,6 +618,7 @@ class RuntimeLoop:
             "aborted_moves": core.aborted_moves,
             "made_way_ticks": core.made_way_ticks,
             "standoff_escapes": core.escapes,
+            "standstill_draws": core.standstill.draws,
             "standoff_escape_ticks": core.escape_ticks,
             "task_done": core.task_done,
             "delivered": core.task.delivered,
