@@ -368,7 +368,9 @@ class TruckRuntime:
             action = WAIT
         else:
             action = int(self.actor.act(obs))
-            action = self.standstill.choose(obs, action, self.follower.target_of(cell, action) == cell, self._probs)
+            to = self.follower.target_of(cell, action)
+            stands = to == cell or held(self.site, self.truck, cell, to, peers)  # a wait, or a move that must wait
+            action = self.standstill.choose(obs, action, stands, self._probs)
         self._hold_spot = None
         wanted = self.follower.target_of(cell, action) if action != WAIT else cell
         if wanted != cell and held(self.site, self.truck, cell, wanted, peers):

@@ -8,8 +8,11 @@ lockstep at the RC truck's own speed (:mod:`firmware_sim.lockstep`, speed-up 1):
 the east end of the single lane and a loaded one at J2, each waiting for the other with
 p(wait) = 0.87 and 0.94 — for good, in 15 of 20 seeds.
 
-After :data:`STANDSTILL_DECISIONS` decisions in a row answered with a wait on the same observation,
-the truck draws its action from the actor's own probabilities instead of taking their argmax,
+The same fixed point arises when the argmax is a move the runtime must hold (:mod:`onboard.capacity_hold`):
+seen in the SIL, a loaded truck and an empty one face to face in the single lane, each wanting the
+other's cell, each held, for good. After :data:`STANDSTILL_DECISIONS` decisions in a row that leave
+the truck where it is (a wait, a missing exit or a held move) on the same observation, the truck
+draws its action from the actor's own probabilities instead of taking their argmax,
 until the observation changes: the policy's second choice, not a rule of ours. Each truck draws
 from its own seeded generator, so two waiting trucks do not draw alike and the symmetry breaks,
 and a run stays reproducible. A drawn move goes through the capacity hold and the safety layer
@@ -23,7 +26,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-STANDSTILL_DECISIONS = 5  # decision steps of the same observation, each answered with a wait
+STANDSTILL_DECISIONS = 5  # decision steps of the same observation, each leaving the truck where it is
 
 
 class StandstillBreaker:
@@ -40,7 +43,8 @@ class StandstillBreaker:
 
     def choose(self, obs: np.ndarray, action: int, waits: bool,
                probs: Callable[[np.ndarray], np.ndarray] | None) -> int:
-        """The action to take: ``action`` (the argmax; ``waits`` says it leaves the truck where it is), or,
+        """The action to take: ``action`` (the argmax; ``waits`` says it leaves the truck where it is: a
+        wait, a missing exit or a move that must be held), or,
         in a standstill, a draw from ``probs(obs)``. Without ``probs`` (an actor with no probabilities)
         always ``action``."""
         if not waits or probs is None:

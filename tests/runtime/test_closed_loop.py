@@ -294,3 +294,42 @@ def test_a_move_vetoed_for_minimum_separation_backs_out_of_the_standoff_after_a_
             assert abs(r.drive.speed_mps) <= 0.25 * core.follower.config.nominal_speed_mps + 1e-9
             backing.append(r.drive.speed_mps)
     assert vetoed >= steps - 1 and backing and core.escapes >= 1
+
+
+class _WantsIn:
+    """Greedy: into the excavator; 30 % of its probability on another exit."""
+
+    def __init__(self, into: int, other: int) -> None:
+        self.into, self.other = into, other
+
+    def act(self, obs: np.ndarray) -> int:
+        return self.into
+
+    def probs(self, obs: np.ndarray) -> np.ndarray:
+        p = np.zeros(G.max_degree + 1, dtype=np.float32)
+        p[self.into], p[self.other] = 0.7, 0.3
+        return p
+
+
+def test_a_move_held_on_an_unchanging_observation_is_a_standstill_and_a_draw_breaks_it() -> None:
+    """Truck 1 stays in the excavator (being loaded, for good here): truck 0's every decision to go in is
+    held; after five decisions on the same observation it draws from its actor's probabilities instead."""
+    j2, ex = NODE["J2"], NODE["L"]
+    to = lambda a, b: 1 + [int(c) for c in G.neighbors[a]].index(b)  # noqa: E731
+    other = next(to(j2, c) for c in G.neighbors[j2] if c >= 0 and c != ex)
+    core = TruckRuntime(SITE, 0, _WantsIn(to(j2, ex), other), DriveProfile(SITE))
+    ex_x, ex_y = G.cell_xy[ex] * SITE.scale_m
+    peer = TruckState(1, float(ex_x), float(ex_y), math.pi, 0.0, ex, False, True, 0, WAIT)
+    core.peers.on_state(peer, 5.0)
+    t = _operating_at(core, j2, 0.0, 5.0)
+    for _ in range(12):
+        core.peers.on_state(peer, t)
+        core.force_decision()
+        core.tick(t)
+        t += core.step_s
+        core.pose.reset(t, float(G.cell_xy[j2, 0]), float(G.cell_xy[j2, 1]), 0.0, sigma_xy_m=0.02)  # it stays put
+        core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
+        if core.move_to not in (j2, ex):
+            break
+    assert core.holds >= 5 and core.standstill.draws >= 1
+    assert core.move_to not in (j2, ex)  # drawn: the other exit, taken
