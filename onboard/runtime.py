@@ -364,16 +364,16 @@ class TruckRuntime:
             return "done"
         cells[self.truck], loaded[self.truck], service[self.truck] = cell, self.task.loaded, self.task.in_service
         obs = self._obs.build(cells, loaded, service, remaining)
-        if self.task.in_service:
-            action = WAIT
-        else:
-            action = int(self.actor.act(obs))
-            to = self.follower.target_of(cell, action)
-            stands = to == cell or held(self.site, self.truck, cell, to, peers)  # a wait, or a move that must wait
-            action = self.standstill.choose(obs, action, stands, self._probs)
+        action = WAIT if self.task.in_service else int(self.actor.act(obs))
+        wanted = self.follower.target_of(cell, action)
+        hold = wanted != cell and held(self.site, self.truck, cell, wanted, peers)
+        if not self.task.in_service:  # a wait, or a move that must wait, on an unchanging observation: a draw
+            drawn = self.standstill.choose(obs, action, wanted == cell or hold, self._probs)
+            if drawn != action:
+                action, wanted = drawn, self.follower.target_of(cell, drawn)
+                hold = wanted != cell and held(self.site, self.truck, cell, wanted, peers)
         self._hold_spot = None
-        wanted = self.follower.target_of(cell, action) if action != WAIT else cell
-        if wanted != cell and held(self.site, self.truck, cell, wanted, peers):
+        if hold:
             action = WAIT
             self.holds += 1
             self._hold_spot = hold_spot(self.site, self.follower, cell, wanted)
