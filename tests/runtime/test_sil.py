@@ -33,7 +33,7 @@ def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[
     result = run_sil(SilConfig(bundle, link=link, pub=pub, timeout_s=150.0, speedup=SPEEDUP, workdir=tmp_path / "sil"),
                      _say)
     _say(f"{link}: finished {result['finished']} in {result['decision_steps']} decision steps, {result['wall_s']} s, "
-         f"vetoes {result['vetoes']}, closest {result['min_distance_m']} m")
+         f"vetoes {result['vetoes']}, closest {result['min_distance_m']} m ({result.get('closest')})")
     for key in ("site", "link", "trucks", "finished", "decision_steps", "wall_s", "loads_delivered", "vetoes",
                 "collisions", "link_stats"):
         assert key in result
