@@ -19,12 +19,10 @@ from dataclasses import dataclass, field
 
 from firmware_sim.firmware import FirmwareConfig, TruckFirmware
 from firmware_sim.world import World
-from onboard.bundle import PublicKeyLike, verify_bundle
+from onboard.bundle import PublicKeyLike
 from onboard.drive_profile import DriveProfile
 from onboard.messages import FirmwareStatus, Message, PositionFix, period_s
-from onboard.observation import LAYOUT_VERSION, actor_io
-from onboard.policy import OnnxActor
-from onboard.runtime import Actor, TruckRuntime
+from onboard.runtime import Actor, TruckRuntime, verified_actor
 from onboard.site import Site
 
 CONTROL_DT_S = 0.02  # the runtime's and the firmware's 50 Hz
@@ -99,18 +97,12 @@ def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup:
                           world.collisions, world.min_distance_m, dict(sorted(vetoes.items())))
 
 
-
 def bundle_actors(bundle: str | os.PathLike, site: Site, public_key: PublicKeyLike, trucks: int | None = None
-                  ) -> list[OnnxActor]:
-    """Each truck's actor from ``bundle``, verified as the truck would verify it (signature, hashes, truck,
-    site, observation layout and the site's action names)."""
+                  ) -> list[Actor]:
+    """Each truck's actor from ``bundle``, verified as a truck verifies it
+    (:func:`onboard.runtime.verified_actor`)."""
     n = site.n_trucks if trucks is None else trucks
-    io = actor_io(site)
-    actors = []
-    for i in range(n):
-        info = verify_bundle(bundle, public_key, i, site.sha256, LAYOUT_VERSION, actor_io=io)
-        actors.append(OnnxActor(info.model, expect={"truck_id": str(i), "site_sha256": site.sha256}))
-    return actors
+    return [verified_actor(bundle, public_key, i, site)[0] for i in range(n)]
 
 
 def run_seeds(site: Site, actors: Sequence[Actor], seeds: Sequence[int], *, speedup: float = 6.0,

@@ -15,9 +15,9 @@ Two choices that a straight reading of "pure pursuit" leaves open:
 * A target behind the truck (the goal point more than ``max_forward_turn_rad``
   off its heading when the move starts) is reached in reverse. Backing off on a
   road — the only way to leave a single-lane standoff or a load point — is an
-  ordinary action, and a car-like truck cannot turn on the spot. Reverse pure pursuit is forward pure pursuit
-  with the heading turned by pi and the steering sign flipped, which is exact
-  for the kinematic bicycle.
+  ordinary action, and a car-like truck cannot turn on the spot. Reverse pure
+  pursuit is forward pure pursuit with the heading turned by pi and the steering
+  sign flipped, which is exact for the kinematic bicycle.
 
 :func:`simulate_step` is the kinematic bicycle those commands are meant for,
 with slew-limited speed and steering; tests and the firmware simulation close

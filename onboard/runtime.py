@@ -43,7 +43,7 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 
@@ -72,6 +72,9 @@ from onboard.site import Site, load_site
 from onboard.standoff import ESCAPE_AFTER_STEPS, ESCAPE_EXTRA_M, close_peers, escape_command
 from onboard.standstill import StandstillBreaker
 from onboard.task_belief import TaskBelief
+
+if TYPE_CHECKING:
+    from onboard.bundle import PublicKeyLike
 
 # Distances in map units (scaled by the site's scale_m).
 OFF_MAP_UNITS = 0.8  # a truck keeping right at a junction stands 0.4 units off the line, plus estimate noise
@@ -410,14 +413,22 @@ class TruckRuntime:
 
 def load_actor(root: Path, pub: Path, truck: int, site: Site) -> tuple[Any, str]:
     """Verify ``root/current`` for this truck and site, and load its actor; returns (actor, bundle id)."""
-    from onboard.bundle import BundleError, verify_bundle
-    from onboard.policy import OnnxActor, PolicyError
+    from onboard.bundle import BundleError
 
     current = root / "current"
     if not current.exists():
         raise BundleError(f"{root}: no bundle installed ({current} missing; install one with `coophaul flash`)")
+    return verified_actor(current, pub, truck, site)
+
+
+def verified_actor(bundle: str | os.PathLike, pub: PublicKeyLike, truck: int, site: Site) -> tuple[Any, str]:
+    """Verify ``bundle`` for this truck and site (signature, hashes, layout, the site's actions) and load
+    its actor, checking the model's own metadata and sizes too; returns (actor, bundle id)."""
+    from onboard.bundle import verify_bundle
+    from onboard.policy import OnnxActor, PolicyError
+
     io = actor_io(site)
-    info = verify_bundle(current, pub, truck, site.sha256, LAYOUT_VERSION, actor_io=io)
+    info = verify_bundle(bundle, pub, truck, site.sha256, LAYOUT_VERSION, actor_io=io)
     actor = OnnxActor(info.model, expect={
         "truck_id": str(truck), "site_sha256": site.sha256, "observation_layout_version": str(LAYOUT_VERSION),
         "action_names": json.dumps(list(io.action_names)),
