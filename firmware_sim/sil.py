@@ -21,6 +21,7 @@ import contextlib
 import json
 import os
 import queue
+import random
 import select
 import shutil
 import signal
@@ -85,6 +86,12 @@ class SilConfig:
     """Keep roots, logs and summaries here; None uses a temporary directory removed afterwards."""
     stop_when_finished: bool = True
     """Stop once the target loads are delivered; False runs until the timeout (the bench's jitter run)."""
+    stall_ms: float = 0.0
+    """Stall the truck runtimes: every ``stall_every_s`` (0.5-1.5x, at random) one runtime, drawn at random,
+    is stopped (SIGSTOP) for this long and then continued — as when the truck's computer hiccups (a busy
+    core, a page-fault storm). Its firmware meanwhile drives on the last command until the watchdog. 0: none."""
+    stall_every_s: float = 0.6
+    stall_seed: int = 0
     monitor: bool = False
     """Open a ground-station link of the SIL's own (needed for :meth:`Sil.estop`). Off by default: decoding
     every frame of the bus costs the SIL a sixth of a core that the trucks' real-time loops can use."""
@@ -168,6 +175,7 @@ class Sil:
         self.t_operating: float | None = None
         self.t_finished: float | None = None
         self.killed: dict[int, float] = {}
+        self.stalls = [0] * n
 
     # ------------------------------------------------------------------ set-up
 
@@ -228,6 +236,8 @@ class Sil:
         if cfg.monitor:
             self.monitor = self._open_monitor(monitor_channel)
             self._thread(self._run_monitor, "sil-monitor")
+        if cfg.stall_ms > 0.0:
+            self._thread(self._run_stalls, "sil-stalls")
         if not self.world_ready.wait(START_TIMEOUT_S):
             self._check_alive()
             raise SilError(f"the world did not start within {START_TIMEOUT_S:g} s (log: {self.dir / 'world.log'})")
@@ -326,6 +336,25 @@ class Sil:
             proc.kill()
             proc.wait(5)
             self.killed[truck] = time.time()
+
+    def _run_stalls(self) -> None:
+        """Stop and continue random runtimes (:attr:`SilConfig.stall_ms`) until the SIL stops."""
+        cfg = self.config
+        rng = random.Random(cfg.stall_seed)
+        while not self._stopping.wait(cfg.stall_every_s * rng.uniform(0.5, 1.5)):
+            if self.t_operating is None:
+                continue  # start-up is not what is tested
+            truck = rng.randrange(self.n)
+            proc = self.runtimes[truck]
+            if proc is None or proc.poll() is not None:
+                continue
+            try:
+                proc.send_signal(signal.SIGSTOP)
+                time.sleep(cfg.stall_ms / 1e3)
+            finally:
+                with contextlib.suppress(OSError):
+                    proc.send_signal(signal.SIGCONT)
+            self.stalls[truck] += 1
 
     def _check_alive(self) -> None:
         for name, proc in [("world", self.world), *((f"truck_{i}", p) for i, p in enumerate(self.runtimes))]:
@@ -470,13 +499,16 @@ class Sil:
             "collisions": final.get("collisions", 0),
             "min_distance_m": final.get("min_distance_m"),
             "closest": final.get("closest"),
+            "stalls": {"count": sum(self.stalls), "ms": self.config.stall_ms, "every_s": self.config.stall_every_s}
+            if self.config.stall_ms > 0.0 else None,
             "bundle_id": self.bundle_id,
             "signature": self.signature,
             "runtimes": [{"truck": i, "decisions": s.get("decisions"), "delivered": s.get("delivered"),
                           "jitter_ms": s.get("jitter_ms"), "decision_us": s.get("decision_us"),
                           "rss_mb": s.get("rss_mb"), "peak_rss_mb": s.get("peak_rss_mb"),
                           "startup_vetoes": s.get("startup_vetoes"), "forbidden_modules": s.get("forbidden_modules"),
-                          "fixes": s.get("fixes"), "send_errors": s.get("send_errors")} for i, s in enumerate(sums)],
+                          "fixes": s.get("fixes"), "send_errors": s.get("send_errors"),
+                          "backlog": s.get("backlog"), "stalls": self.stalls[i]} for i, s in enumerate(sums)],
             "link_stats": {
                 "runtimes": {str(i): {k: _compact_stats(v) for k, v in (s.get("link_stats") or {}).items()}
                              for i, s in enumerate(sums)},

@@ -48,6 +48,7 @@ from typing import TYPE_CHECKING, Any, Protocol
 import numpy as np
 
 from onboard.actions import WAIT
+from onboard.arrival import in_send_order
 from onboard.capacity_hold import approach, held, hold_spot, make_way, occupied
 from onboard.control import cell_centre_m
 from onboard.drive_profile import DriveProfile
@@ -513,6 +514,9 @@ class RuntimeLoop:
         self.ticks = 0
         self.send_errors = 0
         self.relayed_estops = 0
+        self.backdated = 0  # messages fed at an earlier time than their drain's (a backlog)
+        self.max_backdate_s = 0.0
+        self._t_drain = -math.inf
         self._stop = False
         self._t0_wall = time.time()
 
@@ -563,14 +567,33 @@ class RuntimeLoop:
         return 0
 
     def _drain(self, now: float) -> None:
+        """Read every link, then feed what came in the order (and at the times) it was sent.
+
+        A backlog (after a stall of this process) is spread back over the span its streams show
+        (:mod:`onboard.arrival`), so old fixes and odometry are not taken for new ones."""
         core = self.core
-        for link in (self.links.firmware,) if self.links.shared else (self.links.firmware, self.links.peers):
+        links = (self.links.firmware,) if self.links.shared else (self.links.firmware, self.links.peers)
+        batches: list[list[Message]] = []
+        for link in links:
+            batch: list[Message] = []
             for _ in range(self.RECV_BUDGET):
                 msg = link.recv(0.0)
                 if msg is None:
                     break
-                if core.on_message(msg, now) and link is self.links.peers and not self.links.shared:
-                    self._relay_estop(msg)
+                batch.append(msg)
+            batches.append(batch)
+        since, self._t_drain = self._t_drain, now
+        if all(len(b) <= 1 for b in batches):
+            timed = [(now, msg) for batch in batches for msg in batch]
+        else:
+            timed = in_send_order(batches, now, since)
+        relay = {id(m) for m in batches[1]} if len(batches) > 1 else set()  # e-stops heard from the peers
+        for t, msg in timed:
+            if t < now:
+                self.backdated += 1
+                self.max_backdate_s = max(self.max_backdate_s, now - t)
+            if core.on_message(msg, t) and id(msg) in relay:
+                self._relay_estop(msg)
 
     def _relay_estop(self, msg: Message) -> None:
         """MAVLink: the firmware hears only its runtime, so an e-stop from the fleet is passed on."""
@@ -654,6 +677,7 @@ class RuntimeLoop:
             "peak_rss_mb": round(peak, 1),
             "send_errors": self.send_errors,
             "relayed_estops": self.relayed_estops,
+            "backlog": {"backdated": self.backdated, "max_backdate_ms": round(self.max_backdate_s * 1e3, 1)},
             "link_stats": self.links.stats(),
             "forbidden_modules": forbidden_modules_loaded(),
         }

@@ -90,3 +90,28 @@ def test_estop_stops_every_truck_and_a_dead_peer_stops_the_other(greedy_bundle: 
         time.sleep(1.0)
         assert _world(sil)[0]["odometer_m"] == pytest.approx(moved, abs=0.01)
         assert "peer_stale" in (sil.summary(0) or {})["vetoes"]
+
+
+@pytest.mark.parametrize("link", LINKS)
+def test_trucks_whose_computers_stall_still_finish(greedy_bundle: tuple[Path, Path, Path], link: str,
+                                                   tmp_path: Path) -> None:
+    """Every 0.3-0.9 s one runtime, at random, is stopped for 150 ms (its firmware drives on the last command):
+    what it reads afterwards is a backlog, fed at the times it was sent (onboard.arrival). Stamped with the read
+    time instead, the backlogged fixes fail the gate or pull the pose back: in five such runs the task finished
+    once (124 decision steps, the trucks 0.09 m apart at one point). The stalled truck drives blind for 150 ms
+    (0.45 m at full speed), beyond the layer's 60 ms reaction budget, so the 0.6 m minimum separation is not
+    what is asserted here (it dipped to 0.39 m in one of eight runs): no approach closer than 0.3 m
+    (BENCHMARKS.md, "Stalls")."""
+    bundle, _, pub = greedy_bundle
+    result = run_sil(SilConfig(bundle, link=link, pub=pub, timeout_s=120.0, speedup=SPEEDUP, workdir=tmp_path / "sil",
+                               stall_ms=150.0, stall_every_s=0.6), _say)
+    _say(f"{link} with stalls {result['stalls']}: finished {result['finished']} in {result['decision_steps']} decision "
+         f"steps, vetoes {result['vetoes']}, closest {result['min_distance_m']} m ({result.get('closest')}), "
+         f"backlogs {[rt['backlog'] for rt in result['runtimes']]}")
+    assert result["stalls"]["count"] >= 20
+    assert all(rt["stalls"] >= 5 for rt in result["runtimes"])
+    assert all(rt["backlog"]["backdated"] > 0 and rt["backlog"]["max_backdate_ms"] >= 60.0
+               for rt in result["runtimes"])
+    assert result["finished"] and result["loads_delivered"] == 8
+    assert result["decision_steps"] <= 110  # 78-89 in eight runs; unstalled 77-89
+    assert result["min_distance_m"] >= 0.3

@@ -32,6 +32,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "decision step on the default site)")
     p.add_argument("--port-offset", type=int, metavar="N", help="MAVLink port shift (default: a free range)")
     p.add_argument("--fix-dropout", type=float, default=0.0, metavar="P", help="chance a position fix is lost")
+    p.add_argument("--stall-ms", type=float, default=0.0, metavar="MS",
+                   help="stall the truck runtimes: every --stall-every seconds (0.5-1.5x, at random) stop one, drawn "
+                   "at random, for MS milliseconds (SIGSTOP, then SIGCONT), as when its computer hiccups "
+                   "(default 0: none)")
+    p.add_argument("--stall-every", type=float, default=0.6, metavar="S", help="mean seconds between stalls "
+                   "(default 0.6)")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep roots, logs and summaries in DIR")
     p.add_argument("--lockstep", type=int, metavar="SEEDS",
                    help="instead of processes and links, run the fleet in one process on a simulated clock "
@@ -75,13 +81,20 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.lockstep is not None:
         return cmd_lockstep(args)
     from firmware_sim.sil import SilConfig, run_sil
+    from onboard.errors import CoophaulError
 
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _interrupt)
 
+    if not 0.0 <= args.stall_ms <= 5000.0:
+        raise CoophaulError(f"--stall-ms: must be in 0..5000 ms, got {args.stall_ms:g}")
+    if args.stall_ms > 0.0 and not args.stall_every * 500.0 > args.stall_ms:
+        raise CoophaulError(f"--stall-every: {args.stall_every:g} s leaves no time between stalls of "
+                            f"{args.stall_ms:g} ms (the shortest gap is half of it)")
     config = SilConfig(bundle=args.bundle, site=args.site, link=args.link, trucks=args.trucks, pub=args.pub,
                        timeout_s=args.timeout, speedup=args.speedup, port_offset=args.port_offset,
-                       fix_dropout=args.fix_dropout, workdir=args.keep)
+                       fix_dropout=args.fix_dropout, workdir=args.keep, stall_ms=args.stall_ms,
+                       stall_every_s=args.stall_every)
     result = run_sil(config, progress=lambda msg: print(f"coophaul sim: {msg}", file=sys.stderr, flush=True))
     if args.json:
         print(json.dumps(result))

@@ -1,0 +1,62 @@
+"""When a drained message was sent: the receive times a runtime gives the messages it reads in one go.
+
+The runtime reads its links once per control tick and, normally, finds at most one or two
+messages of each stream, sent within the last period: stamping them with the tick's time is off
+by less than a tick. After a stall of its own process (a page fault storm, a busy core, a
+stopped process) it finds a backlog instead: every firmware status, position fix and peer state
+sent during the stall, all read at once. Stamped with the time they were read, a fix sent
+150 ms ago counts as a fix of now, and the pose filter pulls the truck back to where it was —
+0.45 m behind at 3 m/s, which the safety layer then trusts.
+
+The wire gives no send time (an 8-byte CAN frame has no room for one, python-can's ``slcan``
+stamps a frame when it reads it, as does a UDP socket read by pymavlink), but a link delivers in
+the order things were sent, and every stream has a known period (:data:`onboard.messages.RATES`).
+So the span of a backlog shows in its streams — ``n`` firmware statuses of one truck span
+``n - 1`` status periods — and a message's place in the read order tells when within that span it
+was sent. :func:`arrival_times` spreads one link's batch evenly over the longest span its
+streams show (never back past the previous drain, when none of it had arrived), newest at the
+drain's time; the runtime feeds the links' batches to its filters merged in that time order, so
+odometry is integrated at its own spacing and an old fix is fused where it belongs in time.
+In the steady state (one message per stream and drain) everything is stamped with the drain's
+time, as before.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from collections.abc import Sequence
+
+from onboard.messages import EStop, Message, period_s
+
+
+def stream_of(msg: Message) -> tuple[type, int]:
+    """A message's stream: its kind and its sender (the truck it is about, or the e-stop's source)."""
+    return type(msg), msg.source if isinstance(msg, EStop) else msg.truck
+
+
+def backlog_span_s(batch: Sequence[Message]) -> float:
+    """How long ``batch`` took to send, as its streams show: ``(n - 1)`` periods of the longest one."""
+    counts = Counter(map(stream_of, batch))
+    return max(((n - 1) * period_s(kind) for (kind, _), n in counts.items()), default=0.0)
+
+
+def arrival_times(batch: Sequence[Message], now: float, since: float) -> list[float]:
+    """Estimated send times of one link's ``batch`` (in the order it was read at ``now``).
+
+    ``since``: the time of the previous drain (nothing in ``batch`` was there then). The batch is
+    spread evenly, in read order, over its :func:`backlog_span_s` (at most ``now - since``), the last
+    message at ``now``.
+    """
+    n = len(batch)
+    span = min(backlog_span_s(batch), max(now - since, 0.0)) if n > 1 else 0.0
+    if span <= 0.0:
+        return [now] * n
+    step = span / (n - 1)
+    return [now - (n - 1 - i) * step for i in range(n)]
+
+
+def in_send_order(batches: Sequence[Sequence[Message]], now: float, since: float) -> list[tuple[float, Message]]:
+    """Several links' batches as one list of ``(time, message)`` by :func:`arrival_times` (ties: link order)."""
+    timed = [(t, msg) for batch in batches for t, msg in zip(arrival_times(batch, now, since), batch, strict=True)]
+    order = sorted(range(len(timed)), key=lambda i: timed[i][0])  # stable: equal times keep link and read order
+    return [timed[i] for i in order]
