@@ -24,6 +24,7 @@ from typing import Any
 import numpy as np
 
 from onboard.drive_profile import DriveProfile
+from onboard.errors import CoophaulError
 from onboard.messages import FirmwareStatus, PositionFix, TruckState
 from onboard.observation import TruckObservation
 from onboard.policy import OnnxActor
@@ -32,6 +33,7 @@ from onboard.runtime_stats import forbidden_modules_loaded, settle_heap
 from onboard.site import Site, load_site
 from onboard.task_belief import TaskBelief
 
+CONTROL_PERIOD_S = 0.02  # the runtime's 50 Hz
 REFERENCE_WHAT = "a fixed pure-Python loop timed right after each decision: the machine's own tail"
 
 
@@ -49,60 +51,91 @@ def percentiles(us: np.ndarray) -> dict[str, float]:
             "max": round(float(us.max()), 1), "n": int(us.size)}
 
 
-def decision_latency(site: Site, model: Path, decisions: int = 10_000, seed: int = 0) -> dict[str, Any]:
-    """Per-decision wall time (µs) of fix update + a deciding tick, over ``decisions`` decisions."""
-    actor = OnnxActor(model)
-    core = TruckRuntime(site, 0, actor, DriveProfile(site, speedup=8.0))
-    rng = np.random.default_rng(seed)
-    g = site.graph
-    xy = g.cell_xy * site.scale_m
-    # a walk over the map's cells, the peer somewhere else, so decisions see varied observations
-    walk = rng.integers(0, g.n_cells, size=decisions + 64)
-    t = 100.0
-    for _ in range(20):  # bring it up: firmware armed, pose fixed, peer heard
-        t += 0.02
-        core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
-        core.on_message(PositionFix(0, float(xy[walk[0], 0]), float(xy[walk[0], 1]), 0.03), t)
-        core.on_message(TruckState(1, float(xy[walk[1], 0]), float(xy[walk[1], 1]), 0.0, 0.0, int(walk[1]), False,
-                                   False, 0, 0), t)
-        core.tick(t)
-    settle_heap()  # as the runtime process does before its loop
-    out = np.empty(decisions)
-    ref = np.empty(decisions)
-    skipped = 0  # a tick whose fix map-matched off the map: timed, but it took no decision
-    parts = {"fix_update": [], "encode": [], "actor": []}
-    obs_cells = [0] * site.n_trucks
-    loaded = [False] * site.n_trucks
-    service = [False] * site.n_trucks
-    encoder = TruckObservation(0, site.n_trucks, g.n_cells, site.task.target_loads)
-    for i in range(decisions):
-        c, pc = int(walk[i + 2]), int(walk[i + 3])
-        t += 0.02
+class _Harness:
+    """A truck-0 runtime brought up on ``site``, and the inputs for decisions taken at varied cells."""
+
+    def __init__(self, site: Site, model: Path, decisions: int, seed: int) -> None:
+        self.site = site
+        self.actor = OnnxActor(model)
+        self.core = core = TruckRuntime(site, 0, self.actor, DriveProfile(site, speedup=8.0))
+        rng = np.random.default_rng(seed)
+        self.xy = xy = site.graph.cell_xy * site.scale_m
+        # a walk over the map's cells, the peer somewhere else, so decisions see varied observations
+        self.walk = walk = rng.integers(0, site.graph.n_cells, size=decisions + 64)
+        self.t = 100.0
+        for _ in range(20):  # bring it up: firmware armed, pose fixed, peer heard
+            self.t += 0.02
+            core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), self.t)
+            core.on_message(PositionFix(0, float(xy[walk[0], 0]), float(xy[walk[0], 1]), 0.03), self.t)
+            core.on_message(self.peer_state(int(walk[1]), False), self.t)
+            core.tick(self.t)
+        settle_heap()  # as the runtime process does before its loop
+
+    def peer_state(self, cell: int, loaded: bool) -> TruckState:
+        x, y = self.xy[cell]
+        return TruckState(1, float(x), float(y), 0.0, 0.0, cell, loaded, False, 0, 0)
+
+    def prepare(self, i: int) -> tuple[PositionFix, int, int]:
+        """Put the truck at the walk's ``i``-th cell with a decision due; returns the fix to time and the cells."""
+        core, xy = self.core, self.xy
+        c, pc = int(self.walk[i + 2]), int(self.walk[i + 3])
+        self.t += 0.02
+        t = self.t
         # the truck "is" at cell c (fix and map-match agree), so each decision is taken somewhere new
         core.pose.reset(t - 0.001, float(xy[c, 0]), float(xy[c, 1]), 0.0, sigma_xy_m=0.02, sigma_heading_rad=0.05)
         core.matcher.reset(c)
         core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
-        core.on_message(TruckState(1, float(xy[pc, 0]), float(xy[pc, 1]), 0.0, 0.0, pc, bool(i & 1), False, 0, 0), t)
-        fix = PositionFix(0, float(xy[c, 0]) + 0.01, float(xy[c, 1]), 0.03)
+        core.on_message(self.peer_state(pc, bool(i & 1)), t)
         core.task = TaskBelief()  # teleporting would otherwise "deliver" loads and end the task
         core.force_decision()
+        return PositionFix(0, float(xy[c, 0]) + 0.01, float(xy[c, 1]), 0.03), c, pc
+
+    def decide(self, fix: PositionFix) -> tuple[float, bool]:
+        """The timed decision: the fix into the pose filter, then a deciding tick; (µs, whether it decided)."""
         t0 = time.perf_counter()
-        core.on_message(fix, t)
-        decided = core.tick(t).decided
-        out[i] = (time.perf_counter() - t0) * 1e6
+        self.core.on_message(fix, self.t)
+        decided = self.core.tick(self.t).decided
+        return (time.perf_counter() - t0) * 1e6, decided
+
+    def idle_tick(self) -> None:
+        """One control period as the runtime spends it between decisions: asleep, then a tick that only steers."""
+        time.sleep(CONTROL_PERIOD_S)
+        self.t += CONTROL_PERIOD_S
+        self.core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), self.t)
+        self.core.tick(self.t)
+
+
+def _timed_reference() -> float:
+    t0 = time.perf_counter()
+    reference_work()
+    return (time.perf_counter() - t0) * 1e6
+
+
+def decision_latency(site: Site, model: Path, decisions: int = 10_000, seed: int = 0) -> dict[str, Any]:
+    """Per-decision wall time (µs) of fix update + a deciding tick, over ``decisions`` decisions back to back."""
+    h = _Harness(site, model, decisions, seed)
+    out = np.empty(decisions)
+    ref = np.empty(decisions)
+    skipped = 0  # a tick whose fix map-matched off the map: timed, but it took no decision
+    parts: dict[str, list[float]] = {"fix_update": [], "encode": [], "actor": []}
+    obs_cells = [0] * site.n_trucks
+    loaded = [False] * site.n_trucks
+    service = [False] * site.n_trucks
+    encoder = TruckObservation(0, site.n_trucks, site.graph.n_cells, site.task.target_loads)
+    for i in range(decisions):
+        fix, c, pc = h.prepare(i)
+        out[i], decided = h.decide(fix)
         skipped += not decided
-        t0 = time.perf_counter()
-        reference_work()
-        ref[i] = (time.perf_counter() - t0) * 1e6
+        ref[i] = _timed_reference()
         if i % 10 == 0:  # the pieces on their own, for where the time goes
             obs_cells[0], obs_cells[1] = c, pc
             loaded[1] = bool(i & 1)
             t1 = time.perf_counter()
             obs = encoder.build(obs_cells, loaded, service, 5)
             t2 = time.perf_counter()
-            actor.act(obs)
+            h.actor.act(obs)
             t3 = time.perf_counter()
-            core.pose.on_fix(fix, t + 0.001)
+            h.core.pose.on_fix(fix, h.t + 0.001)
             t4 = time.perf_counter()
             parts["encode"].append((t2 - t1) * 1e6)
             parts["actor"].append((t3 - t2) * 1e6)
@@ -114,14 +147,74 @@ def decision_latency(site: Site, model: Path, decisions: int = 10_000, seed: int
             "parts_p50_us": {k: round(float(np.median(v)), 1) for k, v in parts.items()}}
 
 
+def _spin(seconds: float) -> None:
+    end = time.perf_counter() + seconds
+    while time.perf_counter() < end:
+        pass
+
+
+def actor_after_gaps(actor: OnnxActor, gaps_ms: tuple[float, ...] = (0.1, 1.0, 20.0), n: int = 100) -> dict[str, float]:
+    """p50 of one actor run right after a busy spin of each gap (µs): how soon this machine loses what was warm.
+    The spin keeps the core busy, so what the gap costs is not the idle state's."""
+    x = np.zeros(actor.obs_dim, dtype=np.float32)
+    out = {}
+    for gap in gaps_ms:
+        us = np.empty(n)
+        for i in range(n):
+            actor.act(x)
+            _spin(gap / 1e3)
+            t0 = time.perf_counter()
+            actor.act(x)
+            us[i] = (time.perf_counter() - t0) * 1e6
+        out[f"{gap:g}ms"] = round(float(np.median(us)), 1)
+    return out
+
+
+def paced_latency(site: Site, model: Path, decisions: int = 300, idle_ticks: int = 4, seed: int = 0) -> dict[str, Any]:
+    """The same decision taken as the runtime takes it: after ``idle_ticks`` control periods of sleeping and
+    steering. The same-run baseline is the reference loop timed after one period asleep (cold) and right
+    after it (warm), so the machine's own cost of coming back from idle shows beside the decision's."""
+    h = _Harness(site, model, decisions, seed)
+    out = np.empty(decisions)
+    cold = np.empty(decisions)
+    warm = np.empty(decisions)
+    for i in range(decisions):
+        for _ in range(idle_ticks):
+            h.idle_tick()
+        fix, _, _ = h.prepare(i)
+        out[i], _ = h.decide(fix)
+        time.sleep(CONTROL_PERIOD_S)
+        cold[i] = _timed_reference()
+        warm[i] = _timed_reference()
+    c, w = percentiles(cold), percentiles(warm)
+    return {**percentiles(out), "idle_ticks": idle_ticks,
+            "reference_after_idle": {"p50": c["p50"], "p99": c["p99"]},
+            "reference_warm": {"p50": w["p50"], "p99": w["p99"]},
+            "actor_after_busy_gap_p50_us": actor_after_gaps(h.actor),
+            "what": f"one decision after {idle_ticks} control periods asleep and steering, as in the runtime's loop"}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tools.bench.decision_latency", description=__doc__.splitlines()[0])
     p.add_argument("--model", type=Path, required=True, help="an exported actor (truck 0 of the site)")
     p.add_argument("--site", default="default", help="site name or YAML path (default: default)")
     p.add_argument("--decisions", type=int, default=10_000, help="decisions to time (default 10000)")
     p.add_argument("--seed", type=int, default=0, help="seed of the walk over the map (default 0)")
+    p.add_argument("--paced", type=int, default=0, metavar="N",
+                   help="also time N decisions paced like the runtime's loop (default 0: none)")
+    p.add_argument("--idle-ticks", type=int, default=4, metavar="K",
+                   help="control periods between paced decisions (default 4)")
     args = p.parse_args(argv)
-    result = decision_latency(load_site(args.site), args.model, args.decisions, args.seed)
+    if args.decisions < 1 or args.paced < 0 or args.idle_ticks < 0:
+        p.error("--decisions must be at least 1, --paced and --idle-ticks at least 0")
+    try:
+        site = load_site(args.site)
+        result = decision_latency(site, args.model, args.decisions, args.seed)
+        if args.paced > 0:
+            result["paced"] = paced_latency(site, args.model, args.paced, args.idle_ticks, args.seed)
+    except CoophaulError as exc:
+        print(f"decision_latency: error: {exc}", file=sys.stderr)
+        return 2
     # what this process holds beyond a truck's runtime, the bench's own package aside: must be empty
     result["trainer_side_modules_loaded"] = [m for m in forbidden_modules_loaded() if m != "tools"]
     json.dump(result, sys.stdout)

@@ -6,6 +6,12 @@
   place, the ONNX actor on one thread, the capacity hold, pure pursuit, the safety check). The
   actor is exported by the real export tool from a randomly initialised actor of the default
   training width, so the model is the size a trained one has. Timed with ``perf_counter``.
+  The same decisions are also timed *paced* (``paced``): one after every few control periods of
+  sleeping and steering, as the runtime's loop takes them. On this shared virtual machine a
+  decision after idle costs several times a back-to-back one (the caches that held onnxruntime's
+  path are gone: a 20 ms busy spin leaves it as cold as a 20 ms sleep); the reference loop timed
+  after the same idle shows the machine's share. The runtimes of the jitter SIL report their own
+  ``decide`` time in the loop too (``in_loop_decide_us``: the policy step only, without the fix).
 * **Loop jitter and memory** — from real runtime processes: a SIL (world + one runtime process
   per truck) left running for ``jitter_seconds`` after start-up; each runtime records how late
   every 50 Hz tick woke against its monotonic schedule, and its resident set size.
@@ -63,11 +69,12 @@ def random_bundle(work: Path, site_name: str = "default", hidden: int = 64, seed
     return work / "bundle", pub
 
 
-def decision_latency(site: str, model: Path, decisions: int = 10_000, seed: int = 0) -> dict[str, Any]:
-    """Time ``decisions`` decisions in a fresh interpreter that loads only the onboard runtime
-    (:mod:`tools.bench.decision_latency`); returns its JSON."""
+def decision_latency(site: str, model: Path, decisions: int = 10_000, seed: int = 0,
+                     paced: int = 0) -> dict[str, Any]:
+    """Time ``decisions`` decisions back to back (and ``paced`` more, paced like the runtime's loop) in a
+    fresh interpreter that loads only the onboard runtime (:mod:`tools.bench.decision_latency`); returns its JSON."""
     cmd = [sys.executable, "-m", "tools.bench.decision_latency", "--model", str(model), "--site", site,
-           "--decisions", str(decisions), "--seed", str(seed)]
+           "--decisions", str(decisions), "--seed", str(seed), "--paced", str(paced)]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, check=False)
     if done.returncode != 0:
         last = (done.stderr.strip().splitlines() or ["no output"])[-1]
@@ -93,7 +100,7 @@ def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Pr
         "link": link,
         "measured_s": round(measured, 1),
         "per_truck": [{"truck": r["truck"], "jitter_ms": r["jitter_ms"], "rss_mb": r["rss_mb"],
-                       "peak_rss_mb": r["peak_rss_mb"]} for r in rts],
+                       "peak_rss_mb": r["peak_rss_mb"], "in_loop_decide_us": r["decision_us"]} for r in rts],
         "p99_ms": max((r["jitter_ms"] or {}).get("p99", math.nan) for r in rts),
         "rss_mb": max(r["peak_rss_mb"] or math.nan for r in rts),
         "task_finished_meanwhile": result["finished"],
@@ -108,15 +115,15 @@ def fuzz(cases: int = 100_000, bundle_cases: int = 10_000, seed: int = 0) -> dic
 
 
 def run(site: str = "default", decisions: int = 10_000, jitter_seconds: float = 30.0, link: str = "mavlink",
-        with_fuzz: bool = False, progress: Progress | None = None) -> dict[str, Any]:
+        with_fuzz: bool = False, progress: Progress | None = None, paced: int = 300) -> dict[str, Any]:
     say = progress or (lambda _m: None)
     load_site(site)  # a bad site name fails here, in one line, before any work
     load_before = os.getloadavg()
     with tempfile.TemporaryDirectory(prefix="coophaul-bench-") as tmp:
         say("exporting a random-weight actor")
         bundle, pub = random_bundle(Path(tmp), site)
-        say(f"timing {decisions} decisions")
-        latency = decision_latency(site, bundle / "truck_0.onnx", decisions)
+        say(f"timing {decisions} decisions back to back, then {paced} paced like the runtime's loop")
+        latency = decision_latency(site, bundle / "truck_0.onnx", decisions, paced=paced)
         jitter = loop_jitter(bundle, pub, jitter_seconds, link, say)
     result: dict[str, Any] = {
         "decision_us": latency,

@@ -19,7 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "vectorized environment at B = 1, 64, 1024, 4096 against the PettingZoo wrapper stepping one environment "
         "at a time. train: seconds per training iteration for 1 and 64 batched swarms, and one swarm trained to "
         "the default budget. onboard: the truck runtime's decision latency (fix update + observation + ONNX actor + "
-        "safety check, p50/p99 over --decisions decisions), its 50 Hz loop jitter and resident memory measured in "
+        "safety check, p50/p99 over --decisions decisions back to back and --paced decisions paced like the runtime's "
+        "loop), its 50 Hz loop jitter and resident memory measured in "
         "real runtime processes of a SIL left running --jitter-seconds, and with --fuzz the link decoders and the "
         "bundle loader under fuzzing. sim: one SIL test task per link (wall time, decision steps, vetoes).",
     )
@@ -29,6 +30,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--config", default="maximum-fee0", help="training config for the train benchmark")
     p.add_argument("--quick", action="store_true", help="train: skip the full one-swarm training run")
     p.add_argument("--decisions", type=int, default=10_000, help="onboard: decisions to time (default 10000)")
+    p.add_argument("--paced", type=int, default=300, metavar="N",
+                   help="onboard: decisions to time paced like the runtime's loop, one per 5 control periods "
+                   "(default 300; 0: none)")
     p.add_argument("--jitter-seconds", type=float, default=30.0, help="onboard: seconds of loop to measure")
     p.add_argument("--link", choices=("can", "mavlink"), help="onboard: the SIL's link (default mavlink); "
                    "sim: only this link (default both)")
@@ -53,7 +57,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
             if args.suite == "onboard":
                 result = onboard_bench.run(site=args.site, decisions=args.decisions,
                                            jitter_seconds=args.jitter_seconds, link=args.link or "mavlink",
-                                           with_fuzz=args.fuzz, progress=status.update)
+                                           with_fuzz=args.fuzz, progress=status.update, paced=args.paced)
             else:
                 result = onboard_bench.run_sim(args.bundle, args.pub, (args.link,) if args.link else ("can", "mavlink"),
                                                speedup=args.speedup, site=args.site, progress=status.update)

@@ -1,0 +1,31 @@
+"""The decision-latency benchmark's own process: it runs, reports back to back and paced figures, holds no trainer."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from tests.runtime.conftest import run_python
+
+
+def test_the_latency_bench_reports_back_to_back_and_paced_decisions(greedy_bundle: tuple[Path, Path, Path]) -> None:
+    bundle, _, _ = greedy_bundle
+    done = run_python(["-m", "tools.bench.decision_latency", "--model", str(bundle / "truck_0.onnx"),
+                       "--decisions", "300", "--paced", "10", "--idle-ticks", "2"], timeout=120)
+    assert done.returncode == 0, done.stderr
+    r = json.loads(done.stdout)
+    assert r["n"] == 300 and r["ticks_without_a_decision"] < 30
+    assert 0 < r["p50"] <= r["p99"] <= r["max"]
+    assert r["reference"]["p50"] > 0
+    paced = r["paced"]
+    assert paced["n"] == 10 and paced["idle_ticks"] == 2 and 0 < paced["p50"] <= paced["max"]
+    assert set(paced["actor_after_busy_gap_p50_us"]) == {"0.1ms", "1ms", "20ms"}
+    assert all(v > 0 for v in paced["actor_after_busy_gap_p50_us"].values())
+    assert r["trainer_side_modules_loaded"] == []
+
+
+def test_the_latency_bench_refuses_a_missing_model_in_one_line(tmp_path: Path) -> None:
+    done = run_python(["-m", "tools.bench.decision_latency", "--model", str(tmp_path / "none.onnx")], timeout=60)
+    assert done.returncode == 2
+    lines = done.stderr.strip().splitlines()
+    assert len(lines) == 1 and "none.onnx" in lines[0] and "Traceback" not in done.stderr
