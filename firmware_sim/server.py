@@ -29,6 +29,7 @@ from typing import Any, TextIO
 
 from firmware_sim.firmware import FirmwareConfig, TruckFirmware
 from firmware_sim.world import World
+from onboard.arrival import arrival_times
 from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
 from onboard.links.base import Link, Role
@@ -36,6 +37,7 @@ from onboard.messages import FirmwareStatus, PositionFix, period_s
 from onboard.site import load_site
 
 RECV_BUDGET = 200
+MAX_CATCH_UP_S = 0.5  # the longest gap one iteration simulates (a longer stall of the world loses time)
 
 
 def open_firmware_links(link: str, n: int, *, can_interface: str = "slcan", can_channels: Sequence[str] = (),
@@ -81,6 +83,7 @@ class WorldServer:
         self.out = out
         self.send_errors = 0
         self.late_ticks = 0
+        self.backdated = 0  # commands applied at an earlier time than their drain's (a backlog replayed)
         self._stop = False
         self._t0 = time.monotonic()
 
@@ -118,13 +121,7 @@ class WorldServer:
             now = time.monotonic()
             if max_seconds is not None and now - self._t0 >= max_seconds:
                 break
-            for fw, link in zip(self.firmware, self.links, strict=True):
-                for _ in range(RECV_BUDGET):
-                    msg = link.recv(0.0)
-                    if msg is None:
-                        break
-                    fw.on_message(msg, now)
-            self.world.step([fw.applied(now) for fw in self.firmware], min(now - last, 0.1))
+            self._advance(last, now)
             last = now
             for i, (fw, link) in enumerate(zip(self.firmware, self.links, strict=True)):
                 truth = self.world.trucks[i].state
@@ -152,6 +149,37 @@ class WorldServer:
                 if wait < -self.period:
                     next_tick = time.monotonic()
 
+    def _advance(self, last: float, now: float) -> None:
+        """Drain every firmware link and advance the world from ``last`` to ``now``.
+
+        What a link delivers in one drain is applied at the times it was sent (:mod:`onboard.arrival`):
+        in the steady state that is ``now`` for everything, and the world steps once under the new
+        commands; after a stall of this process the backlog of commands is replayed in order, the world
+        stepping between them, instead of the last command standing for the whole gap."""
+        batches = []
+        for fw, link in zip(self.firmware, self.links, strict=True):
+            batch = []
+            for _ in range(RECV_BUDGET):
+                msg = link.recv(0.0)
+                if msg is None:
+                    break
+                batch.append(msg)
+            batches.append((fw, batch, arrival_times(batch, now, last)))
+        start = max(last, now - MAX_CATCH_UP_S)  # a longer gap is not simulated: the world stood too
+        timed = sorted(((max(t, start), k, i) for k, (_, batch, times) in enumerate(batches)
+                        for i, t in enumerate(times)), key=lambda e: e[0])
+        t = start
+        for when, k, i in timed:
+            fw, batch, _ = batches[k]
+            if when > t and when < now:
+                self.world.step([f.applied(t) for f in self.firmware], when - t)
+                t = when
+            fw.on_message(batch[i], when)
+            if when < now:
+                self.backdated += 1
+        if now > t:
+            self.world.step([f.applied(now) for f in self.firmware], now - t)
+
     def _send(self, link: Link, msg: Any) -> None:
         try:
             link.send(msg)
@@ -160,7 +188,7 @@ class WorldServer:
 
     def final(self) -> None:
         self.emit("final", **self.status_fields(), events=[e.as_dict() for e in self.world.events],
-                  send_errors=self.send_errors, late_ticks=self.late_ticks,
+                  send_errors=self.send_errors, late_ticks=self.late_ticks, backdated=self.backdated,
                   link_stats={str(i): lk.stats.as_dict() for i, lk in enumerate(self.links)})
 
 

@@ -91,6 +91,9 @@ class SilConfig:
     is stopped (SIGSTOP) for this long and then continued — as when the truck's computer hiccups (a busy
     core, a page-fault storm). Its firmware meanwhile drives on the last command until the watchdog. 0: none."""
     stall_every_s: float = 0.6
+    stall_target: str = "runtimes"
+    """What stalls: ``runtimes`` (a truck's computer), ``world`` (the simulator: its trucks drive on meanwhile,
+    a backlog of commands is replayed afterwards) or ``all`` (one of them at random)."""
     stall_seed: int = 0
     monitor: bool = False
     """Open a ground-station link of the SIL's own (needed for :meth:`Sil.estop`). Off by default: decoding
@@ -148,6 +151,8 @@ class Sil:
         if n != self.site.n_trucks:
             raise SilError(f"--trucks: site {self.site.name!r} has {self.site.n_trucks} trucks and every runtime "
                            f"waits for all its peers; got {n}")
+        if config.stall_target not in ("runtimes", "world", "all"):
+            raise SilError(f"--stall-target: must be runtimes, world or all, got {config.stall_target!r}")
         if config.link not in ("can", "mavlink"):
             raise SilError(f"--link: must be can or mavlink, got {config.link!r}")
         if not config.bundle.is_dir():
@@ -176,6 +181,7 @@ class Sil:
         self.t_finished: float | None = None
         self.killed: dict[int, float] = {}
         self.stalls = [0] * n
+        self.world_stalls = 0
 
     # ------------------------------------------------------------------ set-up
 
@@ -344,8 +350,9 @@ class Sil:
         while not self._stopping.wait(cfg.stall_every_s * rng.uniform(0.5, 1.5)):
             if self.t_operating is None:
                 continue  # start-up is not what is tested
-            truck = rng.randrange(self.n)
-            proc = self.runtimes[truck]
+            targets = {"runtimes": range(self.n), "world": [-1], "all": range(-1, self.n)}[cfg.stall_target]
+            who = rng.choice(list(targets))
+            proc = self.world if who < 0 else self.runtimes[who]
             if proc is None or proc.poll() is not None:
                 continue
             try:
@@ -354,7 +361,10 @@ class Sil:
             finally:
                 with contextlib.suppress(OSError):
                     proc.send_signal(signal.SIGCONT)
-            self.stalls[truck] += 1
+            if who < 0:
+                self.world_stalls += 1
+            else:
+                self.stalls[who] += 1
 
     def _check_alive(self) -> None:
         for name, proc in [("world", self.world), *((f"truck_{i}", p) for i, p in enumerate(self.runtimes))]:
@@ -499,8 +509,9 @@ class Sil:
             "collisions": final.get("collisions", 0),
             "min_distance_m": final.get("min_distance_m"),
             "closest": final.get("closest"),
-            "stalls": {"count": sum(self.stalls), "ms": self.config.stall_ms, "every_s": self.config.stall_every_s}
-            if self.config.stall_ms > 0.0 else None,
+            "stalls": {"count": sum(self.stalls) + self.world_stalls, "world": self.world_stalls,
+                       "ms": self.config.stall_ms, "every_s": self.config.stall_every_s,
+                       "target": self.config.stall_target} if self.config.stall_ms > 0.0 else None,
             "bundle_id": self.bundle_id,
             "signature": self.signature,
             "runtimes": [{"truck": i, "decisions": s.get("decisions"), "delivered": s.get("delivered"),
@@ -517,6 +528,7 @@ class Sil:
             },
             "world": {"events": [e for e in final.get("events", []) if e.get("kind") != "loaded"][-40:],
                       "late_ticks": final.get("late_ticks"), "send_errors": final.get("send_errors"),
+                      "backdated": final.get("backdated"),
                       "trucks": final.get("trucks")},
         }
 

@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+import io
 import math
 
 import pytest
 
 from firmware_sim.firmware import FirmwareConfig, TruckFirmware
+from firmware_sim.server import WorldServer
 from firmware_sim.world import World
 from onboard.control import BicycleState
 from onboard.drive_profile import DriveProfile
@@ -99,3 +101,54 @@ def test_separation_violations_are_counted_once_per_approach() -> None:
     for _ in range(5):
         world.step(stop, 0.01)
     assert world.collisions == 1 and world.min_distance_m == pytest.approx(0.5)
+
+
+class _Queued:
+    """A stand-in firmware link for the server's drain: hands out what the test queued (unit test of one function)."""
+
+    def __init__(self) -> None:
+        self.queued: list[DriveCommand | ArmCommand] = []
+
+    def recv(self, _timeout: float) -> DriveCommand | ArmCommand | None:
+        return self.queued.pop(0) if self.queued else None
+
+
+def _server() -> tuple[WorldServer, _Queued]:
+    world = World(SITE, DriveProfile(SITE))
+    fws = [TruckFirmware(i, config=FirmwareConfig(outlier_probability=0.0)) for i in range(2)]
+    links = [_Queued(), _Queued()]
+    server = WorldServer(world, fws, links, out=io.StringIO())  # type: ignore[arg-type]
+    links[0].queued.append(ArmCommand(0, True))
+    t = 0.0
+    for _ in range(100):  # a second at full speed, one command per 10 ms tick
+        links[0].queued.append(GO)
+        server._advance(t, t + 0.01)
+        t += 0.01
+    return server, links[0]
+
+
+def test_a_backlog_of_commands_is_replayed_in_order_not_the_last_one_for_the_whole_gap() -> None:
+    """The world process stood 100 ms; meanwhile the runtime braked four times, then let go again."""
+    server, link = _server()
+    v0 = server.world.trucks[0].state.speed_mps
+    assert v0 > 0.45
+    brake = DriveCommand(0, 0.0, 0.0, enable=False)
+    link.queued += [brake, brake, brake, brake, GO]
+    server._advance(1.0, 1.1)
+    replayed = server.world.trucks[0].state.speed_mps
+    assert server.backdated == 4
+    assert replayed < v0 - 0.05  # braked for most of the gap
+
+    server, link = _server()  # the same gap with the last command standing for all of it
+    link.queued += [GO]
+    server._advance(1.0, 1.1)
+    assert server.world.trucks[0].state.speed_mps == pytest.approx(v0, abs=0.01) and server.backdated == 0
+
+
+def test_in_the_steady_state_a_command_acts_from_the_drain_on() -> None:
+    server, link = _server()
+    x0 = server.world.trucks[0].odometer_m
+    link.queued += [DriveCommand(0, 0.0, 0.0, enable=False)]
+    server._advance(1.0, 1.01)
+    assert server.backdated == 0
+    assert server.world.trucks[0].odometer_m - x0 < 0.01 * 0.5  # already braking over this tick

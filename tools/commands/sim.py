@@ -38,6 +38,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(default 0: none)")
     p.add_argument("--stall-every", type=float, default=0.6, metavar="S", help="mean seconds between stalls "
                    "(default 0.6)")
+    p.add_argument("--stall-target", choices=("runtimes", "world", "all"), default="runtimes",
+                   help="what --stall-ms stops: a truck runtime, the world process, or either (default runtimes)")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep roots, logs and summaries in DIR")
     p.add_argument("--lockstep", type=int, metavar="SEEDS",
                    help="instead of processes and links, run the fleet in one process on a simulated clock "
@@ -94,7 +96,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     config = SilConfig(bundle=args.bundle, site=args.site, link=args.link, trucks=args.trucks, pub=args.pub,
                        timeout_s=args.timeout, speedup=args.speedup, port_offset=args.port_offset,
                        fix_dropout=args.fix_dropout, workdir=args.keep, stall_ms=args.stall_ms,
-                       stall_every_s=args.stall_every)
+                       stall_every_s=args.stall_every, stall_target=args.stall_target)
     result = run_sil(config, progress=lambda msg: print(f"coophaul sim: {msg}", file=sys.stderr, flush=True))
     if args.json:
         print(json.dumps(result))
