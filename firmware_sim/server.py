@@ -29,11 +29,11 @@ from typing import Any, TextIO
 
 from firmware_sim.firmware import FirmwareConfig, TruckFirmware
 from firmware_sim.world import World
-from onboard.arrival import arrival_times
+from onboard.arrival import in_send_order
 from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
 from onboard.links.base import Link, Role
-from onboard.messages import FirmwareStatus, PositionFix, period_s
+from onboard.messages import FirmwareStatus, Message, PositionFix, period_s
 from onboard.site import load_site
 
 RECV_BUDGET = 200
@@ -156,25 +156,23 @@ class WorldServer:
         in the steady state that is ``now`` for everything, and the world steps once under the new
         commands; after a stall of this process the backlog of commands is replayed in order, the world
         stepping between them, instead of the last command standing for the whole gap."""
-        batches = []
-        for fw, link in zip(self.firmware, self.links, strict=True):
-            batch = []
+        batches: list[list[Message]] = []
+        for link in self.links:
+            batch: list[Message] = []
             for _ in range(RECV_BUDGET):
                 msg = link.recv(0.0)
                 if msg is None:
                     break
                 batch.append(msg)
-            batches.append((fw, batch, arrival_times(batch, now, last)))
+            batches.append(batch)
         start = max(last, now - MAX_CATCH_UP_S)  # a longer gap is not simulated: the world stood too
-        timed = sorted(((max(t, start), k, i) for k, (_, batch, times) in enumerate(batches)
-                        for i, t in enumerate(times)), key=lambda e: e[0])
         t = start
-        for when, k, i in timed:
-            fw, batch, _ = batches[k]
+        for sent, k, msg in in_send_order(batches, now, last):
+            when = max(sent, start)
             if when > t and when < now:
                 self.world.step([f.applied(t) for f in self.firmware], when - t)
                 t = when
-            fw.on_message(batch[i], when)
+            self.firmware[k].on_message(msg, when)
             if when < now:
                 self.backdated += 1
         if now > t:

@@ -347,11 +347,11 @@ class Sil:
         """Stop and continue random runtimes (:attr:`SilConfig.stall_ms`) until the SIL stops."""
         cfg = self.config
         rng = random.Random(cfg.stall_seed)
+        targets = {"runtimes": list(range(self.n)), "world": [-1], "all": list(range(-1, self.n))}[cfg.stall_target]
         while not self._stopping.wait(cfg.stall_every_s * rng.uniform(0.5, 1.5)):
             if self.t_operating is None:
                 continue  # start-up is not what is tested
-            targets = {"runtimes": range(self.n), "world": [-1], "all": range(-1, self.n)}[cfg.stall_target]
-            who = rng.choice(list(targets))
+            who = rng.choice(targets)
             proc = self.world if who < 0 else self.runtimes[who]
             if proc is None or proc.poll() is not None:
                 continue

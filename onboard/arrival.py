@@ -55,8 +55,11 @@ def arrival_times(batch: Sequence[Message], now: float, since: float) -> list[fl
     return [now - (n - 1 - i) * step for i in range(n)]
 
 
-def in_send_order(batches: Sequence[Sequence[Message]], now: float, since: float) -> list[tuple[float, Message]]:
-    """Several links' batches as one list of ``(time, message)`` by :func:`arrival_times` (ties: link order)."""
-    timed = [(t, msg) for batch in batches for t, msg in zip(arrival_times(batch, now, since), batch, strict=True)]
-    order = sorted(range(len(timed)), key=lambda i: timed[i][0])  # stable: equal times keep link and read order
-    return [timed[i] for i in order]
+def in_send_order(batches: Sequence[Sequence[Message]], now: float, since: float
+                  ) -> list[tuple[float, int, Message]]:
+    """Several links' batches as one list of ``(time, batch index, message)`` by :func:`arrival_times`,
+    in time order (ties: batch, then read order)."""
+    timed = [(t, k, msg) for k, batch in enumerate(batches)
+             for t, msg in zip(arrival_times(batch, now, since), batch, strict=True)]
+    timed.sort(key=lambda e: e[0])  # stable: equal times keep batch and read order
+    return timed

@@ -206,8 +206,8 @@ class PathFollower:
             ux, uy = self._ux, self._uy = dx / length, dy / length
             wx, wy = ux, uy  # the way ahead: the segment's direction, or towards the goal point
             if x_m is not None and y_m is not None:
-                sg = (x_m - ax) * ux + (y_m - ay) * uy + self.config.lookahead_m
-                gx, gy = ax + sg * ux - x_m, ay + sg * uy - y_m
+                sp = self.setpoint(x_m, y_m)
+                gx, gy = sp.goal_x_m - x_m, sp.goal_y_m - y_m
                 if math.hypot(gx, gy) > 1e-9:
                     wx, wy = gx, gy
             off = (math.cos(heading_rad) * wx + math.sin(heading_rad) * wy) / math.hypot(wx, wy)

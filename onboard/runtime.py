@@ -583,16 +583,15 @@ class RuntimeLoop:
                 batch.append(msg)
             batches.append(batch)
         since, self._t_drain = self._t_drain, now
-        if all(len(b) <= 1 for b in batches):
-            timed = [(now, msg) for batch in batches for msg in batch]
+        if all(len(b) <= 1 for b in batches):  # the steady state: everything is news of now
+            timed = [(now, k, msg) for k, batch in enumerate(batches) for msg in batch]
         else:
             timed = in_send_order(batches, now, since)
-        relay = {id(m) for m in batches[1]} if len(batches) > 1 else set()  # e-stops heard from the peers
-        for t, msg in timed:
+        for t, k, msg in timed:
             if t < now:
                 self.backdated += 1
                 self.max_backdate_s = max(self.max_backdate_s, now - t)
-            if core.on_message(msg, t) and id(msg) in relay:
+            if core.on_message(msg, t) and k == 1:  # an e-stop heard from the peers (MAVLink's own link)
                 self._relay_estop(msg)
 
     def _relay_estop(self, msg: Message) -> None:

@@ -56,8 +56,9 @@ def test_links_are_merged_in_time_order_link_order_breaking_ties() -> None:
     fw = [_status(), _fix(1.0), _status()]  # two statuses: one period
     peers = [_state()]
     timed = in_send_order([fw, peers], 1.0, 0.0)
-    assert [m for _, m in timed] == [fw[0], fw[1], fw[2], peers[0]]
-    assert [t for t, _ in timed] == pytest.approx([1.0 - ST, 1.0 - ST / 2, 1.0, 1.0])
+    assert [m for _, _, m in timed] == [fw[0], fw[1], fw[2], peers[0]]
+    assert [k for _, k, _ in timed] == [0, 0, 0, 1]
+    assert [t for t, _, _ in timed] == pytest.approx([1.0 - ST, 1.0 - ST / 2, 1.0, 1.0])
 
 
 def _drive(batches_of: str) -> tuple[float, int]:
@@ -78,8 +79,8 @@ def _drive(batches_of: str) -> tuple[float, int]:
         if k == 5:
             backlog.append(_fix(v * (t0 + k * ST)))
     now = t0 + 0.15
-    pairs = in_send_order([backlog], now, t0) if batches_of == "send times" else [(now, m) for m in backlog]
-    for when, msg in pairs:
+    pairs = in_send_order([backlog], now, t0) if batches_of == "send times" else [(now, 0, m) for m in backlog]
+    for when, _, msg in pairs:
         if isinstance(msg, PositionFix):
             pose.on_fix(msg, when)
         else:
