@@ -132,6 +132,8 @@ class TruckRuntime:
         safety_config = safety_config or SafetyConfig()
         if safety_config.brake_mps2 is None:  # brake as this truck brakes (its drive profile)
             safety_config = replace(safety_config, brake_mps2=self.profile.geometry.max_brake_mps2)
+        if safety_config.accel_mps2 is None:  # and accelerates as it does
+            safety_config = replace(safety_config, accel_mps2=self.profile.geometry.max_accel_mps2)
         if safety_config.slow_speed_mps is None:  # a quarter of this truck's nominal speed
             safety_config = replace(safety_config, slow_speed_mps=0.25 * self.profile.follower.nominal_speed_mps)
         self.safety = SafetyLayer(site, truck, safety_config, expected_peers)

@@ -11,7 +11,11 @@ e-stop, which stays latched until each source that engaged it releases it.
 Minimum separation is judged ahead of time: on the distance less the position
 uncertainty (k sigma), less what the gap will shrink by before our brakes have
 stopped us — both trucks' closing speeds over the reaction time, plus our own
-braking distance at our closing speed. Inside it, only a move that opens the gap
+braking distance at our closing speed. Ours is the faster of the speed we have
+and the one the proposed command reaches within the reaction time: a truck that
+had just backed out of a standoff, moving away, was let reverse at full speed
+towards its peer, which was doing the same, and at speed-up 6 (36 m/s² of drive)
+the two closed 0.3 m before either layer saw it. Inside it, only a move that opens the gap
 may go on: judged on the arc the proposed speed and steering drive over the next
 ``escape_arc_m`` (a kinematic bicycle at that steering angle), which must end
 farther from the peer and never come more than ``escape_dip_m`` closer on the way.
@@ -109,6 +113,9 @@ class SafetyConfig:
     brake_mps2: float | None = None
     """Our braking deceleration, for the stopping distance; None: the truck's own limit (the runtime
     fills in its drive profile's ``max_brake_mps2``), else the RC truck's default."""
+    accel_mps2: float | None = None
+    """Our drive acceleration, for how fast a proposed command can close the gap within the reaction
+    time; None: the runtime fills in its drive profile's ``max_accel_mps2``, else the RC truck's default."""
 
 
 @dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
@@ -187,6 +194,8 @@ class SafetyLayer:
         self._brake = DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=False)
         brake = self.config.brake_mps2
         self._brake_mps2 = TruckGeometry().max_brake_mps2 if brake is None else brake
+        accel = self.config.accel_mps2
+        self._accel_step_mps = (TruckGeometry().max_accel_mps2 if accel is None else accel) * self.config.reaction_s
         slow = self.config.slow_speed_mps
         self._slow_mps = 0.125 if slow is None else slow
         self._wheelbase_m = TruckGeometry().wheelbase_m  # lengths are the truck's at any speed-up
@@ -267,7 +276,10 @@ class SafetyLayer:
         ch, sh = math.cos(own.heading_rad), math.sin(own.heading_rad)
         if d > 0.0:
             ux, uy = rx / d, ry / d  # from the peer towards us
-            ours = max(0.0, -own.speed_mps * (ch * ux + sh * uy))  # how fast we close the gap now
+            # how fast we close the gap: now, or at the speed the proposed command reaches within the reaction time
+            v_cmd = proposed.speed_mps if proposed.enable else 0.0
+            v_reach = own.speed_mps + min(max(v_cmd - own.speed_mps, -self._accel_step_mps), self._accel_step_mps)
+            ours = max(0.0, -own.speed_mps * (ch * ux + sh * uy), -v_reach * (ch * ux + sh * uy))
             theirs = max(0.0, peer.vx_mps * ux + peer.vy_mps * uy)  # how fast the peer does
             # our reaction and braking distance, and the peer's travel meanwhile (its own layer brakes it)
             closing = (ours + theirs) * c.reaction_s + ours * ours / (2.0 * self._brake_mps2)

@@ -364,6 +364,26 @@ class TestMinSeparation(VetoContract):
         w.peer_state(NODE["J1"], speed=3.0, heading=math.pi, at=(w.own.x_m + 0.8, w.own.y_m))
         assert w.decide().reasons == (Veto.MIN_SEPARATION,)
 
+    def test_a_command_that_accelerates_at_the_peer_counts_at_the_speed_it_reaches(self) -> None:
+        """Seen in lockstep at speed-up 6: backing out of a standoff (moving away at 0.75 m/s, 0.78 m off), a
+        truck resumed its move — full reverse, towards the peer — and its 36 m/s² drive closed 0.3 m before
+        the layer saw the new speed. The proposed speed reached within the reaction time counts now."""
+        w = self.world()
+        fast = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=72.0, accel_mps2=36.0))  # the drive at speed-up 6
+        fast.arm()
+        fast.on_firmware(FirmwareStatus(ME, True, False, 0.5, 0.0, 7.4), w.now)
+        w.peer_state(NODE["J1"], at=(w.own.x_m - 0.78, w.own.y_m))  # behind us
+        w.own = replace(w.own, speed_mps=0.75)  # moving away from it
+        away = replace(w.proposed, speed_mps=0.75, steer_rad=0.0)
+        back_at_it = replace(w.proposed, speed_mps=-3.0, steer_rad=0.0)
+        peers = w.tracker.estimates(w.now)
+        assert not fast.check(w.now, w.own, peers, away).vetoed
+        assert fast.check(w.now, w.own, peers, back_at_it).reasons == (Veto.MIN_SEPARATION,)
+        slow = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=72.0, accel_mps2=1.0))  # the RC truck's 1 m/s²
+        slow.arm()
+        slow.on_firmware(FirmwareStatus(ME, True, False, 0.5, 0.0, 7.4), w.now)
+        assert not slow.check(w.now, w.own, peers, back_at_it).vetoed  # 0.06 m/s of change: still moving away
+
     def test_moving_away_fast_is_still_allowed(self) -> None:
         w = self.world()
         self.trigger(w)
