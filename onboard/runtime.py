@@ -136,7 +136,8 @@ class TruckRuntime:
             safety_config = replace(safety_config, accel_mps2=self.profile.geometry.max_accel_mps2)
         if safety_config.slow_speed_mps is None:  # a quarter of this truck's nominal speed
             safety_config = replace(safety_config, slow_speed_mps=0.25 * self.profile.follower.nominal_speed_mps)
-        self.safety = SafetyLayer(site, truck, safety_config, expected_peers)
+        self.safety = SafetyLayer(site, truck, safety_config, expected_peers,
+                                  road=lambda x, y: self.matcher.locate(x, y).distance_m)
         self.task = TaskBelief()
         self.step_s = self.profile.step_s
         self._at_node_m = AT_NODE_UNITS * s

@@ -23,6 +23,10 @@ The instantaneous closing rate alone would lock up a car-like truck that stands
 inside the separation at an angle: it cannot turn without first driving a little
 across the gap, and so two such trucks would stand for good.
 
+Off the map, likewise, only a move back towards the road may go on (when the runtime gives the layer the
+road's distance): its arc over ``escape_arc_m`` must end nearer the nearest flow line and never swing
+more than ``escape_dip_m`` farther out. Without it one swing past the off-map distance stood a truck for good.
+
 Within ``slow_zone_m`` of a peer, the speed is capped (no veto): close manoeuvres are
 slow ones, so that what the peers broadcast at 10 Hz stays close to where they are.
 
@@ -48,7 +52,7 @@ from __future__ import annotations
 
 import itertools
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
 
@@ -165,8 +169,10 @@ class SafetyLayer:
         truck: int,
         config: SafetyConfig | None = None,
         expected_peers: Iterable[int] | None = None,
+        road: Callable[[float, float], float] | None = None,
     ) -> None:
         self.site = site
+        self._road = road  # distance (m) from a point to the nearest flow line: lets an off-map truck back
         self.truck = truck
         self.config = config or SafetyConfig()
         others = range(site.n_trucks) if expected_peers is None else expected_peers
@@ -244,7 +250,7 @@ class SafetyLayer:
         if (not own.position_sigma_m <= c.max_position_sigma_m or not own.fix_age_s <= c.max_fix_age_s
                 or not own.dead_reckoned_m <= c.max_dead_reckoning_m):
             reasons.append(Veto.OWN_POSITION_STALE)
-        if own.cell < 0:
+        if own.cell < 0 and not self._back_to_road(own, proposed):
             reasons.append(Veto.OFF_MAP)
         fresh = [p for p in peers if not p.stale and p.truck != self.truck]
         if not {p.truck for p in fresh}.issuperset(self.expected_peers):  # one never heard from, or stale
@@ -300,6 +306,25 @@ class SafetyLayer:
         end = math.copysign(self.config.escape_arc_m, command.speed_mps)
         dx, dy = arc_offset(own.heading_rad, math.tan(command.steer_rad) / self._wheelbase_m, end)
         return own.x_m + dx, own.y_m + dy
+
+    def _back_to_road(self, own: OwnState, proposed: DriveCommand) -> bool:
+        """Off the map, whether ``proposed`` drives back towards the road: its arc over the next
+        ``escape_arc_m`` ends nearer the nearest flow line and never passes more than ``escape_dip_m``
+        farther from it (needs the ``road`` distance the runtime gives the layer)."""
+        v = proposed.speed_mps if proposed.enable else 0.0
+        if self._road is None or v == 0.0:
+            return False
+        c = self.config
+        d0 = self._road(own.x_m, own.y_m)
+        end = math.copysign(c.escape_arc_m, v)
+        curvature = math.tan(proposed.steer_rad) / self._wheelbase_m
+        d = d0
+        for k in (1, 2, 3, 4):
+            dx, dy = arc_offset(own.heading_rad, curvature, end * k / 4)
+            d = self._road(own.x_m + dx, own.y_m + dy)
+            if d > d0 + c.escape_dip_m:
+                return False
+        return d < d0
 
     def _escapes(self, own: OwnState, peer: PeerEstimate, rx: float, ry: float, d: float,
                  proposed: DriveCommand) -> bool:

@@ -290,6 +290,32 @@ class TestOffMap(VetoContract):
     def clear(self, w: World) -> None:
         w.own = replace(w.own, cell=NODE["D"])
 
+    def test_given_the_road_only_a_move_back_towards_it_may_go_on(self) -> None:
+        """Seen in lockstep: a truck that had made way to 0.6 m off the line began its next move in reverse,
+        swung out past the off-map distance and stood there for good. With the road's distance the layer
+        lets a move go on whose arc ends nearer the nearest flow line and never swings farther out."""
+        from onboard.mapmatch import MapMatcher
+
+        matcher = MapMatcher(SITE, off_map_m=0.8)
+        w = self.world()
+        layer = SafetyLayer(SITE, ME, SafetyConfig(), road=lambda x, y: matcher.locate(x, y).distance_m)
+        layer.arm()
+        layer.on_firmware(FirmwareStatus(ME, True, False, 0.5, 0.0, 7.4), w.now)
+        w.peer_state(NODE["Q"])
+        x, y = xy(NODE["D"])
+        w.own = replace(w.own, x_m=x + 0.3, y_m=y + 0.85, heading_rad=0.0, cell=OFF_MAP)  # 0.85 m north of D-J1
+
+        def reasons(speed: float, steer: float) -> tuple[Veto, ...]:
+            cmd = DriveCommand(ME, speed, steer, True)
+            return layer.check(w.now, w.own, w.tracker.estimates(w.now), cmd).reasons
+
+        assert reasons(0.3, -0.6) == ()  # forward, turning right (south): back towards the line
+        assert reasons(-0.3, -0.6) == ()  # in reverse, the same steering also bends the path south
+        assert reasons(0.3, 0.0) == (Veto.OFF_MAP,)  # along the line: no nearer
+        assert reasons(0.3, 0.6) == (Veto.OFF_MAP,)  # turning left: farther out
+        assert reasons(0.0, -0.6) == (Veto.OFF_MAP,)  # standing is no way back either
+        assert w.decide(DriveCommand(ME, 0.3, -0.6, True)).reasons == (Veto.OFF_MAP,)  # no road given: stand
+
 
 class TestPeerStale(VetoContract):
     REASON = Veto.PEER_STALE
