@@ -70,7 +70,7 @@ from onboard.runtime_config import RuntimeConfig, add_arguments, config_from_arg
 from onboard.runtime_stats import Samples, VetoLog, forbidden_modules_loaded, rss_mb, settle_heap
 from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer, Veto
 from onboard.site import Site, load_site
-from onboard.standoff import ESCAPE_AFTER_STEPS, ESCAPE_EXTRA_M, close_peers, escape_command
+from onboard.standoff import ESCAPE_AFTER_STEPS, ESCAPE_EXTRA_M, close_peers, escape_command, road_return_command
 from onboard.standstill import StandstillBreaker
 from onboard.task_belief import TaskBelief
 
@@ -159,6 +159,7 @@ class TruckRuntime:
         self._separation_since: float | None = None  # our move vetoed for minimum separation alone since
         self.escapes = 0  # standoffs backed out of
         self.escape_ticks = 0  # ticks spent doing it
+        self.road_return_ticks = 0  # ticks spent driving back onto the road from off the map
         self._hold_spot: tuple[float, float] | None = None
         self.decisions_at_done: int | None = None
         self.task_done = False
@@ -245,6 +246,11 @@ class TruckRuntime:
         escape = self._standoff_command(now, own, peers, decision) if moving else self._end_escape()
         if escape is not None:
             decision = self.safety.check(now, own, peers, escape)
+        if decision.reasons == (Veto.OFF_MAP,):  # off the map and nothing else: head back to the road, slowly
+            back = road_return_command(self.truck, own, self.safety, self.follower.config, self.follower.geometry)
+            if back is not None:
+                decision = self.safety.check(now, own, peers, back)
+                self.road_return_ticks += 1
         if not decision.vetoed:
             self.operating = True
         if moving and decision.vetoed:
@@ -658,6 +664,7 @@ class RuntimeLoop:
             "standoff_escapes": core.escapes,
             "standstill_draws": core.standstill.draws,
             "standoff_escape_ticks": core.escape_ticks,
+            "road_return_ticks": core.road_return_ticks,
             "task_done": core.task_done,
             "delivered": core.task.delivered,
             "loaded": core.task.loaded,

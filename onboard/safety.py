@@ -15,20 +15,25 @@ braking distance at our closing speed. Ours is the faster of the speed we have
 and the one the proposed command reaches within the reaction time: a truck that
 had just backed out of a standoff, moving away, was let reverse at full speed
 towards its peer, which was doing the same, and at speed-up 6 (36 m/s² of drive)
-the two closed 0.3 m before either layer saw it. Inside it, only a move that opens the gap
-may go on: judged on the arc the proposed speed and steering drive over the next
+the two closed 0.3 m before either layer saw it. Inside it, only a move that opens
+the gap may go on: judged on the arc the proposed speed and steering drive over the next
 ``escape_arc_m`` (a kinematic bicycle at that steering angle), which must end
 farther from the peer and never come more than ``escape_dip_m`` closer on the way.
 The instantaneous closing rate alone would lock up a car-like truck that stands
 inside the separation at an angle: it cannot turn without first driving a little
 across the gap, and so two such trucks would stand for good.
 
-Off the map, likewise, only a move back towards the road may go on (when the runtime gives the layer the
-road's distance): its arc over ``escape_arc_m`` must end nearer the nearest flow line and never swing
-more than ``escape_dip_m`` farther out. Without it one swing past the off-map distance stood a truck for good.
-
 Within ``slow_zone_m`` of a peer, the speed is capped (no veto): close manoeuvres are
-slow ones, so that what the peers broadcast at 10 Hz stays close to where they are.
+slow ones, so that what the peers broadcast at 10 Hz stays close to where they are. The cap comes
+first, and the separation is judged on the capped command, the one that would be sent: judged at the
+uncapped speed (which the proposed command would reach within the reaction time), a truck standing
+0.7 m from a peer could not start even a slow move towards it, and in lockstep two of 60 greedy-swarm
+runs stood off at a junction for 50–60 decision steps.
+
+Off the map, likewise, only a move back towards the road may go on (when the runtime gives the layer the
+road's distance; :meth:`SafetyLayer.road_gain`): its arc over ``escape_arc_m`` must end nearer the nearest
+flow line and never swing more than ``escape_dip_m`` farther out. Without it one swing past the off-map
+distance stood a truck for good (the runtime then drives the slow arc back, :mod:`onboard.standoff`).
 
 Own position is stale when the filter is unsure, when no fix has been accepted
 lately, or when the truck has driven too far on odometry alone.
@@ -250,11 +255,15 @@ class SafetyLayer:
         if (not own.position_sigma_m <= c.max_position_sigma_m or not own.fix_age_s <= c.max_fix_age_s
                 or not own.dead_reckoned_m <= c.max_dead_reckoning_m):
             reasons.append(Veto.OWN_POSITION_STALE)
-        if own.cell < 0 and not self._back_to_road(own, proposed):
+        if own.cell < 0 and not self.road_gain(own, proposed) > 0.0:
             reasons.append(Veto.OFF_MAP)
         fresh = [p for p in peers if not p.stale and p.truck != self.truck]
         if not {p.truck for p in fresh}.issuperset(self.expected_peers):  # one never heard from, or stale
             reasons.append(Veto.PEER_STALE)
+        if abs(proposed.speed_mps) > self._slow_mps and self._in_slow_zone(own, fresh):
+            # capped first, so that the separation is judged on the command that would be sent
+            proposed = DriveCommand(proposed.truck, math.copysign(self._slow_mps, proposed.speed_mps),
+                                    proposed.steer_rad, proposed.enable)
         for p in fresh:
             if self._too_close(own, p, proposed):
                 reasons.append(Veto.MIN_SEPARATION)
@@ -263,9 +272,6 @@ class SafetyLayer:
             reasons.append(Veto.SINGLE_LANE)
         if reasons:
             return SafetyDecision(self._brake, tuple(reasons))
-        if abs(proposed.speed_mps) > self._slow_mps and self._in_slow_zone(own, fresh):
-            return SafetyDecision(DriveCommand(proposed.truck, math.copysign(self._slow_mps, proposed.speed_mps),
-                                               proposed.steer_rad, proposed.enable))
         return SafetyDecision(proposed)
 
     def _in_slow_zone(self, own: OwnState, fresh: Sequence[PeerEstimate]) -> bool:
@@ -307,24 +313,24 @@ class SafetyLayer:
         dx, dy = arc_offset(own.heading_rad, math.tan(command.steer_rad) / self._wheelbase_m, end)
         return own.x_m + dx, own.y_m + dy
 
-    def _back_to_road(self, own: OwnState, proposed: DriveCommand) -> bool:
-        """Off the map, whether ``proposed`` drives back towards the road: its arc over the next
-        ``escape_arc_m`` ends nearer the nearest flow line and never passes more than ``escape_dip_m``
-        farther from it (needs the ``road`` distance the runtime gives the layer)."""
-        v = proposed.speed_mps if proposed.enable else 0.0
+    def road_gain(self, own: OwnState, command: DriveCommand) -> float:
+        """How much nearer the nearest flow line ``command``'s arc over the next ``escape_arc_m`` ends (m);
+        ``-inf`` when it stands, swings more than ``escape_dip_m`` farther out on the way, or the layer was
+        given no ``road`` distance."""
+        v = command.speed_mps if command.enable else 0.0
         if self._road is None or v == 0.0:
-            return False
+            return -math.inf
         c = self.config
         d0 = self._road(own.x_m, own.y_m)
         end = math.copysign(c.escape_arc_m, v)
-        curvature = math.tan(proposed.steer_rad) / self._wheelbase_m
+        curvature = math.tan(command.steer_rad) / self._wheelbase_m
         d = d0
         for k in (1, 2, 3, 4):
             dx, dy = arc_offset(own.heading_rad, curvature, end * k / 4)
             d = self._road(own.x_m + dx, own.y_m + dy)
             if d > d0 + c.escape_dip_m:
-                return False
-        return d < d0
+                return -math.inf
+        return d0 - d
 
     def _escapes(self, own: OwnState, peer: PeerEstimate, rx: float, ry: float, d: float,
                  proposed: DriveCommand) -> bool:

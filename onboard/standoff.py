@@ -1,4 +1,5 @@
-"""Getting out of a standoff: two trucks on their moves, each inside the other's minimum separation.
+"""Getting out of a standoff (two trucks on their moves, each inside the other's minimum separation),
+and back onto the road from off the map.
 
 The safety layer lets a truck inside the separation make only a move that opens the gap
 (:meth:`onboard.safety.SafetyLayer.opens_gap`). Pure pursuit towards the move's target often is not
@@ -12,6 +13,9 @@ safety layer accepts, that keeps it on the road, and that ends farthest from the
 the gap is ``clear_m`` or it has no such arc left; then it resumes its move. Each truck decides this
 alone, from the same peer estimates it brakes on; two trucks backing out of each other's way both open
 the gap. No arc is invented that the layer would veto: the layer still judges every command.
+
+A truck off the map (:data:`onboard.safety.Veto.OFF_MAP`) likewise drives the slow arc that ends nearest
+the road (:func:`road_return_command`) until it is back on it.
 """
 
 from __future__ import annotations
@@ -28,6 +32,13 @@ from onboard.safety import OwnState, SafetyLayer
 ESCAPE_AFTER_STEPS = 1.0  # a move vetoed for minimum separation this many decision steps backs out
 ESCAPE_EXTRA_M = 0.2  # ... until the nearest peer is min separation + this away
 ESCAPE_SPEED_FRACTION = 0.25  # ... at this fraction of the nominal speed
+
+
+def slow_arcs(truck: int, config: FollowerConfig, geometry: TruckGeometry) -> list[DriveCommand]:
+    """The manoeuvres a recovery picks from: slow, forward and in reverse, straight and at full lock either way."""
+    v = max(ESCAPE_SPEED_FRACTION * config.nominal_speed_mps, config.min_speed_mps)
+    return [DriveCommand(truck=truck, speed_mps=direction * v, steer_rad=steer, enable=True)
+            for direction in (1.0, -1.0) for steer in (0.0, geometry.max_steer_rad, -geometry.max_steer_rad)]
 
 
 def close_peers(own: OwnState, peers: Sequence[PeerEstimate], truck: int, within_m: float) -> list[PeerEstimate]:
@@ -48,17 +59,30 @@ def escape_command(
 ) -> DriveCommand | None:
     """The slow arc that opens the gap to every peer in ``close`` most while ending on the road
     (within ``max_off_road_m`` of a flow line), or None when no arc does."""
-    v = max(ESCAPE_SPEED_FRACTION * config.nominal_speed_mps, config.min_speed_mps)
     best, best_gap = None, -math.inf
-    for direction in (1.0, -1.0):
-        for steer in (0.0, geometry.max_steer_rad, -geometry.max_steer_rad):
-            cmd = DriveCommand(truck=truck, speed_mps=direction * v, steer_rad=steer, enable=True)
-            if not all(safety.opens_gap(own, p, cmd) for p in close):
-                continue
-            ex, ey = safety.arc_end(own, cmd)
-            if matcher.locate(ex, ey).distance_m > max_off_road_m:
-                continue
-            gap = min(math.hypot(ex - p.x_m, ey - p.y_m) for p in close)
-            if gap > best_gap:
-                best, best_gap = cmd, gap
+    for cmd in slow_arcs(truck, config, geometry):
+        if not all(safety.opens_gap(own, p, cmd) for p in close):
+            continue
+        ex, ey = safety.arc_end(own, cmd)
+        if matcher.locate(ex, ey).distance_m > max_off_road_m:
+            continue
+        gap = min(math.hypot(ex - p.x_m, ey - p.y_m) for p in close)
+        if gap > best_gap:
+            best, best_gap = cmd, gap
+    return best
+
+
+def road_return_command(truck: int, own: OwnState, safety: SafetyLayer, config: FollowerConfig,
+                        geometry: TruckGeometry) -> DriveCommand | None:
+    """Off the map, the slow arc that brings the truck nearest the road (the layer's
+    :meth:`~onboard.safety.SafetyLayer.road_gain`), or None when none comes nearer.
+
+    A truck that has drifted past the off-map distance (a wide swing on a reverse, a make-way shove)
+    is vetoed for every move whose arc does not head back; its own move's pure pursuit need not be one,
+    and then it stood there for good."""
+    best, best_gain = None, 0.0
+    for cmd in slow_arcs(truck, config, geometry):
+        gain = safety.road_gain(own, cmd)
+        if gain > best_gain:
+            best, best_gain = cmd, gain
     return best

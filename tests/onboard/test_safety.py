@@ -395,7 +395,8 @@ class TestMinSeparation(VetoContract):
         truck resumed its move — full reverse, towards the peer — and its 36 m/s² drive closed 0.3 m before
         the layer saw the new speed. The proposed speed reached within the reaction time counts now."""
         w = self.world()
-        fast = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=72.0, accel_mps2=36.0))  # the drive at speed-up 6
+        # the drive at speed-up 6; no slow zone here (its cap would judge the command at the capped speed)
+        fast = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=72.0, accel_mps2=36.0, slow_zone_m=0.5))
         fast.arm()
         fast.on_firmware(FirmwareStatus(ME, True, False, 0.5, 0.0, 7.4), w.now)
         w.peer_state(NODE["J1"], at=(w.own.x_m - 0.78, w.own.y_m))  # behind us
@@ -405,10 +406,29 @@ class TestMinSeparation(VetoContract):
         peers = w.tracker.estimates(w.now)
         assert not fast.check(w.now, w.own, peers, away).vetoed
         assert fast.check(w.now, w.own, peers, back_at_it).reasons == (Veto.MIN_SEPARATION,)
-        slow = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=72.0, accel_mps2=1.0))  # the RC truck's 1 m/s²
+        # the RC truck's 1 m/s²
+        slow = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=72.0, accel_mps2=1.0, slow_zone_m=0.5))
         slow.arm()
         slow.on_firmware(FirmwareStatus(ME, True, False, 0.5, 0.0, 7.4), w.now)
         assert not slow.check(w.now, w.own, peers, back_at_it).vetoed  # 0.06 m/s of change: still moving away
+
+    def test_inside_the_slow_zone_the_capped_command_is_the_one_judged(self) -> None:
+        """The same full reverse towards a peer 0.78 m behind, with the slow zone (0.8 m): the layer would
+        send it at the slow-zone cap, so the separation is judged at the speed the cap lets it reach — a
+        slow reverse that keeps the gap goes on, capped, instead of a veto that stood two trucks for good."""
+        w = self.world()
+        fast = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=72.0, accel_mps2=36.0))
+        fast.arm()
+        fast.on_firmware(FirmwareStatus(ME, True, False, 0.5, 0.0, 7.4), w.now)
+        w.peer_state(NODE["J1"], at=(w.own.x_m - 0.78, w.own.y_m))
+        w.own = replace(w.own, speed_mps=0.75)
+        back_at_it = replace(w.proposed, speed_mps=-3.0, steer_rad=0.0)
+        d = fast.check(w.now, w.own, w.tracker.estimates(w.now), back_at_it)
+        assert not d.vetoed and d.command == replace(back_at_it, speed_mps=-0.125)
+        w.peer_state(NODE["J1"], at=(w.own.x_m - 0.62, w.own.y_m))  # nearer: even the slow reverse closes it
+        peers = w.tracker.estimates(w.now)
+        assert fast.check(w.now, w.own, peers, back_at_it).reasons == (Veto.MIN_SEPARATION,)
+        assert not fast.check(w.now, w.own, peers, replace(back_at_it, speed_mps=0.75)).vetoed  # away: goes on
 
     def test_moving_away_fast_is_still_allowed(self) -> None:
         w = self.world()

@@ -1,4 +1,5 @@
-"""Backing out of a standoff: the escape arc opens the gap, stays on the road, or is not taken."""
+"""Backing out of a standoff: the escape arc opens the gap, stays on the road, or is not taken; and the way
+back onto the road from off the map."""
 
 from __future__ import annotations
 
@@ -6,11 +7,11 @@ import math
 
 from onboard.control import FollowerConfig, TruckGeometry, arc_offset
 from onboard.estimation import PeerEstimate, PeerTracker
-from onboard.mapmatch import MapMatcher
-from onboard.messages import TruckState
+from onboard.mapmatch import OFF_MAP, MapMatcher
+from onboard.messages import DriveCommand, TruckState
 from onboard.safety import OwnState, SafetyLayer
 from onboard.site import load_site
-from onboard.standoff import close_peers, escape_command
+from onboard.standoff import close_peers, escape_command, road_return_command
 
 SITE = load_site("default")
 NODE = SITE.node_index
@@ -70,3 +71,18 @@ def test_close_peers_are_the_fresh_ones_within_reach() -> None:
     near, far = peer_at(2.5, 0.0), peer_at(3.5, 0.0)
     assert close_peers(own, [near, far], ME, 0.8) == [near]
     assert close_peers(own, [near], PEER, 0.8) == []  # ourselves, as a peer, never count
+
+
+def test_off_the_map_the_way_back_is_the_slow_arc_that_ends_nearest_the_road() -> None:
+    """Seen in lockstep: a truck 0.85 m off the line stood for good, its move's pure pursuit heading on
+    along the line (no nearer, so vetoed). The way back is chosen among the slow arcs, and it comes nearer."""
+    matcher = MapMatcher(SITE, off_map_m=0.8)
+    layer = SafetyLayer(SITE, ME, road=lambda x, y: matcher.locate(x, y).distance_m)
+    x, y = SITE.graph.cell_xy[NODE["D"]] * SITE.scale_m
+    own = OwnState(float(x) + 0.3, float(y) + 0.85, 0.0, 0.02, 0.05, OFF_MAP, NODE["D"], NODE["J1"])
+    back = road_return_command(ME, own, layer, FollowerConfig(), TruckGeometry())
+    assert back is not None and back.enable and back.steer_rad < 0.0  # bending south, towards D-J1
+    assert abs(back.speed_mps) <= 0.25 * FollowerConfig().nominal_speed_mps + 1e-9  # slowly
+    gains = [layer.road_gain(own, c) for c in (back, DriveCommand(ME, back.speed_mps, 0.0, True))]
+    assert gains[0] > 0.03 and gains[0] > gains[1]  # nearer (4.5 cm over the 0.2 m arc), and than straight on
+    assert road_return_command(ME, own, SafetyLayer(SITE, ME), FollowerConfig(), TruckGeometry()) is None  # no road

@@ -41,7 +41,7 @@ def test_the_greedy_swarm_finishes_from_every_seed_without_a_violation(actors: l
     r = run_lockstep(SITE, actors, seed=seed)
     assert r.finished and r.delivered == SITE.task.target_loads, r.as_dict()
     assert r.collisions == 0 and r.min_distance_m >= 0.6, r.as_dict()
-    assert r.decision_steps <= 110, r.as_dict()  # the environment's greedy dispatcher needs 69; measured 80-105
+    assert r.decision_steps <= 100, r.as_dict()  # the environment's greedy dispatcher needs 69; measured 78-84
 
 
 def test_lost_fixes_and_outliers_slow_it_down_but_it_still_finishes(actors: list[OnnxActor]) -> None:
