@@ -296,6 +296,37 @@ def test_a_move_vetoed_for_minimum_separation_backs_out_of_the_standoff_after_a_
     assert vetoed >= steps - 1 and backing and core.escapes >= 1
 
 
+def test_a_truck_off_the_map_drives_slowly_back_onto_the_road() -> None:
+    """Seen in lockstep: a truck that had swung 0.85 m off the line stood there for good — every move
+    vetoed off the map, and a waiting truck's command is to stand. Now it drives the slow arc that ends
+    nearest the road, each tick, judged by the safety layer, until the map-matcher has it back on the map."""
+    from onboard.control import BicycleState, simulate_step
+
+    d = NODE["D"]
+    core = TruckRuntime(SITE, 0, _Always(WAIT), DriveProfile(SITE), expected_peers=())
+    t = _operating_at(core, d, 0.0, 5.0)
+    x, y = (float(v) for v in G.cell_xy[d] * SITE.scale_m)
+    s = BicycleState(x + 0.3, y + 0.85, 0.0)  # 0.85 m north of D-J1, facing along it
+    core.pose.reset(t, s.x_m, s.y_m, s.heading_rad, sigma_xy_m=0.02, sigma_heading_rad=0.05)
+    slow = 0.25 * core.follower.config.nominal_speed_mps + 1e-9
+    off, returning = 0, 0
+    for _ in range(500):  # 10 s at 50 Hz
+        t += 0.02
+        core.on_message(FirmwareStatus(0, True, False, s.speed_mps, 0.0, 7.4), t)
+        core.on_message(PositionFix(0, s.x_m, s.y_m, 0.02), t)
+        r = core.tick(t)
+        if core.cell >= 0:
+            break
+        off += 1
+        assert r.decision.reasons in ((), ("off_map",)), r.decision.reasons
+        if not r.decision.vetoed:
+            assert 0.0 < abs(r.drive.speed_mps) <= slow  # moving, slowly
+            returning += 1
+        s = simulate_step(s, r.drive, 0.02, core.follower.geometry)
+    assert core.cell >= 0, (s, core.road_return_ticks)  # back on the map
+    assert off > 0 and returning > 0 and core.road_return_ticks == returning
+
+
 class _WantsIn:
     """Greedy: into the excavator; 30 % of its probability on another exit."""
 
