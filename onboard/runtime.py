@@ -84,7 +84,12 @@ STUCK_STEPS = 6.0  # a move that has not arrived after this many steps is re-dec
 HOLD_MAX_OFF_LINE_UNITS = 0.7  # a truck drives to its waiting spot only while this close to a flow line
 MAKE_WAY_EXTRA_M = 0.2  # a waiting truck makes way for a moving peer closer than min separation + this
 MAKE_WAY_LOOK_M = 0.15  # ... as long as the point this far along its way out is still on the road
+RETURN_UNTIL_UNITS = 0.5  # a truck that left the map drives back until this close to a flow line
 ARM_PERIOD_S = period_s(ArmCommand)
+# A state broadcast goes out at its 10 Hz, and at once (at most one a tick) when what the peers extrapolate
+# from the last one has gone wrong: the speed has changed by this fraction of nominal, or the move has.
+STATE_SPEED_CHANGE_FRACTION = 0.2
+STATE_PERIOD_SLACK_S = 0.005  # due this much early, so a tick a little early (or float rounding) keeps it at 10 Hz
 
 
 class Actor(Protocol):
@@ -160,6 +165,9 @@ class TruckRuntime:
         self.escapes = 0  # standoffs backed out of
         self.escape_ticks = 0  # ticks spent doing it
         self.road_return_ticks = 0  # ticks spent driving back onto the road from off the map
+        self._road_back: DriveCommand | None = None  # the arc driven back towards the road, while off the map
+        self._off_map = False  # off the map at the last tick (while operating)
+        self._return_until_m = RETURN_UNTIL_UNITS * s
         self._hold_spot: tuple[float, float] | None = None
         self.decisions_at_done: int | None = None
         self.task_done = False
@@ -173,6 +181,10 @@ class TruckRuntime:
         self._t_move = -math.inf
         self._blocked_since: float | None = None
         self._t_state = -math.inf
+        self._sent_speed = 0.0  # what the last state broadcast said: speed and move
+        self._sent_move = (-1, -1)
+        self._state_speed_change = STATE_SPEED_CHANGE_FRACTION * self.profile.follower.nominal_speed_mps
+        self.state_updates = 0  # broadcasts sent early, because speed or move had changed
         self._t_arm = -math.inf
         self._state_period = period_s(TruckState)
         self._cells = [0] * site.n_trucks
@@ -239,18 +251,18 @@ class TruckRuntime:
         if self.operating and not self.task_done and not self.follower.waiting:
             self._recheck_hold(h, peers)
         moving = self.operating and not self.task_done and not self.follower.waiting
-        proposed = (self.follower.command(x, y, h) if moving
-                    else self._waiting_command(x, y, h, match.distance_m, peers))
         own = OwnState.from_filter(pose, now, self.cell, self.move_from, self.move_to)
+        back = self._road_return(own, match.distance_m) if self.operating and not self.task_done else None
+        if back is not None:  # off the map: back onto the road first, slowly, whatever the move or the wait
+            proposed = back
+        elif moving:
+            proposed = self.follower.command(x, y, h)
+        else:
+            proposed = self._waiting_command(x, y, h, match.distance_m, peers)
         decision = self.safety.check(now, own, peers, proposed)
-        escape = self._standoff_command(now, own, peers, decision) if moving else self._end_escape()
+        escape = self._standoff_command(now, own, peers, decision) if moving and back is None else self._end_escape()
         if escape is not None:
             decision = self.safety.check(now, own, peers, escape)
-        if decision.reasons == (Veto.OFF_MAP,):  # off the map and nothing else: head back to the road, slowly
-            back = road_return_command(self.truck, own, self.safety, self.follower.config, self.follower.geometry)
-            if back is not None:
-                decision = self.safety.check(now, own, peers, back)
-                self.road_return_ticks += 1
         if not decision.vetoed:
             self.operating = True
         if moving and decision.vetoed:
@@ -280,6 +292,24 @@ class TruckRuntime:
         if self._hold_spot is not None:
             return approach(self.truck, x, y, h, self._hold_spot, self.follower.config, self.follower.geometry)
         return self._stop
+
+    def _road_return(self, own: OwnState, off_line_m: float) -> DriveCommand | None:
+        """Off the map, the slow arc back towards the road (:func:`onboard.standoff.road_return_command`),
+        keeping the one it drove last while that still comes nearer; None on the map or with no way back."""
+        # off the map, and until well back on the road (not just over the map's edge, where the move's own
+        # pursuit, reversing on full lock, took a truck straight back off it)
+        if self.cell != OFF_MAP and not (self._off_map and off_line_m > self._return_until_m):
+            if self._off_map:  # back on the road: the move was chosen where the truck no longer is, decide anew
+                self._off_map, self._force = False, True
+            self._road_back = None
+            return None
+        self._off_map = True
+        back = road_return_command(self.truck, own, self.safety, self.follower.config, self.follower.geometry,
+                                   prefer=self._road_back)
+        self._road_back = back
+        if back is not None:
+            self.road_return_ticks += 1
+        return back
 
     def _standoff_command(self, now: float, own: OwnState, peers: list[PeerEstimate],
                           decision: SafetyDecision) -> DriveCommand | None:
@@ -401,15 +431,23 @@ class TruckRuntime:
         return event
 
     def _state_due(self, now: float, x: float, y: float, h: float) -> TruckState | None:
-        if now - self._t_state < self._state_period or not self.pose.initialized:
+        """The state broadcast, when due: every period, or early when the speed or the move has changed
+        (the peers' filters extrapolate the last one; a truck that starts a full-speed reverse would
+        otherwise close 0.3 m at speed-up 6 before its next periodic broadcast showed it moving)."""
+        if not self.pose.initialized:
             return None
-        self._t_state = now
+        v, move = self.pose.pose[3], (self.move_from, self.move_to)
+        if now - self._t_state < self._state_period - STATE_PERIOD_SLACK_S:
+            if abs(v - self._sent_speed) < self._state_speed_change and move == self._sent_move:
+                return None
+            self.state_updates += 1
+        self._t_state, self._sent_speed, self._sent_move = now, v, move
         return TruckState(
             truck=self.truck,
             x_m=x,
             y_m=y,
             heading_rad=h,
-            speed_mps=self.pose.pose[3],
+            speed_mps=v,
             cell=max(self.move_from, 0),
             loaded=self.task.loaded,
             in_service=self.task.in_service,
@@ -665,6 +703,7 @@ class RuntimeLoop:
             "standstill_draws": core.standstill.draws,
             "standoff_escape_ticks": core.escape_ticks,
             "road_return_ticks": core.road_return_ticks,
+            "state_updates": core.state_updates,
             "task_done": core.task_done,
             "delivered": core.task.delivered,
             "loaded": core.task.loaded,

@@ -73,13 +73,16 @@ def escape_command(
 
 
 def road_return_command(truck: int, own: OwnState, safety: SafetyLayer, config: FollowerConfig,
-                        geometry: TruckGeometry) -> DriveCommand | None:
+                        geometry: TruckGeometry, prefer: DriveCommand | None = None) -> DriveCommand | None:
     """Off the map, the slow arc that brings the truck nearest the road (the layer's
-    :meth:`~onboard.safety.SafetyLayer.road_gain`), or None when none comes nearer.
+    :meth:`~onboard.safety.SafetyLayer.road_gain`), or None when none comes nearer. ``prefer`` (the arc
+    driven last) is kept while it still comes nearer, so the truck does not rock between gears.
 
     A truck that has drifted past the off-map distance (a wide swing on a reverse, a make-way shove)
     is vetoed for every move whose arc does not head back; its own move's pure pursuit need not be one,
     and then it stood there for good."""
+    if prefer is not None and safety.road_gain(own, prefer) > 0.0:
+        return prefer
     best, best_gain = None, 0.0
     for cmd in slow_arcs(truck, config, geometry):
         gain = safety.road_gain(own, cmd)

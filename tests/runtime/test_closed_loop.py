@@ -299,8 +299,10 @@ def test_a_move_vetoed_for_minimum_separation_backs_out_of_the_standoff_after_a_
 def test_a_truck_off_the_map_drives_slowly_back_onto_the_road() -> None:
     """Seen in lockstep: a truck that had swung 0.85 m off the line stood there for good — every move
     vetoed off the map, and a waiting truck's command is to stand. Now it drives the slow arc that ends
-    nearest the road, each tick, judged by the safety layer, until the map-matcher has it back on the map."""
+    nearest the road, each tick, judged by the safety layer, until it is well back on the road (half a map
+    unit from the line, not just over the map's edge), and then decides again where it is."""
     from onboard.control import BicycleState, simulate_step
+    from onboard.runtime import RETURN_UNTIL_UNITS
 
     d = NODE["D"]
     core = TruckRuntime(SITE, 0, _Always(WAIT), DriveProfile(SITE), expected_peers=())
@@ -309,22 +311,57 @@ def test_a_truck_off_the_map_drives_slowly_back_onto_the_road() -> None:
     s = BicycleState(x + 0.3, y + 0.85, 0.0)  # 0.85 m north of D-J1, facing along it
     core.pose.reset(t, s.x_m, s.y_m, s.heading_rad, sigma_xy_m=0.02, sigma_heading_rad=0.05)
     slow = 0.25 * core.follower.config.nominal_speed_mps + 1e-9
-    off, returning = 0, 0
+    decisions, returning, back = core.decisions, 0, False
     for _ in range(500):  # 10 s at 50 Hz
         t += 0.02
         core.on_message(FirmwareStatus(0, True, False, s.speed_mps, 0.0, 7.4), t)
         core.on_message(PositionFix(0, s.x_m, s.y_m, 0.02), t)
+        before = core.road_return_ticks
         r = core.tick(t)
-        if core.cell >= 0:
+        if core.road_return_ticks == before:  # no longer driving back
+            back = True
             break
-        off += 1
         assert r.decision.reasons in ((), ("off_map",)), r.decision.reasons
+        if core.cell < 0:
+            assert core.decisions == decisions  # none off the map
+        decisions = core.decisions
         if not r.decision.vetoed:
             assert 0.0 < abs(r.drive.speed_mps) <= slow  # moving, slowly
             returning += 1
         s = simulate_step(s, r.drive, 0.02, core.follower.geometry)
-    assert core.cell >= 0, (s, core.road_return_ticks)  # back on the map
-    assert off > 0 and returning > 0 and core.road_return_ticks == returning
+    assert back and core.cell >= 0 and returning > 0, (s, core.road_return_ticks)
+    assert core.matcher.locate(s.x_m, s.y_m).distance_m <= RETURN_UNTIL_UNITS * SITE.scale_m + 0.02  # well on it
+    assert core.tick(t + 0.02).decided  # and at the next tick it decides again, from where it is now
+
+
+def test_the_state_broadcast_goes_out_at_once_when_the_speed_changes() -> None:
+    """Peers extrapolate a truck's last broadcast. At 10 Hz alone, a truck that set off in reverse at full
+    speed (36 m/s² at speed-up 6) had closed 0.3 m before its next broadcast showed it moving, and two such
+    trucks came to 0.50 m in lockstep. Steady: every 5th tick; speeding up: every tick the speed has moved
+    by a fifth of nominal since the last one said."""
+    profile = DriveProfile(SITE, speedup=6.0)
+    core = TruckRuntime(SITE, 0, _Always(WAIT), profile, expected_peers=())
+    t = _operating_at(core, NODE["D"], 0.0, 5.0)
+
+    def run(speeds: list[float]) -> list[bool]:
+        nonlocal t
+        sent = []
+        for v in speeds:
+            t += 0.02
+            core.on_message(FirmwareStatus(0, True, False, v, 0.0, 7.4), t)
+            sent.append(core.tick(t).state is not None)
+        return sent
+
+    run([0.0] * 5)
+    steady = run([0.0] * 50)
+    assert sum(steady) == 10 and core.state_updates == 0  # 10 Hz
+    ramp = run([0.72 * k for k in range(1, 5)])  # 0 -> 2.9 m/s in four ticks
+    assert sum(ramp) >= 3 and core.state_updates >= 2
+    stop = run([0.72 * k for k in range(3, -1, -1)])  # and back to a stand
+    assert sum(stop) >= 3
+    run([0.0] * 10)  # the filter's speed settles
+    early = core.state_updates
+    assert sum(run([0.0] * 40)) == 8 and core.state_updates == early  # 10 Hz again
 
 
 class _WantsIn:
