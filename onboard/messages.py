@@ -80,7 +80,7 @@ Message = TruckState | FirmwareStatus | PositionFix | DriveCommand | ArmCommand 
 
 # Nominal rates in Hz: the single source for send periods and staleness.
 RATES: dict[type, float] = {
-    TruckState: 10.0,
+    TruckState: 10.0,  # and sooner when the speed or the move changes (onboard.runtime, STATE_SPEED_CHANGE_FRACTION)
     FirmwareStatus: 50.0,
     PositionFix: 10.0,
     DriveCommand: 50.0,
