@@ -33,7 +33,7 @@ from onboard.arrival import in_send_order
 from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
 from onboard.links.base import Link, Role
-from onboard.messages import FirmwareStatus, Message, PositionFix, period_s
+from onboard.messages import FirmwareStatus, PositionFix, period_s
 from onboard.site import load_site
 
 RECV_BUDGET = 200
@@ -156,15 +156,7 @@ class WorldServer:
         in the steady state that is ``now`` for everything, and the world steps once under the new
         commands; after a stall of this process the backlog of commands is replayed in order, the world
         stepping between them, instead of the last command standing for the whole gap."""
-        batches: list[list[Message]] = []
-        for link in self.links:
-            batch: list[Message] = []
-            for _ in range(RECV_BUDGET):
-                msg = link.recv(0.0)
-                if msg is None:
-                    break
-                batch.append(msg)
-            batches.append(batch)
+        batches = [link.recv_queued(RECV_BUDGET) for link in self.links]
         start = max(last, now - MAX_CATCH_UP_S)  # a longer gap is not simulated: the world stood too
         t = start
         for sent, k, msg in in_send_order(batches, now, last):

@@ -59,6 +59,8 @@ def in_send_order(batches: Sequence[Sequence[Message]], now: float, since: float
                   ) -> list[tuple[float, int, Message]]:
     """Several links' batches as one list of ``(time, batch index, message)`` by :func:`arrival_times`,
     in time order (ties: batch, then read order)."""
+    if all(len(b) <= 1 for b in batches):  # the steady state, every tick: everything is news of now
+        return [(now, k, msg) for k, batch in enumerate(batches) for msg in batch]
     timed = [(t, k, msg) for k, batch in enumerate(batches)
              for t, msg in zip(arrival_times(batch, now, since), batch, strict=True)]
     timed.sort(key=lambda e: e[0])  # stable: equal times keep batch and read order

@@ -620,21 +620,9 @@ class RuntimeLoop:
         (:mod:`onboard.arrival`), so old fixes and odometry are not taken for new ones."""
         core = self.core
         links = (self.links.firmware,) if self.links.shared else (self.links.firmware, self.links.peers)
-        batches: list[list[Message]] = []
-        for link in links:
-            batch: list[Message] = []
-            for _ in range(self.RECV_BUDGET):
-                msg = link.recv(0.0)
-                if msg is None:
-                    break
-                batch.append(msg)
-            batches.append(batch)
+        batches = [link.recv_queued(self.RECV_BUDGET) for link in links]
         since, self._t_drain = self._t_drain, now
-        if all(len(b) <= 1 for b in batches):  # the steady state: everything is news of now
-            timed = [(now, k, msg) for k, batch in enumerate(batches) for msg in batch]
-        else:
-            timed = in_send_order(batches, now, since)
-        for t, k, msg in timed:
+        for t, k, msg in in_send_order(batches, now, since):
             if t < now:
                 self.backdated += 1
                 self.max_backdate_s = max(self.max_backdate_s, now - t)

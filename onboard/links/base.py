@@ -177,6 +177,17 @@ class Link(ABC):
                 return None
         return self._inbox.popleft()
 
+    def recv_queued(self, limit: int) -> list[Message]:
+        """Every message already waiting, in arrival order, without waiting for more; at most ``limit``,
+        so a flood cannot stall the caller's loop (the rest stays queued for the next call)."""
+        out: list[Message] = []
+        while len(out) < limit:
+            msg = self.recv(0.0)
+            if msg is None:
+                break
+            out.append(msg)
+        return out
+
     def is_fresh(self, kind: type, truck: int, now: float | None = None) -> bool:
         """Whether (kind, truck) was delivered within 10x its period (``now`` on the link's clock)."""
         return self.freshness.is_fresh(kind, truck, now)

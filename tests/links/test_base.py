@@ -143,6 +143,14 @@ def test_recv_timeout_and_drain_budget() -> None:
     assert link.stats.rejected[Reason.UNKNOWN_ID] == 3 * Link.DRAIN_BUDGET
 
 
+def test_recv_queued_takes_what_is_waiting_up_to_its_limit() -> None:
+    link = QueueLink(truck=1, role=Role.FIRMWARE)
+    link.units.extend([lambda k=k: DriveCommand(1, float(k), 0, True) for k in range(5)])
+    assert [m.speed_mps for m in link.recv_queued(3)] == [0.0, 1.0, 2.0]  # in arrival order, at most 3
+    assert [m.speed_mps for m in link.recv_queued(3)] == [3.0, 4.0]  # the rest, then nothing waited for
+    assert link.recv_queued(3) == []
+
+
 def test_closed_link() -> None:
     link = QueueLink()
     with link:

@@ -95,3 +95,9 @@ def test_a_backlogged_fix_is_fused_where_it_belongs_not_as_a_fix_of_now() -> Non
     # stamped with the read time, the fix is 0.15 m behind where the truck is "now": the gate throws it out
     # (and a run of such rejections would re-initialise the filter onto an old fix)
     assert _drive("read time")[1] == 1
+
+
+def test_the_steady_state_is_everything_at_now_in_batch_then_read_order() -> None:
+    fix, status = PositionFix(0, 1.0, 2.0, 0.03), FirmwareStatus(0, True, False, 0.5, 0.0, 7.4)
+    assert in_send_order([[status], [fix]], 10.0, 9.98) == [(10.0, 0, status), (10.0, 1, fix)]
+    assert in_send_order([[], []], 10.0, 9.98) == []

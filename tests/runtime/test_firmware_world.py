@@ -109,8 +109,9 @@ class _Queued:
     def __init__(self) -> None:
         self.queued: list[DriveCommand | ArmCommand] = []
 
-    def recv(self, _timeout: float) -> DriveCommand | ArmCommand | None:
-        return self.queued.pop(0) if self.queued else None
+    def recv_queued(self, limit: int) -> list[DriveCommand | ArmCommand]:
+        out, self.queued = self.queued[:limit], self.queued[limit:]
+        return out
 
 
 def _server() -> tuple[WorldServer, _Queued]:
