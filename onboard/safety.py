@@ -291,7 +291,8 @@ class SafetyLayer:
             # how fast we close the gap: now, or at the speed the proposed command reaches within the reaction time
             v_cmd = proposed.speed_mps if proposed.enable else 0.0
             v_reach = own.speed_mps + min(max(v_cmd - own.speed_mps, -self._accel_step_mps), self._accel_step_mps)
-            ours = max(0.0, -own.speed_mps * (ch * ux + sh * uy), -v_reach * (ch * ux + sh * uy))
+            away = ch * ux + sh * uy  # our heading's share along the line from the peer to us
+            ours = max(0.0, -own.speed_mps * away, -v_reach * away)
             theirs = max(0.0, peer.vx_mps * ux + peer.vy_mps * uy)  # how fast the peer does
             # our reaction and braking distance, and the peer's travel meanwhile (its own layer brakes it)
             closing = (ours + theirs) * c.reaction_s + ours * ours / (2.0 * self._brake_mps2)

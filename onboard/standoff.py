@@ -15,7 +15,8 @@ alone, from the same peer estimates it brakes on; two trucks backing out of each
 the gap. No arc is invented that the layer would veto: the layer still judges every command.
 
 A truck off the map (:data:`onboard.safety.Veto.OFF_MAP`) likewise drives the slow arc that ends nearest
-the road (:func:`road_return_command`) until it is back on it.
+the road (:func:`road_return_command`), until it is well back on it (the runtime: within
+``RETURN_UNTIL_UNITS`` of a flow line), and then decides again.
 """
 
 from __future__ import annotations
