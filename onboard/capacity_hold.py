@@ -31,6 +31,7 @@ from onboard.messages import DriveCommand
 from onboard.site import Site
 
 HOLD_BACK_UNITS = 0.25  # how much further from the one-truck cell a waiting truck stands, in map units
+APPROACH_LOCK_SHARE = 0.9  # approach() drives an arc only up to this share of full lock: else straight first
 
 
 def peer_target(site: Site, cell: int, action: int) -> int:
@@ -95,17 +96,30 @@ def hold_spot(site: Site, follower: PathFollower, cell: int, target: int) -> tup
 
 
 def approach(truck: int, x: float, y: float, h: float, spot: tuple[float, float], config: FollowerConfig,
-             geometry: TruckGeometry) -> DriveCommand:
+             geometry: TruckGeometry, *, clear_lock: bool = False) -> DriveCommand:
     """Slowly to ``spot`` (forward if it lies ahead, else in reverse), steering by pure pursuit onto it;
-    stands once within ``arrive_tol_m``."""
+    stands once within ``arrive_tol_m``.
+
+    Pure pursuit drives the arc from here, tangent to the heading, through the spot. A spot inside the
+    turning circle (beside the truck, nearer than that arc at full lock) has no such arc: the truck circles
+    it, or rocks back and forth beside it. With ``clear_lock`` it first drives straight away from such a
+    spot along its heading (in reverse for a spot ahead, forward for one behind) until the arc is within
+    ``APPROACH_LOCK_SHARE`` of full lock — only where that room is the truck's own (a service node's cell:
+    a waiting spot's truck would drive off towards the cell it waits for)."""
     tx, ty = spot
     dx, dy = tx - x, ty - y
     dist = math.hypot(dx, dy)
     if dist <= config.arrive_tol_m:
         return DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=True)
-    ahead = math.cos(h) * dx + math.sin(h) * dy >= 0.0
-    steer, alpha = pursuit_steer(x, y, h, tx, ty, not ahead, geometry)
+    ch, sh = math.cos(h), math.sin(h)
+    ahead = ch * dx + sh * dy >= 0.0
     v = min(0.5 * config.nominal_speed_mps, math.sqrt(2.0 * config.approach_decel_mps2 * dist))
+    lock = math.tan(geometry.max_steer_rad) / geometry.wheelbase_m  # the sharpest curvature it can drive
+    # the arc's curvature is 2 * (the spot's offset to the left) / dist²
+    if clear_lock and 2.0 * abs(ch * dy - sh * dx) > APPROACH_LOCK_SHARE * lock * dist * dist:
+        v = max(v, config.min_speed_mps)
+        return DriveCommand(truck=truck, speed_mps=-v if ahead else v, steer_rad=0.0, enable=True)
+    steer, alpha = pursuit_steer(x, y, h, tx, ty, not ahead, geometry)
     v = max(v, config.min_speed_mps) * max(config.misalign_speed_floor, abs(math.cos(alpha)))
     return DriveCommand(truck=truck, speed_mps=v if ahead else -v, steer_rad=steer, enable=True)
 

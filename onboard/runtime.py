@@ -169,6 +169,11 @@ class TruckRuntime:
         self._off_map = False  # off the map at the last tick (while operating)
         self._return_until_m = RETURN_UNTIL_UNITS * s
         self._hold_spot: tuple[float, float] | None = None
+        g = site.graph
+        self._load_cells, self._dump_cells = g.load_cells.tolist(), g.dump_cells.tolist()
+        self._settle_until_m = self.follower.config.arrive_tol_m
+        self._settling = False  # driving onto the centre of a service node where our service is due
+        self.settle_ticks = 0  # ticks spent doing it
         self.decisions_at_done: int | None = None
         self.task_done = False
         self.operating = False  # the safety layer has passed a command once: decisions may start
@@ -274,8 +279,12 @@ class TruckRuntime:
 
     def _waiting_command(self, x: float, y: float, h: float, off_line_m: float,
                          peers: list[PeerEstimate]) -> DriveCommand:
-        """What a truck that is not on a move does: make way for a moving peer, else go to its waiting spot,
-        else stand. It may move only where it stays on the road, and never in service or in a one-truck cell."""
+        """What a truck that is not on a move does: onto the centre of a service node it is waiting to be served
+        at (:meth:`_settle_command`); else make way for a moving peer, else go to its waiting spot, else stand.
+        Those two it may do only where it stays on the road, and never in service or in a one-truck cell."""
+        settle = self._settle_command(x, y, h)
+        if settle is not None:
+            return settle
         may_shift = (self.operating and not self.task_done and not self.task.in_service and self.cell >= 0
                      and self._wide[self.cell] and off_line_m <= self._hold_limit_m)
         if not may_shift:
@@ -292,6 +301,33 @@ class TruckRuntime:
         if self._hold_spot is not None:
             return approach(self.truck, x, y, h, self._hold_spot, self.follower.config, self.follower.geometry)
         return self._stop
+
+    def _settle_command(self, x: float, y: float, h: float) -> DriveCommand | None:
+        """Waiting in a service node's cell where our service is due (empty at the excavator, loaded at the
+        fill) but farther than ``AT_NODE_UNITS`` from its centre, where no service starts: slowly onto the
+        centre, until within the follower's arrival tolerance (:func:`onboard.capacity_hold.approach`; a centre
+        inside the truck's turning circle, straight out along its heading first).
+
+        A move may end up to ``lateral_tol_m`` (0.4 units) off the line, and a move re-decided on the way
+        out of the node leaves the truck wherever it stopped: waiting there, a truck whose policy waits to be
+        served stood for good (and the world, whose service radius is wider, may serve it meanwhile while
+        the truck's own belief never does)."""
+        cell = self.cell
+        due = (cell >= 0 and self.operating and not self.task_done and not self.task.in_service
+               and (self._dump_cells[cell] if self.task.loaded else self._load_cells[cell]))
+        if not due:
+            self._settling = False
+            return None
+        cx, cy = self._centres[cell]
+        d = math.hypot(x - cx, y - cy)
+        if d > self._at_node_m:
+            self._settling = True
+        elif d <= self._settle_until_m:
+            self._settling = False
+        if not self._settling:
+            return None
+        self.settle_ticks += 1
+        return approach(self.truck, x, y, h, (cx, cy), self.follower.config, self.follower.geometry, clear_lock=True)
 
     def _road_return(self, own: OwnState, off_line_m: float) -> DriveCommand | None:
         """Off the map, the slow arc back towards the road (:func:`onboard.standoff.road_return_command`),
@@ -691,6 +727,7 @@ class RuntimeLoop:
             "standstill_draws": core.standstill.draws,
             "standoff_escape_ticks": core.escape_ticks,
             "road_return_ticks": core.road_return_ticks,
+            "settle_ticks": core.settle_ticks,
             "state_updates": core.state_updates,
             "task_done": core.task_done,
             "delivered": core.task.delivered,

@@ -334,6 +334,41 @@ def test_a_truck_off_the_map_drives_slowly_back_onto_the_road() -> None:
     assert core.tick(t + 0.02).decided  # and at the next tick it decides again, from where it is now
 
 
+@pytest.mark.parametrize("dx, dy, heading", [(0.35, 0.08, 2.24), (0.0, 0.36, 0.0), (-0.2, -0.3, 1.0)],
+                         ids=["past-it-facing-away", "beside-it", "behind-below"])
+def test_a_truck_waiting_to_be_served_off_the_service_node_drives_onto_it_and_is_served(
+        dx: float, dy: float, heading: float) -> None:
+    """Seen in the loop (under stalls, CAN): a loaded truck stood 0.35 m from the fill's centre, its policy
+    waiting there to dump — but a service starts only within 0.3 units, so it never did, and its peer, held
+    for the one-truck cell, waited behind it for good. A move may end 0.4 units off the line, and a move
+    re-decided on the way out leaves the truck wherever it stopped. Now it drives onto the centre, and dumps."""
+    from onboard.control import BicycleState, simulate_step
+    from onboard.runtime import AT_NODE_UNITS
+
+    d = NODE["D"]
+    core = TruckRuntime(SITE, 0, _Always(WAIT), DriveProfile(SITE), expected_peers=())
+    t = _operating_at(core, d, 0.0, 5.0)
+    core.task = TaskBelief(loaded=True)
+    cx, cy = (float(v) for v in G.cell_xy[d] * SITE.scale_m)
+    s = BicycleState(cx + dx, cy + dy, heading)
+    core.pose.reset(t, s.x_m, s.y_m, s.heading_rad, sigma_xy_m=0.02, sigma_heading_rad=0.05)
+    events = []
+    for _ in range(int(4 * core.step_s / 0.02)):  # four decision steps
+        t += 0.02
+        core.on_message(FirmwareStatus(0, True, False, s.speed_mps, s.yaw_rate_rps, 7.4), t)
+        core.on_message(PositionFix(0, s.x_m, s.y_m, 0.02), t)
+        r = core.tick(t)
+        assert not r.decision.vetoed, r.decision.reasons
+        assert core.cell == d  # it never leaves the fill's cell on the way
+        events.append(r.event)
+        if core.task.in_service:
+            assert r.drive.speed_mps == 0.0  # standing while it dumps
+        s = simulate_step(s, r.drive, 0.02, core.follower.geometry)
+    assert "dumped" in events and core.task.delivered == 1 and not core.task.loaded, events
+    assert core.settle_ticks > 0
+    assert math.hypot(s.x_m - cx, s.y_m - cy) <= AT_NODE_UNITS * SITE.scale_m
+
+
 def test_the_state_broadcast_goes_out_at_once_when_the_speed_changes() -> None:
     """Peers extrapolate a truck's last broadcast. At 10 Hz alone, a truck that set off in reverse at full
     speed (36 m/s² at speed-up 6) had closed 0.3 m before its next broadcast showed it moving, and two such
