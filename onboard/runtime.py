@@ -80,6 +80,7 @@ if TYPE_CHECKING:
 # Distances in map units (scaled by the site's scale_m).
 OFF_MAP_UNITS = 0.8  # a truck keeping right at a junction stands 0.4 units off the line, plus estimate noise
 AT_NODE_UNITS = 0.3  # "standing at the node": close enough for the excavator to load it
+STILL_AT_NODE_UNITS = 0.4  # ... and, once in service, still there (a margin for estimate noise at the edge)
 STUCK_STEPS = 6.0  # a move that has not arrived after this many steps is re-decided from where the truck is
 HOLD_MAX_OFF_LINE_UNITS = 0.7  # a truck drives to its waiting spot only while this close to a flow line
 MAKE_WAY_EXTRA_M = 0.2  # a waiting truck makes way for a moving peer closer than min separation + this
@@ -146,6 +147,7 @@ class TruckRuntime:
         self.task = TaskBelief()
         self.step_s = self.profile.step_s
         self._at_node_m = AT_NODE_UNITS * s
+        self._still_at_node_m = STILL_AT_NODE_UNITS * s
         start = site.node_index[site.starts[truck]]
         self._start_cells = [site.node_index[site.starts[p]] for p in range(site.n_trucks)]
         self._centres = [cell_centre_m(site, c) for c in range(site.graph.n_cells)]
@@ -421,7 +423,8 @@ class TruckRuntime:
 
     def _decide(self, now: float, cell: int, x: float, y: float, h: float, peers: list[PeerEstimate]) -> str | None:
         cx, cy = self._centres[cell]
-        event = self.task.on_decision(self.site, cell, math.hypot(x - cx, y - cy) <= self._at_node_m)
+        at_node_m = self._still_at_node_m if self.task.in_service else self._at_node_m
+        event = self.task.on_decision(self.site, cell, math.hypot(x - cx, y - cy) <= at_node_m)
         remaining = self.site.task.target_loads - self.task.delivered
         cells, loaded, service = self._cells, self._loaded, self._service
         n_trucks = len(cells)
@@ -728,6 +731,7 @@ class RuntimeLoop:
             "standoff_escape_ticks": core.escape_ticks,
             "road_return_ticks": core.road_return_ticks,
             "settle_ticks": core.settle_ticks,
+            "aborted_services": core.task.aborted,
             "state_updates": core.state_updates,
             "task_done": core.task_done,
             "delivered": core.task.delivered,

@@ -7,7 +7,11 @@ step 4), counting its own decision steps:
 * an empty truck that decides while standing at the excavator starts being loaded, a loaded
   one at the fill area starts dumping; it is *in service* for ``load_steps`` / ``dump_steps``
   decision steps, during which it waits whatever its actor says;
-* at the decision that ends the service it is loaded (or has delivered one load, now empty).
+* at the decision that ends the service it is loaded (or has delivered one load, now empty);
+* a service counts only while the truck is still at the node at each of its decisions: one that finds
+  it elsewhere ends the service with nothing done, as the world aborts a service when the truck leaves
+  before its time (the estimate that said "at the node" may have been wrong: after a stall of the
+  truck's computer its firmware drove on, and the backlog of fixes moved the estimate only then).
 
 The simulated world loads and dumps by the same rule on ground truth (a truck standing at the
 node for that long), with a margin, so belief and ground truth agree as long as the truck
@@ -28,6 +32,7 @@ class TaskBelief:
     loaded: bool = False
     service_left: int = 0  # decision steps of loading or dumping still to wait
     delivered: int = 0  # loads this truck has dumped
+    aborted: int = 0  # services ended with nothing done: the truck was no longer at the node
 
     @property
     def in_service(self) -> bool:
@@ -38,13 +43,16 @@ class TaskBelief:
 
         ``at_node`` says the truck really stands at the cell's centre (not merely map-matched to
         it while still approaching): only then does a service start, as the excavator would not
-        load a truck that is not under it.
+        load a truck that is not under it, and only while it stays true does the service go on.
         """
         g = site.graph
         valid = 0 <= cell < g.n_cells
         at_load, at_dump = valid and bool(g.load_cells[cell]), valid and bool(g.dump_cells[cell])
         event = None
-        if self.service_left > 0:
+        if self.service_left > 0 and not at_node:
+            self.service_left = 0  # not there after all: nothing loaded or dumped
+            self.aborted += 1
+        elif self.service_left > 0:
             self.service_left -= 1
             if self.service_left == 0:
                 if at_load:

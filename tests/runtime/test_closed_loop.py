@@ -100,6 +100,42 @@ def test_task_belief_follows_the_environments_service_rule() -> None:
     assert belief.loaded and int(env.state.cell[1, 0]) == NODE["J2"]
 
 
+def test_a_service_ends_with_nothing_done_when_a_decision_finds_the_truck_no_longer_at_the_node() -> None:
+    """The world aborts a service when the truck leaves before its time, and so does the belief. Seen in the
+    loop under stalls: a truck's estimate said "at the fill" when it was not (its firmware had driven on
+    through a stall of its computer); the runtimes then reported 8 loads where the world had dumped 7."""
+    ex = NODE["L"]
+    belief = TaskBelief()
+    belief.on_decision(SITE, ex, at_node=True)
+    assert belief.in_service
+    belief.on_decision(SITE, ex, at_node=False)  # not there after all
+    assert not belief.in_service and not belief.loaded and belief.aborted == 1
+    events = [belief.on_decision(SITE, ex, at_node=True) for _ in range(SITE.task.load_steps + 1)]
+    assert events[-1] == "loaded" and belief.loaded and belief.aborted == 1  # back at it: loaded in full
+
+
+def test_a_truck_in_service_a_little_beyond_the_start_radius_is_still_served() -> None:
+    """A service starts within 0.3 units of the node and goes on within 0.4 (the world's service radius):
+    estimate noise at the edge does not abort it."""
+    from onboard.runtime import AT_NODE_UNITS, STILL_AT_NODE_UNITS
+
+    ex = NODE["L"]
+    core = TruckRuntime(SITE, 0, _Always(WAIT), DriveProfile(SITE), expected_peers=())
+    t = _operating_at(core, ex, 0.0, 5.0)
+    x, y = (float(v) for v in G.cell_xy[ex] * SITE.scale_m)
+    core.task = TaskBelief(service_left=SITE.task.load_steps)
+    r = 0.5 * (AT_NODE_UNITS + STILL_AT_NODE_UNITS) * SITE.scale_m
+    core.pose.reset(t, x + r, y, 0.0, sigma_xy_m=0.02, sigma_heading_rad=0.05)
+    core.force_decision()
+    assert core.tick(t + 0.02).decided
+    assert core.task.in_service and core.task.aborted == 0
+    core.pose.reset(t + 0.02, x + 1.2 * STILL_AT_NODE_UNITS * SITE.scale_m, y, 0.0, sigma_xy_m=0.02,
+                    sigma_heading_rad=0.05)
+    core.force_decision()
+    assert core.tick(t + 0.04).decided
+    assert not core.task.in_service and core.task.aborted == 1 and not core.task.loaded
+
+
 def test_keep_right_puts_two_trucks_in_one_junction_side_by_side() -> None:
     profile = DriveProfile(SITE)
     f0, f1 = profile.make_follower(0), profile.make_follower(1)
