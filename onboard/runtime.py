@@ -49,7 +49,7 @@ import numpy as np
 
 from onboard.actions import WAIT
 from onboard.arrival import in_send_order
-from onboard.capacity_hold import approach, held, hold_spot, make_way, occupied
+from onboard.capacity_hold import approach, held, hold_spot, make_way, occupied, peer_target
 from onboard.control import cell_centre_m
 from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
@@ -70,7 +70,15 @@ from onboard.runtime_config import RuntimeConfig, add_arguments, config_from_arg
 from onboard.runtime_stats import Samples, VetoLog, forbidden_modules_loaded, rss_mb, settle_heap
 from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer, Veto
 from onboard.site import Site, load_site
-from onboard.standoff import ESCAPE_AFTER_STEPS, ESCAPE_EXTRA_M, close_peers, escape_command, road_return_command
+from onboard.standoff import (
+    ESCAPE_AFTER_STEPS,
+    ESCAPE_EXTRA_M,
+    clear_path_command,
+    close_peers,
+    distance_to_path,
+    escape_command,
+    road_return_command,
+)
 from onboard.standstill import StandstillBreaker
 from onboard.task_belief import TaskBelief
 
@@ -161,6 +169,8 @@ class TruckRuntime:
         self._wide = (site.graph.capacity > 1).tolist()  # cells that hold several trucks
         self._make_way_m = self.safety.config.min_separation_m + MAKE_WAY_EXTRA_M
         self.made_way_ticks = 0  # ticks a waiting truck spent moving out of a peer's way
+        self.off_path_ticks = 0  # ... of them, swinging off its path on an arc
+        self._n_cells = site.graph.n_cells
         self._escape_clear_m = self.safety.config.min_separation_m + ESCAPE_EXTRA_M
         self._escaping = False  # backing out of a standoff (onboard.standoff)
         self._separation_since: float | None = None  # our move vetoed for minimum separation alone since
@@ -294,6 +304,9 @@ class TruckRuntime:
         room = make_way(self.truck, x, y, h, peers, self.follower.config, self._make_way_m)
         if room is not None:
             self.made_way_ticks += 1
+            off_path = self._off_path_command(x, y, h, peers)
+            if off_path is not None:
+                return off_path
             if room.speed_mps != 0.0:  # only while the way out stays on the road
                 ahead = math.copysign(MAKE_WAY_LOOK_M, room.speed_mps)
                 out = self.matcher.locate(x + ahead * math.cos(h), y + ahead * math.sin(h))
@@ -303,6 +316,26 @@ class TruckRuntime:
         if self._hold_spot is not None:
             return approach(self.truck, x, y, h, self._hold_spot, self.follower.config, self.follower.geometry)
         return self._stop
+
+    def _off_path_command(self, x: float, y: float, h: float, peers: list[PeerEstimate]) -> DriveCommand | None:
+        """Making way while standing in a moving peer's way (within the make-way distance of its path: its
+        position, then the segment of its broadcast move): the slow arc that takes us farthest off that path
+        (:func:`onboard.standoff.clear_path_command`), or None to make way straight, as before."""
+        near = [p for p in peers if not p.stale and p.truck != self.truck and p.state.action != WAIT
+                and 0 <= p.state.cell < self._n_cells and math.hypot(x - p.x_m, y - p.y_m) < self._make_way_m]
+        if not near:
+            return None
+        p = min(near, key=lambda q: math.hypot(x - q.x_m, y - q.y_m))
+        target = peer_target(self.site, p.state.cell, p.state.action)
+        path = [(p.x_m, p.y_m), *self.follower.segment_endpoints(p.state.cell, target)]
+        if distance_to_path(x, y, path) >= self._make_way_m:
+            return None
+        own = OwnState.from_filter(self.pose, 0.0, self.cell, self.move_from, self.move_to)
+        cmd = clear_path_command(self.truck, own, path, self.safety, self.matcher, self.follower.config,
+                                 self.follower.geometry, self._hold_limit_m)
+        if cmd is not None:
+            self.off_path_ticks += 1
+        return cmd
 
     def _settle_command(self, x: float, y: float, h: float) -> DriveCommand | None:
         """Waiting in a service node's cell where our service is due (empty at the excavator, loaded at the
@@ -731,6 +764,7 @@ class RuntimeLoop:
             "standoff_escape_ticks": core.escape_ticks,
             "road_return_ticks": core.road_return_ticks,
             "settle_ticks": core.settle_ticks,
+            "made_way_off_path_ticks": core.off_path_ticks,
             "aborted_services": core.task.aborted,
             "state_updates": core.state_updates,
             "task_done": core.task_done,

@@ -1,5 +1,5 @@
 """Getting out of a standoff (two trucks on their moves, each inside the other's minimum separation),
-and back onto the road from off the map.
+out of a moving peer's path, and back onto the road from off the map.
 
 The safety layer lets a truck inside the separation make only a move that opens the gap
 (:meth:`onboard.safety.SafetyLayer.opens_gap`). Pure pursuit towards the move's target often is not
@@ -14,6 +14,10 @@ the gap is ``clear_m`` or it has no such arc left; then it resumes its move. Eac
 alone, from the same peer estimates it brakes on; two trucks backing out of each other's way both open
 the gap. No arc is invented that the layer would veto: the layer still judges every command.
 
+A waiting truck that makes way for a moving peer while standing in that peer's path (its position, then
+the segment of its broadcast move) likewise drives the slow arc that takes it farthest off the path
+(:func:`clear_path_command`): straight along its heading, it could only go further out or back at the peer.
+
 A truck off the map (:data:`onboard.safety.Veto.OFF_MAP`) likewise drives the slow arc that ends nearest
 the road (:func:`road_return_command`), until it is well back on it (the runtime: within
 ``RETURN_UNTIL_UNITS`` of a flow line), and then decides again.
@@ -21,10 +25,11 @@ the road (:func:`road_return_command`), until it is well back on it (the runtime
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 
-from onboard.control import FollowerConfig, TruckGeometry
+from onboard.control import FollowerConfig, TruckGeometry, arc_offset
 from onboard.estimation import PeerEstimate
 from onboard.mapmatch import MapMatcher
 from onboard.messages import DriveCommand
@@ -33,6 +38,8 @@ from onboard.safety import OwnState, SafetyLayer
 ESCAPE_AFTER_STEPS = 1.0  # a move vetoed for minimum separation this many decision steps backs out
 ESCAPE_EXTRA_M = 0.2  # ... until the nearest peer is min separation + this away
 ESCAPE_SPEED_FRACTION = 0.25  # ... at this fraction of the nominal speed
+CLEAR_PATH_ARC_M = 0.4  # a waiting truck in a moving peer's way judges its arcs over this length ...
+CLEAR_PATH_MIN_GAIN_M = 0.01  # ... and drives one only if it ends at least this much farther off the peer's path
 
 
 def slow_arcs(truck: int, config: FollowerConfig, geometry: TruckGeometry) -> list[DriveCommand]:
@@ -70,6 +77,45 @@ def escape_command(
         gap = min(math.hypot(ex - p.x_m, ey - p.y_m) for p in close)
         if gap > best_gap:
             best, best_gap = cmd, gap
+    return best
+
+
+def distance_to_path(x: float, y: float, path: Sequence[tuple[float, float]]) -> float:
+    """Distance (m) from a point to a polyline."""
+    best = math.inf
+    for (ax, ay), (bx, by) in itertools.pairwise(path):
+        dx, dy = bx - ax, by - ay
+        n2 = dx * dx + dy * dy
+        t = 0.0 if n2 == 0.0 else min(max(((x - ax) * dx + (y - ay) * dy) / n2, 0.0), 1.0)
+        best = min(best, math.hypot(x - ax - t * dx, y - ay - t * dy))
+    return best
+
+
+def clear_path_command(truck: int, own: OwnState, path: Sequence[tuple[float, float]], safety: SafetyLayer,
+                       matcher: MapMatcher, config: FollowerConfig, geometry: TruckGeometry,
+                       max_off_road_m: float) -> DriveCommand | None:
+    """The slow arc that takes a waiting truck farthest off a moving peer's ``path`` (its position, then its
+    move's segment) over ``CLEAR_PATH_ARC_M`` while staying on the road (within ``max_off_road_m`` of a flow
+    line); None when no arc gains ``CLEAR_PATH_MIN_GAIN_M``. The safety layer judges it like any command.
+
+    Making way straight along its heading, a truck standing beside the start of a peer's lane can only
+    drive further out (off the road: it stands) or back towards the peer; the peer's move, vetoed for
+    minimum separation, backs out and comes back for good (seen at both junctions under stalls). An arc
+    swings it out of the lane."""
+    d0 = distance_to_path(own.x_m, own.y_m, path)
+    best, best_d = None, d0 + CLEAR_PATH_MIN_GAIN_M
+    wheelbase = geometry.wheelbase_m
+    for cmd in slow_arcs(truck, config, geometry):
+        curvature = math.tan(cmd.steer_rad) / wheelbase
+        d = d0
+        for k in (1, 2):  # judged where the arc is half-way and at its end: it must not swing nearer on the way
+            dx, dy = arc_offset(own.heading_rad, curvature, math.copysign(CLEAR_PATH_ARC_M * k / 2, cmd.speed_mps))
+            ex, ey = own.x_m + dx, own.y_m + dy
+            d = distance_to_path(ex, ey, path) if matcher.locate(ex, ey).distance_m <= max_off_road_m else -math.inf
+            if d < d0:
+                break
+        if d > best_d:
+            best, best_d = cmd, d
     return best
 
 

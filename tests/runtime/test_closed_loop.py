@@ -332,6 +332,58 @@ def test_a_move_vetoed_for_minimum_separation_backs_out_of_the_standoff_after_a_
     assert vetoed >= steps - 1 and backing and core.escapes >= 1
 
 
+@pytest.mark.parametrize("junction, mover, waiter", [
+    ("J2", (7.05, -0.03, -1.21), (7.24, 0.61, 1.63)),
+    ("J1", (2.09, -0.03, -1.17), (2.35, 0.6, 1.53)),
+])
+def test_a_truck_making_way_from_the_start_of_a_peers_lane_swings_off_it_and_the_peer_goes_on(
+        junction: str, mover: tuple[float, float, float], waiter: tuple[float, float, float]) -> None:
+    """Seen in the loop under stalls, at both junctions, from these poses: truck 0, loaded, at the junction
+    facing south, sent west (in reverse: the way is more than 90° off its nose, and its lane starts on the
+    north side); truck 1, also loaded and wanting west, waits (truck 0 goes first) and makes way — straight
+    along its heading, north, until the road ends, 0.6 m out, beside the start of truck 0's lane. Truck 0's
+    move was vetoed, backed out, came back, for good. Now truck 1 swings off truck 0's path on an arc, and
+    truck 0 goes. Both runtimes in one process, each with its own filters, exchanging their broadcasts."""
+    from onboard.control import BicycleState, simulate_step
+    from onboard.mapmatch import MapMatcher
+
+    j = NODE[junction]
+    west = min((int(c) for c in G.neighbors[j] if c >= 0), key=lambda c: G.cell_xy[c][0])
+    to = 1 + [int(c) for c in G.neighbors[j]].index(west)
+    profile = DriveProfile(SITE, speedup=6.0)
+    cores = [TruckRuntime(SITE, k, _Always(to), profile) for k in (0, 1)]
+    sims = [BicycleState(*mover), BicycleState(*waiter)]
+    matcher = MapMatcher(SITE)
+    t = 5.0
+    for core, s in zip(cores, sims, strict=True):
+        core.start(t)
+        core.pose.reset(t, s.x_m, s.y_m, s.heading_rad, sigma_xy_m=0.02, sigma_heading_rad=0.05)
+        core.matcher.reset(j)
+        core.cell = core.move_from = core.move_to = j
+        core.task = TaskBelief(loaded=True)
+    left, closest = None, math.inf
+    for i in range(int(40 * cores[0].step_s / 0.02)):  # 40 decision steps (J1: truck 0 backs out a few times first)
+        t += 0.02
+        results = []
+        for k, (core, s) in enumerate(zip(cores, sims, strict=True)):
+            core.on_message(FirmwareStatus(k, True, False, s.speed_mps, s.yaw_rate_rps, 7.4), t)
+            if i % 5 == k:
+                core.on_message(PositionFix(k, s.x_m, s.y_m, 0.02), t)
+            results.append(core.tick(t))
+        for k, r in enumerate(results):
+            if r.state is not None:
+                cores[1 - k].peers.on_state(r.state, t + 0.02)
+            sims[k] = simulate_step(sims[k], r.drive, 0.02, cores[k].follower.geometry)
+        closest = min(closest, math.hypot(sims[0].x_m - sims[1].x_m, sims[0].y_m - sims[1].y_m))
+        assert matcher.locate(sims[1].x_m, sims[1].y_m).distance_m < 0.8 * SITE.scale_m  # the waiter stays on the road
+        if cores[0].cell == west:
+            left = i
+            break
+    assert left is not None, (sims, [(c.escapes, c.made_way_ticks, c.off_path_ticks) for c in cores])
+    assert cores[1].off_path_ticks > 0
+    assert closest > 0.5  # never nearer than the separation less the estimate margins
+
+
 def test_a_truck_off_the_map_drives_slowly_back_onto_the_road() -> None:
     """Seen in lockstep: a truck that had swung 0.85 m off the line stood there for good — every move
     vetoed off the map, and a waiting truck's command is to stand. Now it drives the slow arc that ends
