@@ -275,7 +275,7 @@ class TruckRuntime:
         elif moving:
             proposed = self.follower.command(x, y, h)
         else:
-            proposed = self._waiting_command(x, y, h, match.distance_m, peers)
+            proposed = self._waiting_command(own, match.distance_m, peers)
         decision = self.safety.check(now, own, peers, proposed)
         escape = self._standoff_command(now, own, peers, decision) if moving and back is None else self._end_escape()
         if escape is not None:
@@ -289,11 +289,11 @@ class TruckRuntime:
             self._blocked_since = None
         return TickResult(decision.command, decision, arm, self._state_due(now, x, y, h), decided, event)
 
-    def _waiting_command(self, x: float, y: float, h: float, off_line_m: float,
-                         peers: list[PeerEstimate]) -> DriveCommand:
+    def _waiting_command(self, own: OwnState, off_line_m: float, peers: list[PeerEstimate]) -> DriveCommand:
         """What a truck that is not on a move does: onto the centre of a service node it is waiting to be served
         at (:meth:`_settle_command`); else make way for a moving peer, else go to its waiting spot, else stand.
         Those two it may do only where it stays on the road, and never in service or in a one-truck cell."""
+        x, y, h = own.x_m, own.y_m, own.heading_rad
         settle = self._settle_command(x, y, h)
         if settle is not None:
             return settle
@@ -304,7 +304,7 @@ class TruckRuntime:
         room = make_way(self.truck, x, y, h, peers, self.follower.config, self._make_way_m)
         if room is not None:
             self.made_way_ticks += 1
-            off_path = self._off_path_command(x, y, h, peers)
+            off_path = self._off_path_command(own, peers)
             if off_path is not None:
                 return off_path
             if room.speed_mps != 0.0:  # only while the way out stays on the road
@@ -317,10 +317,11 @@ class TruckRuntime:
             return approach(self.truck, x, y, h, self._hold_spot, self.follower.config, self.follower.geometry)
         return self._stop
 
-    def _off_path_command(self, x: float, y: float, h: float, peers: list[PeerEstimate]) -> DriveCommand | None:
+    def _off_path_command(self, own: OwnState, peers: list[PeerEstimate]) -> DriveCommand | None:
         """Making way while standing in a moving peer's way (within the make-way distance of its path: its
         position, then the segment of its broadcast move): the slow arc that takes us farthest off that path
         (:func:`onboard.standoff.clear_path_command`), or None to make way straight, as before."""
+        x, y = own.x_m, own.y_m
         near = [p for p in peers if not p.stale and p.truck != self.truck and p.state.action != WAIT
                 and 0 <= p.state.cell < self._n_cells and math.hypot(x - p.x_m, y - p.y_m) < self._make_way_m]
         if not near:
@@ -330,7 +331,6 @@ class TruckRuntime:
         path = [(p.x_m, p.y_m), *self.follower.segment_endpoints(p.state.cell, target)]
         if distance_to_path(x, y, path) >= self._make_way_m:
             return None
-        own = OwnState.from_filter(self.pose, 0.0, self.cell, self.move_from, self.move_to)
         cmd = clear_path_command(self.truck, own, path, self.safety, self.matcher, self.follower.config,
                                  self.follower.geometry, self._hold_limit_m)
         if cmd is not None:
