@@ -34,13 +34,6 @@ HOLD_BACK_UNITS = 0.25  # how much further from the one-truck cell a waiting tru
 APPROACH_LOCK_SHARE = 0.9  # approach() drives an arc only up to this share of full lock: else straight first
 
 
-def peer_target(site: Site, cell: int, action: int) -> int:
-    """The cell a peer's broadcast ``(cell, action)`` leads to (its own cell for a wait or a missing exit)."""
-    nbr = site.graph.neighbors
-    to = int(nbr[cell, action - 1]) if 1 <= action <= nbr.shape[1] else -1
-    return cell if to < 0 else to
-
-
 def _away(site: Site, target: int, p_to: int, cell: int) -> bool:
     """Whether a peer leaving ``target`` for ``p_to`` moves away from a truck coming from ``cell``."""
     xy = site.graph.cell_xy
@@ -57,7 +50,7 @@ def occupied(site: Site, cell: int, target: int, peers: Sequence[PeerEstimate]) 
         s = p.state
         if p.stale or s.cell != target or not 0 <= s.cell < n_cells:
             continue
-        p_to = peer_target(site, s.cell, s.action)
+        p_to = site.graph.next_cell(s.cell, s.action)
         leaving_ahead = p_to not in (target, cell) and _away(site, target, p_to, cell)
         if not leaving_ahead:  # it stays, or comes our way: wait until it is out
             return True
@@ -76,7 +69,7 @@ def held(site: Site, truck: int, cell: int, target: int, peers: Sequence[PeerEst
         s = p.state
         if p.stale or not 0 <= s.cell < n_cells or s.cell == target:
             continue
-        if s.truck < truck and peer_target(site, s.cell, s.action) == target:
+        if s.truck < truck and site.graph.next_cell(s.cell, s.action) == target:
             return True
     return False
 

@@ -31,7 +31,6 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from onboard.actions import WAIT
 from onboard.messages import DriveCommand
 from onboard.site import Site
 
@@ -156,8 +155,8 @@ class PathFollower:
         self.geometry = geometry or TruckGeometry()
         self.config = config or FollowerConfig.for_site(site)
         # plain Python lists: read once per decision, where numpy scalar indexing costs more than the maths
-        self._nbr: list[list[int]] = site.graph.neighbors.tolist()
-        self._n_exits = site.graph.neighbors.shape[1]
+        self._n_cells = site.graph.n_cells
+        self._n_exits = site.graph.max_degree
         self._xy: list[tuple[float, float]] = [(float(x), float(y)) for x, y in site.graph.cell_xy * site.scale_m]
         self.from_cell = -1
         self.target_cell = -1
@@ -166,14 +165,11 @@ class PathFollower:
 
     def target_of(self, cell: int, action: int) -> int:
         """The cell ``action`` leads to from ``cell`` (itself for a wait or a missing exit)."""
-        if not 0 <= cell < len(self._nbr):
+        if not 0 <= cell < self._n_cells:
             raise ValueError(f"cell: {cell} is not a cell of site {self.site.name!r} (off the map?)")
         if not 0 <= action <= self._n_exits:
             raise ValueError(f"action: {action} is not in 0..{self._n_exits}")
-        if action == WAIT:
-            return cell
-        nb = self._nbr[cell][action - 1]
-        return cell if nb < 0 else nb
+        return self.site.graph.next_cell(cell, action)
 
     @property
     def waiting(self) -> bool:

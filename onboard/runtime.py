@@ -49,7 +49,7 @@ import numpy as np
 
 from onboard.actions import WAIT
 from onboard.arrival import in_send_order
-from onboard.capacity_hold import approach, held, hold_spot, make_way, occupied, peer_target
+from onboard.capacity_hold import approach, held, hold_spot, make_way, occupied
 from onboard.control import cell_centre_m
 from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
@@ -322,12 +322,14 @@ class TruckRuntime:
         position, then the segment of its broadcast move): the slow arc that takes us farthest off that path
         (:func:`onboard.standoff.clear_path_command`), or None to make way straight, as before."""
         x, y = own.x_m, own.y_m
-        near = [p for p in peers if not p.stale and p.truck != self.truck and p.state.action != WAIT
-                and 0 <= p.state.cell < self._n_cells and math.hypot(x - p.x_m, y - p.y_m) < self._make_way_m]
-        if not near:
+        near = [(math.hypot(x - p.x_m, y - p.y_m), i) for i, p in enumerate(peers)
+                if not p.stale and p.truck != self.truck and p.state.action != WAIT
+                and 0 <= p.state.cell < self._n_cells]
+        d, i = min(near, default=(math.inf, -1))
+        if d >= self._make_way_m:
             return None
-        p = min(near, key=lambda q: math.hypot(x - q.x_m, y - q.y_m))
-        target = peer_target(self.site, p.state.cell, p.state.action)
+        p = peers[i]
+        target = self.site.graph.next_cell(p.state.cell, p.state.action)
         path = [(p.x_m, p.y_m), *self.follower.segment_endpoints(p.state.cell, target)]
         if distance_to_path(x, y, path) >= self._make_way_m:
             return None

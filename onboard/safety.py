@@ -184,8 +184,8 @@ class SafetyLayer:
         self.expected_peers = tuple(sorted(p for p in others if p != truck))
         g = site.graph
         # the graph's tables as plain lists: read every tick, where numpy scalar indexing costs more than the rule
-        self._nbr: list[list[int]] = g.neighbors.tolist()
-        self._n_cells, self._n_exits = g.neighbors.shape
+        self._graph = g
+        self._n_cells = g.n_cells
         self._single: list[list[bool]] = g.single_link.tolist()
         self._cell_edge: list[int] = g.cell_edge.tolist()
         self._progress: list[int] = [int(u) for u in g.cell_progress.tolist()]
@@ -366,14 +366,6 @@ class SafetyLayer:
             return length
         return None
 
-    def _peer_target(self, p: PeerEstimate) -> int:
-        cell, action = p.state.cell, p.state.action
-        if 1 <= action <= self._n_exits:
-            nb = self._nbr[cell][action - 1]
-            if nb >= 0:
-                return nb
-        return cell
-
     def _single_lane_blocked(self, own: OwnState, fresh: Sequence[PeerEstimate]) -> bool:
         c, t = own.move_from, own.move_to
         if c < 0 or t < 0 or c == t or not self._single[c][t]:
@@ -388,7 +380,7 @@ class SafetyLayer:
             p_cell = p.state.cell
             if not 0 <= p_cell < self._n_cells:
                 continue
-            p_to = self._peer_target(p)
+            p_to = self._graph.next_cell(p_cell, p.state.action)
             interior = self._cell_edge[p_cell] == edge
             if not interior and self._link_edge[p_cell][p_to] != edge:
                 continue  # not on this edge

@@ -140,6 +140,19 @@ class CellGraph:
     def max_degree(self) -> int:
         return int(self.neighbors.shape[1])
 
+    @cached_property
+    def _exits(self) -> list[list[int]]:
+        return self.neighbors.tolist()  # plain lists: numpy scalar indexing costs more than the lookup
+
+    def next_cell(self, cell: int, action: int) -> int:
+        """The cell ``action`` leads to from ``cell``: itself for a wait, an exit the cell lacks, or an action
+        out of range (a peer's broadcast is read this way too, so it is not validated here)."""
+        if 1 <= action <= self.neighbors.shape[1]:
+            nb = self._exits[cell][action - 1]
+            if nb >= 0:
+                return nb
+        return cell
+
     @classmethod
     def build(cls, site: Site) -> CellGraph:
         idx = site.node_index

@@ -105,6 +105,18 @@ def test_cell_graph_of_default() -> None:
     assert g.distance[site.node_index["D"], site.node_index["L"]] == 7  # 1 + 5 + 1 along the lane
 
 
+@pytest.mark.parametrize("name", SHIPPED)
+def test_next_cell_follows_the_exits_and_stays_put_for_a_wait_or_a_missing_exit(name: str) -> None:
+    g = load_site(name).graph
+    for c in range(g.n_cells):
+        assert g.next_cell(c, 0) == c
+        for k in range(g.max_degree):
+            nb = int(g.neighbors[c, k])
+            assert g.next_cell(c, k + 1) == (c if nb < 0 else nb)
+        # a peer's broadcast action is read as it came: out of range means staying put, not an error
+        assert g.next_cell(c, g.max_degree + 1) == g.next_cell(c, -1) == c
+
+
 def test_cli_validate_bad_file_one_line(tmp_path) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump(mutate("edges/2/to", "X")))
