@@ -66,6 +66,7 @@ from onboard.messages import (
     period_s,
 )
 from onboard.observation import LAYOUT_VERSION, TruckObservation, actor_io, site_obs_dim
+from onboard.pacing import sleep_until
 from onboard.runtime_config import RuntimeConfig, add_arguments, config_from_args
 from onboard.runtime_stats import Samples, VetoLog, forbidden_modules_loaded, rss_mb, settle_heap
 from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer, Veto
@@ -649,6 +650,7 @@ class RuntimeLoop:
         signal.signal(signal.SIGTERM, self.request_stop)
         signal.signal(signal.SIGINT, self.request_stop)
         period = 1.0 / cfg.control_hz
+        spin_s = min(cfg.spin_ms * 1e-3, period)
         core = self.core
         _log(f"onboard truck {cfg.truck}: bundle {self.bundle_id} on site {self.site.name}, link {cfg.link}, "
              f"decision step {core.step_s:.3f} s, control {cfg.control_hz:g} Hz")
@@ -676,7 +678,7 @@ class RuntimeLoop:
                 next_tick += period
                 wait = next_tick - time.monotonic()
                 if wait > 0:
-                    time.sleep(wait)
+                    sleep_until(next_tick, spin_s)
                     self.jitter_s.add(time.monotonic() - next_tick)
                 else:
                     self.overruns += 1
@@ -784,7 +786,7 @@ class RuntimeLoop:
             "active_vetoes": list(self.vetoes.active),
             "veto_events": [[t, r] for t, r in self.vetoes.events],
             "ticks": self.ticks,
-            "jitter_ms": {**self.jitter_s.summary(1e3), "overruns": self.overruns},
+            "jitter_ms": {**self.jitter_s.summary(1e3), "overruns": self.overruns, "spin_ms": self.config.spin_ms},
             "decision_us": core.decision_us.summary(1.0, 1),
             "rss_mb": round(cur, 1),
             "peak_rss_mb": round(peak, 1),

@@ -43,6 +43,9 @@ class RuntimeConfig:
     """Drive profile speed-up (see :mod:`onboard.drive_profile`); must match the firmware's world."""
     control_hz: float = 50.0
     """Control loop rate."""
+    spin_ms: float = 1.0
+    """The last part of each control period spent polling the clock instead of asleep
+    (:func:`onboard.pacing.sleep_until`): ticks wake on time, for this share of a core; 0 sleeps only."""
     solo: bool = False
     """Expect no peers (bring-up of one truck on a multi-truck site): no peer_stale veto for absent peers."""
     summary: Path | None = None
@@ -85,6 +88,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="drive K times faster than the nominal RC truck (same paths; the SIL uses 8); "
                    "must match the firmware")
     p.add_argument("--control-hz", type=float, default=50.0, metavar="HZ", help="control loop rate (default 50)")
+    p.add_argument("--spin-ms", type=float, default=1.0, metavar="MS",
+                   help="the end of each control period spent polling the clock instead of asleep, so ticks wake "
+                        "on time (default 1, about 5%% of a core at 50 Hz; 0 sleeps only)")
     p.add_argument("--solo", action="store_true", help="expect no peers (bring-up of a single truck)")
     p.add_argument("--summary", type=Path, metavar="FILE",
                    help="write a JSON summary (decisions, vetoes, loop jitter, memory) every second and at exit")
@@ -99,6 +105,9 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
         raise CoophaulError(f"--truck: must be >= 0, got {args.truck}")
     if not 1.0 <= args.control_hz <= 1000.0:
         raise CoophaulError(f"--control-hz: must be in 1..1000, got {args.control_hz}")
+    if not 0.0 <= args.spin_ms <= 1e3 / args.control_hz:
+        raise CoophaulError(f"--spin-ms: must be in 0..{1e3 / args.control_hz:g} (one control period), "
+                            f"got {args.spin_ms}")
     if not 0.1 <= args.speedup <= 50.0:
         raise CoophaulError(f"--speedup: must be in 0.1..50, got {args.speedup}")
     if args.link == "can" and args.can_interface != "virtual" and not args.can_channel:
@@ -115,6 +124,7 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
         port_offset=args.port_offset,
         speedup=args.speedup,
         control_hz=args.control_hz,
+        spin_ms=args.spin_ms,
         solo=args.solo,
         summary=args.summary,
         max_seconds=args.max_seconds,

@@ -1,0 +1,78 @@
+"""The control loop's wake-up (:func:`onboard.pacing.sleep_until`) and its option."""
+
+from __future__ import annotations
+
+import argparse
+import os
+import struct
+import subprocess
+import sys
+import threading
+import time
+
+import pytest
+
+from onboard.errors import CoophaulError
+from onboard.pacing import sleep_until
+from onboard.runtime_config import add_arguments, config_from_args
+
+
+@pytest.mark.parametrize("spin_s", [0.0, 0.002, 0.05])
+def test_sleep_until_returns_at_the_deadline_not_before(spin_s: float) -> None:
+    for wait in (0.0005, 0.003, 0.02):
+        deadline = time.monotonic() + wait
+        sleep_until(deadline, spin_s)
+        assert time.monotonic() >= deadline
+
+
+def test_a_deadline_already_past_returns_at_once() -> None:
+    t0 = time.monotonic()
+    sleep_until(t0 - 1.0, 0.001)
+    assert time.monotonic() - t0 < 0.05
+
+
+def test_a_thread_woken_while_it_polls_gets_the_interpreter_at_once() -> None:
+    """The polled margin yields the GIL: a link's reader thread woken by a frame runs then, not when the
+    interpreter's switch interval (here 50 ms) next forces a switch. The frame comes from another process,
+    which writes the time it sent it (the monotonic clock is the machine's)."""
+    old = sys.getswitchinterval()
+    sys.setswitchinterval(0.05)
+    r, w = os.pipe()
+    woke: list[tuple[float, float]] = []
+
+    def reader() -> None:
+        sent = struct.unpack("d", os.read(r, 8))[0]
+        woke.append((sent, time.monotonic()))
+
+    try:
+        thread = threading.Thread(target=reader, daemon=True)
+        thread.start()
+        writer = subprocess.Popen([sys.executable, "-c", "import os, struct, sys, time; time.sleep(0.3); "
+                                   f"os.write({w}, struct.pack('d', time.monotonic()))"], pass_fds=(w,))
+        sleep_until(time.monotonic() + 1.0, spin_s=1.0)  # all of it polled
+        writer.wait(10)
+        thread.join(5)
+    finally:
+        sys.setswitchinterval(old)
+        os.close(r)
+        os.close(w)
+    assert woke, "the reader never ran"
+    sent, got = woke[0]
+    assert got - sent < 0.02, f"the reader waited {1e3 * (got - sent):.1f} ms for the interpreter"
+
+
+def _config(*extra: str):
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    return config_from_args(p.parse_args(["--root", "/tmp/x", "--truck", "0", "--can-interface", "virtual", *extra]))
+
+
+def test_spin_defaults_to_a_millisecond_and_zero_sleeps_only() -> None:
+    assert _config().spin_ms == 1.0
+    assert _config("--spin-ms", "0").spin_ms == 0.0
+
+
+@pytest.mark.parametrize("bad", ["-1", "25", "nan"])
+def test_a_spin_outside_one_control_period_is_refused_in_one_line(bad: str) -> None:
+    with pytest.raises(CoophaulError, match=r"--spin-ms: must be in 0\.\.20 \(one control period\)"):
+        _config("--spin-ms", bad)
