@@ -67,3 +67,28 @@ def test_the_cli_runs_seeds_in_lockstep_and_refuses_an_unverified_bundle(greedy_
     other = next(tmp_path.glob("*.pub"))
     proc = subprocess.run([*cmd, "--pub", str(other)], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 2 and "signature does not verify" in proc.stderr
+
+
+def test_the_cli_default_timeout_is_long_enough_at_the_rc_trucks_speed(greedy_bundle: tuple[Path, Path, Path]) -> None:
+    """At speed-up 1 a decision step takes 2 s: the default timeout is counted in decision steps, not seconds."""
+    bundle, _, pub = greedy_bundle
+    cmd = [sys.executable, "-m", "tools", "sim", "--bundle", str(bundle), "--pub", str(pub), "--lockstep", "1",
+           "--speedup", "1", "--json"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    (run,) = json.loads(proc.stdout)["runs"]
+    assert run["finished"] and run["sim_s"] > 180.0, run  # past the old fixed 180 s default
+
+
+@pytest.mark.parametrize(("args", "message"), [(["--speedup", "0"], "--speedup: must be in 0.1..50"),
+                                               (["--speedup", "nan"], "--speedup: must be in 0.1..50"),
+                                               (["--timeout", "-5"], "--timeout: must be > 0 s"),
+                                               (["--lockstep", "1", "--timeout", "0"], "--timeout: must be > 0 s")])
+def test_the_cli_refuses_bad_timing_in_one_line_before_starting_anything(greedy_bundle: tuple[Path, Path, Path],
+                                                                          args: list[str], message: str) -> None:
+    bundle, _, pub = greedy_bundle
+    proc = subprocess.run([sys.executable, "-m", "tools", "sim", "--bundle", str(bundle), "--pub", str(pub), *args],
+                          capture_output=True, text=True, timeout=60)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith("coophaul sim: error: ") and message in lines[0]

@@ -8,6 +8,7 @@ import signal
 import sys
 from pathlib import Path
 
+TIMEOUT_STEPS = 540  # the default --timeout, in decision steps (a finished test task takes 70-150 of them)
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -24,7 +25,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--trucks", type=int, metavar="N", help="number of trucks (must be the site's; default: the site's)")
     p.add_argument("--link", choices=("can", "mavlink"), default="can", help="the wire (default can)")
     p.add_argument("--site", default="default", help="site name or YAML path (default: default)")
-    p.add_argument("--timeout", type=float, default=180.0, metavar="S", help="give up after S seconds (default 180)")
+    p.add_argument("--timeout", type=float, metavar="S",
+                   help=f"give up after S seconds (simulated ones with --lockstep; default: {TIMEOUT_STEPS} decision "
+                   "steps' time at --speedup, 180 s at 6 on the default site, 1080 s at 1)")
     p.add_argument("--pub", type=Path, metavar="PUBKEY",
                    help="the bundle's signing.pub; without it a copy is re-signed with a throwaway key for the run")
     p.add_argument("--speedup", type=float, default=6.0, metavar="K",
@@ -51,6 +54,21 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_sim)
 
 
+def checked_timing(args: argparse.Namespace) -> float:
+    """Validate --speedup and --timeout in one line each; returns the timeout (s), defaulted by decision steps."""
+    from onboard.drive_profile import DriveProfile
+    from onboard.errors import CoophaulError
+    from onboard.site import load_site
+
+    if not 0.1 <= args.speedup <= 50.0:  # NaN fails too
+        raise CoophaulError(f"--speedup: must be in 0.1..50, got {args.speedup:g}")
+    if args.timeout is None:
+        return TIMEOUT_STEPS * DriveProfile(load_site(args.site), speedup=args.speedup).step_s
+    if not args.timeout > 0.0:
+        raise CoophaulError(f"--timeout: must be > 0 s, got {args.timeout:g}")
+    return float(args.timeout)
+
+
 def _interrupt(signum: int, _frame: object) -> None:
     raise KeyboardInterrupt  # unwinds through the SIL's clean-up, which stops every process it started
 
@@ -66,6 +84,7 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
     if args.pub is None:
         raise CoophaulError("--lockstep: needs --pub, the bundle's signing.pub (its actors are verified as on a truck)")
     site = load_site(args.site)
+    timeout_s = checked_timing(args)
     actors = bundle_actors(args.bundle, site, args.pub, args.trucks)
 
     def say(r: LockstepResult) -> None:
@@ -74,7 +93,7 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
               f"closest {r.min_distance_m:.3f} m, {r.collisions} violations", file=sys.stderr, flush=True)
 
     result = run_seeds(site, actors, range(args.seed, args.seed + args.lockstep), speedup=args.speedup,
-                       timeout_s=args.timeout, firmware=FirmwareConfig(fix_dropout=args.fix_dropout), progress=say)
+                       timeout_s=timeout_s, firmware=FirmwareConfig(fix_dropout=args.fix_dropout), progress=say)
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0 if result["finished"] == result["seeds"] else 1
 
@@ -88,13 +107,14 @@ def cmd_sim(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _interrupt)
 
+    timeout_s = checked_timing(args)
     if not 0.0 <= args.stall_ms <= 5000.0:
         raise CoophaulError(f"--stall-ms: must be in 0..5000 ms, got {args.stall_ms:g}")
     if args.stall_ms > 0.0 and not args.stall_every * 500.0 > args.stall_ms:
         raise CoophaulError(f"--stall-every: {args.stall_every:g} s leaves no time between stalls of "
                             f"{args.stall_ms:g} ms (the shortest gap is half of it)")
     config = SilConfig(bundle=args.bundle, site=args.site, link=args.link, trucks=args.trucks, pub=args.pub,
-                       timeout_s=args.timeout, speedup=args.speedup, port_offset=args.port_offset,
+                       timeout_s=timeout_s, speedup=args.speedup, port_offset=args.port_offset,
                        fix_dropout=args.fix_dropout, workdir=args.keep, stall_ms=args.stall_ms,
                        stall_every_s=args.stall_every, stall_target=args.stall_target)
     result = run_sil(config, progress=lambda msg: print(f"coophaul sim: {msg}", file=sys.stderr, flush=True))
