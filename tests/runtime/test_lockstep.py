@@ -83,8 +83,12 @@ def test_the_cli_default_timeout_is_long_enough_at_the_rc_trucks_speed(greedy_bu
 @pytest.mark.parametrize(("args", "message"), [(["--speedup", "0"], "--speedup: must be in 0.1..50"),
                                                (["--speedup", "nan"], "--speedup: must be in 0.1..50"),
                                                (["--timeout", "-5"], "--timeout: must be > 0 s"),
-                                               (["--lockstep", "1", "--timeout", "0"], "--timeout: must be > 0 s")])
-def test_the_cli_refuses_bad_timing_in_one_line_before_starting_anything(greedy_bundle: tuple[Path, Path, Path],
+                                               (["--lockstep", "1", "--timeout", "0"], "--timeout: must be > 0 s"),
+                                               (["--fix-dropout", "-1"], "--fix-dropout: must be a probability"),
+                                               (["--lockstep", "1", "--fix-dropout", "1.5"], "--fix-dropout: must be"),
+                                               (["--lockstep", "1", "--stall-ms", "100"], "--stall-ms: not with"),
+                                               (["--lockstep", "1", "--keep", "k"], "--keep: not with --lockstep")])
+def test_the_cli_refuses_bad_options_in_one_line_before_starting_anything(greedy_bundle: tuple[Path, Path, Path],
                                                                           args: list[str], message: str) -> None:
     bundle, _, pub = greedy_bundle
     proc = subprocess.run([sys.executable, "-m", "tools", "sim", "--bundle", str(bundle), "--pub", str(pub), *args],

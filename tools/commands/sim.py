@@ -54,12 +54,20 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_sim)
 
 
-def checked_timing(args: argparse.Namespace) -> float:
-    """Validate --speedup and --timeout in one line each; returns the timeout (s), defaulted by decision steps."""
+def checked_options(args: argparse.Namespace) -> float:
+    """Validate the options both modes share, in one line each, before anything starts; returns the timeout (s),
+    defaulted by decision steps."""
     from onboard.drive_profile import DriveProfile
     from onboard.errors import CoophaulError
     from onboard.site import load_site
 
+    if not 0.0 <= args.fix_dropout <= 1.0:
+        raise CoophaulError(f"--fix-dropout: must be a probability in [0, 1], got {args.fix_dropout:g}")
+    if args.lockstep is not None:
+        for given, name in ((args.stall_ms != 0.0, "--stall-ms"), (args.keep is not None, "--keep"),
+                            (args.port_offset is not None, "--port-offset")):
+            if given:
+                raise CoophaulError(f"{name}: not with --lockstep (one process, no links, no files to keep)")
     if not 0.1 <= args.speedup <= 50.0:  # NaN fails too
         raise CoophaulError(f"--speedup: must be in 0.1..50, got {args.speedup:g}")
     if args.timeout is None:
@@ -84,7 +92,7 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
     if args.pub is None:
         raise CoophaulError("--lockstep: needs --pub, the bundle's signing.pub (its actors are verified as on a truck)")
     site = load_site(args.site)
-    timeout_s = checked_timing(args)
+    timeout_s = checked_options(args)
     actors = bundle_actors(args.bundle, site, args.pub, args.trucks)
 
     def say(r: LockstepResult) -> None:
@@ -107,7 +115,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _interrupt)
 
-    timeout_s = checked_timing(args)
+    timeout_s = checked_options(args)
     if not 0.0 <= args.stall_ms <= 5000.0:
         raise CoophaulError(f"--stall-ms: must be in 0..5000 ms, got {args.stall_ms:g}")
     if args.stall_ms > 0.0 and not args.stall_every * 500.0 > args.stall_ms:
