@@ -8,17 +8,25 @@ at the control rate, without links: what a truck or its firmware sends reaches i
 the next tick (one control period of latency, a quiet bus). The same seed gives the same run, bit
 for bit, so a failure found here is replayed here; a run of seeds measures how often the runtime's
 rules bring a swarm home.
+
+Stalls (``stall_ms``) model what ``coophaul sim --stall-ms`` does to a runtime process with SIGSTOP:
+every ``stall_every_s`` (0.5-1.5x, drawn from the seed) one truck's runtime, drawn at random, stops for
+``stall_ms`` — it reads nothing, ticks not and sends nothing, while its firmware drives on the last
+command until the watchdog and the world goes on. When it resumes it reads the backlog in one go and
+stamps it as the real runtime does (:func:`onboard.arrival.in_send_order`, one batch: the CAN case).
 """
 
 from __future__ import annotations
 
 import os
+import random
 from collections import Counter
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from firmware_sim.firmware import FirmwareConfig, TruckFirmware
 from firmware_sim.world import World
+from onboard.arrival import in_send_order
 from onboard.bundle import PublicKeyLike
 from onboard.drive_profile import DriveProfile
 from onboard.messages import FirmwareStatus, Message, PositionFix, period_s
@@ -42,38 +50,57 @@ class LockstepResult:
     collisions: int  # approaches closer than the minimum separation, on ground truth
     min_distance_m: float
     vetoes: dict[str, int] = field(default_factory=dict)  # control ticks vetoed, by reason, all trucks
+    stalls: int = 0  # runtime stalls (``stall_ms``), all trucks
 
     def as_dict(self) -> dict[str, object]:
         return {"seed": self.seed, "finished": self.finished, "delivered": self.delivered,
                 "target_loads": self.target_loads, "decision_steps": self.decision_steps,
                 "sim_s": round(self.sim_s, 2), "collisions": self.collisions,
-                "min_distance_m": round(self.min_distance_m, 3), "vetoes": self.vetoes}
+                "min_distance_m": round(self.min_distance_m, 3), "vetoes": self.vetoes, "stalls": self.stalls}
 
 
 def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup: float = 6.0,
-                 timeout_s: float = 120.0, firmware: FirmwareConfig | None = None) -> LockstepResult:
+                 timeout_s: float = 120.0, firmware: FirmwareConfig | None = None,
+                 stall_ms: float = 0.0, stall_every_s: float = 0.6) -> LockstepResult:
     """Run ``actors`` (truck ``i`` runs ``actors[i]``) on ``site`` until the task is done or ``timeout_s``
-    simulated seconds have passed."""
+    simulated seconds have passed; with ``stall_ms``, stalling the runtimes (module doc)."""
     n = len(actors)
     if not 1 <= n <= site.n_trucks:
         raise ValueError(f"actors: site {site.name!r} has {site.n_trucks} trucks, got {n} actors")
+    if not (stall_ms >= 0.0 and (stall_ms == 0.0 or stall_every_s > 0.0)):
+        raise ValueError(f"stall_ms, stall_every_s: need stall_ms >= 0 and a positive period, got {stall_ms}, "
+                         f"{stall_every_s}")
     profile = DriveProfile(site, speedup=speedup)
     world = World(site, profile, n)
     fws = [TruckFirmware(i, scale_m=site.scale_m, speedup=speedup, config=firmware, seed=seed) for i in range(n)]
     cores = [TruckRuntime(site, i, actors[i], profile, expected_peers=range(n)) for i in range(n)]
     fix_every = round(period_s(PositionFix) / CONTROL_DT_S)
     status_every = round(period_s(FirmwareStatus) / CONTROL_DT_S)
-    inbox: list[list[Message]] = [[] for _ in range(n)]  # to each runtime, delivered at the next tick
+    inbox: list[list[Message]] = [[] for _ in range(n)]  # to each runtime, read at its next tick
+    drained = [-float("inf")] * n  # when each runtime last read its inbox
     vetoes: Counter[str] = Counter()
+    stall_s, stall_rng = stall_ms / 1e3, random.Random(f"coophaul-lockstep-stalls-{seed}")
+    stalled_until = [-float("inf")] * n
+    next_stall: float | None = None
+    stalls = 0
     tick = 0
     while not world.finished and world.t < timeout_s:
         now = T0_S + tick * CONTROL_DT_S
-        for i, core in enumerate(cores):
-            for msg in inbox[i]:
-                core.on_message(msg, now)
-            inbox[i] = []
-        results = [core.tick(now) for core in cores]
-        for i, res in enumerate(results):
+        if stall_s > 0.0:
+            if next_stall is None and all(c.operating for c in cores):  # start-up is not what is tested
+                next_stall = now + stall_every_s * stall_rng.uniform(0.5, 1.5)
+            if next_stall is not None and now >= next_stall:
+                who = stall_rng.randrange(n)
+                stalled_until[who] = now + stall_s
+                next_stall = stalled_until[who] + stall_every_s * stall_rng.uniform(0.5, 1.5)
+                stalls += 1
+        running = [i for i in range(n) if now >= stalled_until[i]]
+        for i in running:
+            for t, _, msg in in_send_order((inbox[i],), now, drained[i]):
+                cores[i].on_message(msg, t)
+            inbox[i], drained[i] = [], now
+        results = [(i, cores[i].tick(now)) for i in running]
+        for i, res in results:
             fws[i].on_message(res.drive, now)
             if res.arm is not None:
                 fws[i].on_message(res.arm, now)
@@ -94,7 +121,7 @@ def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup:
         tick += 1
     steps = max((c.decisions_at_done if c.decisions_at_done is not None else c.decisions) for c in cores)
     return LockstepResult(seed, world.finished, world.delivered, world.target_loads, steps, world.t,
-                          world.collisions, world.min_distance_m, dict(sorted(vetoes.items())))
+                          world.collisions, world.min_distance_m, dict(sorted(vetoes.items())), stalls)
 
 
 def bundle_actors(bundle: str | os.PathLike, site: Site, public_key: PublicKeyLike, trucks: int | None = None
@@ -107,17 +134,20 @@ def bundle_actors(bundle: str | os.PathLike, site: Site, public_key: PublicKeyLi
 
 def run_seeds(site: Site, actors: Sequence[Actor], seeds: Sequence[int], *, speedup: float = 6.0,
               timeout_s: float = 120.0, firmware: FirmwareConfig | None = None,
-              progress: Callable[[LockstepResult], None] | None = None) -> dict[str, object]:
+              progress: Callable[[LockstepResult], None] | None = None,
+              stall_ms: float = 0.0, stall_every_s: float = 0.6) -> dict[str, object]:
     """:func:`run_lockstep` for each seed; the runs and their summary (finish rate, steps, separation)."""
     runs = []
     for seed in seeds:
-        r = run_lockstep(site, actors, seed=seed, speedup=speedup, timeout_s=timeout_s, firmware=firmware)
+        r = run_lockstep(site, actors, seed=seed, speedup=speedup, timeout_s=timeout_s, firmware=firmware,
+                         stall_ms=stall_ms, stall_every_s=stall_every_s)
         runs.append(r)
         if progress is not None:
             progress(r)
     done = sorted(r.decision_steps for r in runs if r.finished)
     return {
         "site": site.name, "trucks": len(actors), "speedup": speedup, "seeds": len(runs),
+        "stalls": {"ms": stall_ms, "every_s": stall_every_s} if stall_ms > 0.0 else None,
         "finished": sum(r.finished for r in runs),
         "decision_steps_median": done[len(done) // 2] if done else None,
         "decision_steps_range": [done[0], done[-1]] if done else None,

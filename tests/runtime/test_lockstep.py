@@ -51,6 +51,19 @@ def test_lost_fixes_and_outliers_slow_it_down_but_it_still_finishes(actors: list
     assert r.finished and r.collisions == 0, r.as_dict()
 
 
+def test_stalls_replay_exactly_and_the_greedy_swarm_still_finishes_under_them(actors: list[OnnxActor]) -> None:
+    """150 ms stalls every 0.6 s (a quarter of the time stopped, as `coophaul sim --stall-ms 150` does to the
+    processes): the stalled runtime reads, ticks and sends nothing while its firmware drives on, then reads
+    the backlog as the real runtime does."""
+    calm = run_lockstep(SITE, actors, seed=2)
+    a, b = (run_lockstep(SITE, actors, seed=2, stall_ms=150.0, stall_every_s=0.6, timeout_s=180.0) for _ in range(2))
+    assert a == b
+    assert a.finished and a.collisions == 0, a.as_dict()
+    # one stall per 0.6 s (0.3-0.9 s) plus its own 0.15 s, from the start of operation
+    assert 0.7 * a.sim_s / 0.75 < a.stalls < 1.3 * a.sim_s / 0.75, a.as_dict()
+    assert calm.stalls == 0 and (a.sim_s, a.min_distance_m) != (calm.sim_s, calm.min_distance_m)  # they did something
+
+
 def test_the_cli_runs_seeds_in_lockstep_and_refuses_an_unverified_bundle(greedy_bundle: tuple[Path, Path, Path],
                                                                           tmp_path: Path) -> None:
     bundle, _, pub = greedy_bundle
@@ -86,7 +99,9 @@ def test_the_cli_default_timeout_is_long_enough_at_the_rc_trucks_speed(greedy_bu
                                                (["--lockstep", "1", "--timeout", "0"], "--timeout: must be > 0 s"),
                                                (["--fix-dropout", "-1"], "--fix-dropout: must be a probability"),
                                                (["--lockstep", "1", "--fix-dropout", "1.5"], "--fix-dropout: must be"),
-                                               (["--lockstep", "1", "--stall-ms", "100"], "--stall-ms: not with"),
+                                               (["--lockstep", "1", "--stall-ms", "100", "--stall-target", "world"],
+                                                "--stall-target world: not with --lockstep"),
+                                               (["--lockstep", "1", "--stall-ms", "-1"], "--stall-ms: must be in"),
                                                (["--lockstep", "1", "--keep", "k"], "--keep: not with --lockstep")])
 def test_the_cli_refuses_bad_options_in_one_line_before_starting_anything(greedy_bundle: tuple[Path, Path, Path],
                                                                           args: list[str], message: str) -> None:

@@ -38,7 +38,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stall-ms", type=float, default=0.0, metavar="MS",
                    help="stall the truck runtimes: every --stall-every seconds (0.5-1.5x, at random) stop one, drawn "
                    "at random, for MS milliseconds (SIGSTOP, then SIGCONT), as when its computer hiccups "
-                   "(default 0: none)")
+                   "(default 0: none; with --lockstep, on the simulated clock)")
     p.add_argument("--stall-every", type=float, default=0.6, metavar="S", help="mean seconds between stalls "
                    "(default 0.6)")
     p.add_argument("--stall-target", choices=("runtimes", "world", "all"), default="runtimes",
@@ -63,11 +63,17 @@ def checked_options(args: argparse.Namespace) -> float:
 
     if not 0.0 <= args.fix_dropout <= 1.0:
         raise CoophaulError(f"--fix-dropout: must be a probability in [0, 1], got {args.fix_dropout:g}")
+    if not 0.0 <= args.stall_ms <= 5000.0:
+        raise CoophaulError(f"--stall-ms: must be in 0..5000 ms, got {args.stall_ms:g}")
+    if args.stall_ms > 0.0 and not args.stall_every * 500.0 > args.stall_ms:
+        raise CoophaulError(f"--stall-every: {args.stall_every:g} s leaves no time between stalls of "
+                            f"{args.stall_ms:g} ms (the shortest gap is half of it)")
     if args.lockstep is not None:
-        for given, name in ((args.stall_ms != 0.0, "--stall-ms"), (args.keep is not None, "--keep"),
-                            (args.port_offset is not None, "--port-offset")):
+        for given, name in ((args.keep is not None, "--keep"), (args.port_offset is not None, "--port-offset"),
+                            (args.stall_target != "runtimes", f"--stall-target {args.stall_target}")):
             if given:
-                raise CoophaulError(f"{name}: not with --lockstep (one process, no links, no files to keep)")
+                raise CoophaulError(f"{name}: not with --lockstep (one process: no links, no files to keep, "
+                                    "only the runtimes stall)")
     if not 0.1 <= args.speedup <= 50.0:  # NaN fails too
         raise CoophaulError(f"--speedup: must be in 0.1..50, got {args.speedup:g}")
     if args.timeout is None:
@@ -98,10 +104,12 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
     def say(r: LockstepResult) -> None:
         print(f"coophaul sim: seed {r.seed}: {'finished' if r.finished else 'NOT finished'} "
               f"{r.delivered}/{r.target_loads} loads, {r.decision_steps} decision steps, {r.sim_s:.1f} s simulated, "
-              f"closest {r.min_distance_m:.3f} m, {r.collisions} violations", file=sys.stderr, flush=True)
+              f"closest {r.min_distance_m:.3f} m, {r.collisions} violations"
+              + (f", {r.stalls} stalls" if r.stalls else ""), file=sys.stderr, flush=True)
 
     result = run_seeds(site, actors, range(args.seed, args.seed + args.lockstep), speedup=args.speedup,
-                       timeout_s=timeout_s, firmware=FirmwareConfig(fix_dropout=args.fix_dropout), progress=say)
+                       timeout_s=timeout_s, firmware=FirmwareConfig(fix_dropout=args.fix_dropout), progress=say,
+                       stall_ms=args.stall_ms, stall_every_s=args.stall_every)
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     return 0 if result["finished"] == result["seeds"] else 1
 
@@ -110,17 +118,11 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.lockstep is not None:
         return cmd_lockstep(args)
     from firmware_sim.sil import SilConfig, run_sil
-    from onboard.errors import CoophaulError
 
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _interrupt)
 
     timeout_s = checked_options(args)
-    if not 0.0 <= args.stall_ms <= 5000.0:
-        raise CoophaulError(f"--stall-ms: must be in 0..5000 ms, got {args.stall_ms:g}")
-    if args.stall_ms > 0.0 and not args.stall_every * 500.0 > args.stall_ms:
-        raise CoophaulError(f"--stall-every: {args.stall_every:g} s leaves no time between stalls of "
-                            f"{args.stall_ms:g} ms (the shortest gap is half of it)")
     config = SilConfig(bundle=args.bundle, site=args.site, link=args.link, trucks=args.trucks, pub=args.pub,
                        timeout_s=timeout_s, speedup=args.speedup, port_offset=args.port_offset,
                        fix_dropout=args.fix_dropout, workdir=args.keep, stall_ms=args.stall_ms,
