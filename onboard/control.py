@@ -161,6 +161,7 @@ class PathFollower:
         self.from_cell = -1
         self.target_cell = -1
         self.reverse = False
+        self._regear = False
         self._ax = self._ay = self._ux = self._uy = self._len = 0.0
 
     def target_of(self, cell: int, action: int) -> int:
@@ -188,12 +189,13 @@ class PathFollower:
         would loop out on its turning circle, off the road; in reverse it backs onto the line.
 
         Repeating the move already in progress keeps its gear, so a policy that
-        re-decides mid-move does not make the truck hunt between forward and reverse.
+        re-decides mid-move does not make the truck hunt between forward and reverse — unless
+        :meth:`reconsider_gear` was called since (the truck has been driven off the move meanwhile).
         """
         target = self.target_of(cell, action)
-        if (cell, target) == (self.from_cell, self.target_cell):
+        if (cell, target) == (self.from_cell, self.target_cell) and not self._regear:
             return target
-        self.from_cell, self.target_cell = cell, target
+        self.from_cell, self.target_cell, self._regear = cell, target, False
         (ax, ay), (bx, by) = self.segment_endpoints(cell, target)
         dx, dy = float(bx - ax), float(by - ay)
         length = math.hypot(dx, dy)
@@ -212,6 +214,12 @@ class PathFollower:
             self._ux, self._uy = math.cos(heading_rad), math.sin(heading_rad)
             self.reverse = False
         return target
+
+    def reconsider_gear(self) -> None:
+        """Choose the gear afresh at the next :meth:`set_action`, even for the move in progress: the truck
+        was driven by something else meanwhile (back onto the road), so the gear chosen where the move
+        started may now point it away — reversing on full lock off the map again, in a loop."""
+        self._regear = True
 
     def segment_endpoints(self, cell: int, target: int) -> tuple[tuple[float, float], tuple[float, float]]:
         """Start and end (metres) of the segment a move ``cell -> target`` follows: the two cell centres.

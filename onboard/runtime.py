@@ -375,6 +375,7 @@ class TruckRuntime:
         if self.cell != OFF_MAP and not (self._off_map and off_line_m > self._return_until_m):
             if self._off_map:  # back on the road: the move was chosen where the truck no longer is, decide anew
                 self._off_map, self._force = False, True
+                self.follower.reconsider_gear()  # and its gear: the same move may now need the other one
             self._road_back = None
             return None
         self._off_map = True

@@ -298,3 +298,28 @@ def test_the_gear_follows_the_goal_point_when_the_truck_stands_off_the_line() ->
     assert not blind.reverse
     end, worst_blind = drive_move(blind, BicycleState(x, y, h), geo)
     assert worst_blind > 0.8 and not blind.arrived(end.x_m, end.y_m)
+
+
+def test_a_truck_driven_off_its_move_chooses_the_gear_again_for_the_same_move() -> None:
+    """Seen in lockstep under stalls: a loaded truck 0.67 m north of J2, sent into the lane towards J1,
+    had the reverse gear its move got where it started. Its reverse on full lock took it off the map, the
+    road return brought it back, the policy chose the same move — and the kept gear took it off again,
+    for minutes. Re-chosen from where it is (forward, the goal point 73° off its nose), it drives in."""
+    profile = DriveProfile(DEFAULT, speedup=6.0)
+    geo = profile.geometry
+    j2 = cell("J2")
+    into_lane = next(c for c in G.neighbors[j2] if c >= 0 and G.cell_edge[c] >= 0
+                     and G.cell_xy[c][0] < G.cell_xy[j2][0] and abs(G.cell_xy[c][1]) < 1e-9)
+    x, y, h = 7.02, 0.67, -0.94
+    kept = profile.make_follower(0)
+    kept.set_action(j2, action_to(j2, int(into_lane)), 0.0, 7.0, 0.0)  # chosen facing east, away: reverse
+    assert kept.reverse
+    kept.set_action(j2, action_to(j2, int(into_lane)), h, x, y)  # the same move again: the gear is kept
+    assert kept.reverse
+    _, worst_kept = drive_move(kept, BicycleState(x, y, h), geo)
+    assert worst_kept > 0.8  # off the map (0.8 units): there the runtime's road return takes over, and back
+    kept.reconsider_gear()
+    kept.set_action(j2, action_to(j2, int(into_lane)), h, x, y)
+    assert not kept.reverse
+    end, worst = drive_move(kept, BicycleState(x, y, h), geo)
+    assert kept.arrived(end.x_m, end.y_m) and worst < 0.7  # never farther off than where it started

@@ -111,3 +111,11 @@ def test_the_cli_refuses_bad_options_in_one_line_before_starting_anything(greedy
     lines = proc.stderr.strip().splitlines()
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
     assert lines[0].startswith("coophaul sim: error: ") and message in lines[0]
+
+
+def test_a_truck_back_on_the_road_under_stalls_is_not_sent_off_it_again_by_a_stale_gear(
+        actors: list[OnnxActor]) -> None:
+    """Greedy seed 47 under 150 ms stalls: a truck north of J2 went round between reversing off the map and
+    the road return for the rest of the run (1 of 8 loads), its move's gear kept from where it began."""
+    r = run_lockstep(SITE, actors, seed=47, stall_ms=150.0, stall_every_s=0.6, timeout_s=180.0)
+    assert r.finished and r.decision_steps <= 110, r.as_dict()
