@@ -30,6 +30,13 @@ uncapped speed (which the proposed command would reach within the reaction time)
 0.7 m from a peer could not start even a slow move towards it, and in lockstep two of 60 greedy-swarm
 runs stood off at a junction for 50–60 decision steps.
 
+Towards a peer, the speed is also capped by the firmware's command lease: a command is one the truck
+may drive on for the firmware's whole watchdog (0.2 s) if this runtime stalls right after sending it,
+so the cap keeps the separation over the reaction time, then the lease, then braking. It never caps
+below the slow-zone speed, where the separation check governs as before. Without it, in lockstep
+under 150 ms stalls, a truck set off at full speed (2.9 m/s at speed-up 6) with its peer 0.88 m
+ahead, stalled, and the two came to 0.26 m.
+
 Off the map, likewise, only a move back towards the road may go on (when the runtime gives the layer the
 road's distance; :meth:`SafetyLayer.road_gain`): its arc over ``escape_arc_m`` must end nearer the nearest
 flow line and never swing more than ``escape_dip_m`` farther out. Without it one swing past the off-map
@@ -106,6 +113,12 @@ class SafetyConfig:
     """From a veto to the brakes acting: the tick that sees it, the command's way to the firmware and
     the firmware's own 50 Hz tick — three control periods. The separation is judged on where the
     trucks will be when our brakes bite, not where they are now."""
+    command_lease_s: float = stale_after_s(DriveCommand)
+    """How long the firmware drives on the last command before its watchdog brakes (10 periods of the
+    50 Hz stream). A command is capped so that, were it the last one this runtime sent (its process
+    stalled), the truck would still stop outside the separation from a peer it closes on — but never
+    below ``slow_speed_mps``, which the slow zone and the separation check govern as before. 0 turns the
+    cap off."""
     escape_arc_m: float = 0.2
     """Inside the separation, a move is judged on the arc it drives over this distance (about a third
     of a quarter turn at full lock for the RC truck)."""
@@ -264,6 +277,11 @@ class SafetyLayer:
             # capped first, so that the separation is judged on the command that would be sent
             proposed = DriveCommand(proposed.truck, math.copysign(self._slow_mps, proposed.speed_mps),
                                     proposed.steer_rad, proposed.enable)
+        if c.command_lease_s > 0.0 and abs(proposed.speed_mps) > self._slow_mps and fresh:
+            cap = max(self._lease_cap(own, fresh, proposed), self._slow_mps)
+            if cap < abs(proposed.speed_mps):
+                proposed = DriveCommand(proposed.truck, math.copysign(cap, proposed.speed_mps), proposed.steer_rad,
+                                        proposed.enable)
         for p in fresh:
             if self._too_close(own, p, proposed):
                 reasons.append(Veto.MIN_SEPARATION)
@@ -273,6 +291,32 @@ class SafetyLayer:
         if reasons:
             return SafetyDecision(self._brake, tuple(reasons))
         return SafetyDecision(proposed)
+
+    def _lease_cap(self, own: OwnState, fresh: Sequence[PeerEstimate], proposed: DriveCommand) -> float:
+        """The fastest |speed| at which ``proposed``, driven for the reaction time and then the whole command
+        lease, and then braked, keeps the separation from every fresh peer it closes on (inf if none)."""
+        c = self.config
+        t = c.reaction_s + c.command_lease_s
+        b = self._brake_mps2
+        sign = 1.0 if proposed.speed_mps > 0.0 else -1.0
+        ch, sh = math.cos(own.heading_rad), math.sin(own.heading_rad)
+        cap = math.inf
+        for p in fresh:
+            rx, ry = p.x_m - own.x_m, p.y_m - own.y_m
+            d = math.hypot(rx, ry)
+            if d <= 0.0:
+                continue
+            toward = sign * (ch * rx + sh * ry) / d  # the share of our speed that closes on the peer
+            if toward <= 0.0:
+                continue
+            theirs = max(0.0, -(p.vx_mps * rx + p.vy_mps * ry) / d)
+            gap = (d - c.separation_sigma_k * math.hypot(own.position_sigma_m, p.position_sigma_m)
+                   - c.min_separation_m - theirs * c.reaction_s)
+            if gap <= 0.0:
+                return 0.0
+            closing = b * (math.sqrt(t * t + 2.0 * gap / b) - t)  # v t + v^2 / 2b = gap
+            cap = min(cap, closing / toward)
+        return cap
 
     def _in_slow_zone(self, own: OwnState, fresh: Sequence[PeerEstimate]) -> bool:
         zone = self.config.slow_zone_m

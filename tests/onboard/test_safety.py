@@ -395,8 +395,10 @@ class TestMinSeparation(VetoContract):
         truck resumed its move — full reverse, towards the peer — and its 36 m/s² drive closed 0.3 m before
         the layer saw the new speed. The proposed speed reached within the reaction time counts now."""
         w = self.world()
-        # the drive at speed-up 6; no slow zone here (its cap would judge the command at the capped speed)
-        fast = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=72.0, accel_mps2=36.0, slow_zone_m=0.5))
+        # the drive at speed-up 6; no slow zone and no lease cap here (a cap would judge the command at the
+        # capped speed)
+        fast = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=72.0, accel_mps2=36.0, slow_zone_m=0.5,
+                                                  command_lease_s=0.0))
         fast.arm()
         fast.on_firmware(FirmwareStatus(ME, True, False, 0.5, 0.0, 7.4), w.now)
         w.peer_state(NODE["J1"], at=(w.own.x_m - 0.78, w.own.y_m))  # behind us
@@ -429,6 +431,34 @@ class TestMinSeparation(VetoContract):
         peers = w.tracker.estimates(w.now)
         assert fast.check(w.now, w.own, peers, back_at_it).reasons == (Veto.MIN_SEPARATION,)
         assert not fast.check(w.now, w.own, peers, replace(back_at_it, speed_mps=0.75)).vetoed  # away: goes on
+
+    def test_a_command_is_capped_so_that_were_it_the_last_the_watchdog_would_stop_us_outside_the_gap(self) -> None:
+        """Seen in lockstep under stalls: a truck set off at full speed (2.9 m/s, speed-up 6) for J2 with its
+        peer 0.88 m ahead, outside the slow zone; its process stalled for 150 ms, the firmware drove on, and
+        the two came to 0.26 m. Now the speed towards a peer is capped so that the reaction time, then the
+        firmware's whole command lease (its 0.2 s watchdog), then braking, keep the separation."""
+        full = replace(World().proposed, speed_mps=2.9, steer_rad=0.0)
+
+        def sent(ahead_m: float, command: DriveCommand = full, lease_s: float = 0.2) -> tuple[float, float]:
+            w = self.world()  # a fresh peer track at each distance
+            layer = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=72.0, accel_mps2=36.0, slow_speed_mps=0.73,
+                                                       command_lease_s=lease_s))
+            layer.arm()
+            layer.on_firmware(FirmwareStatus(ME, True, False, 0.5, 0.0, 7.4), w.now)
+            w.peer_state(NODE["J1"], at=(w.own.x_m + ahead_m, w.own.y_m))  # ahead of us, standing
+            peers = w.tracker.estimates(w.now)
+            d = layer.check(w.now, w.own, peers, command)
+            assert not d.vetoed
+            return d.command.speed_mps, 2.0 * math.hypot(w.own.position_sigma_m, peers[0].position_sigma_m)
+
+        v, margin = sent(1.2)
+        assert 0.73 < v < 2.0
+        # driven for the reaction time and the lease, then braked: it stops just outside the separation
+        assert 1.2 - margin - v * (0.06 + 0.2) - v * v / (2 * 72.0) == pytest.approx(0.6)
+        assert sent(1.2, replace(full, speed_mps=-2.9))[0] == -2.9  # away from it: as proposed
+        assert sent(0.88)[0] == 0.73  # never below the slow-zone speed: there the separation check governs
+        assert sent(2.0)[0] == 2.9  # far enough: as proposed
+        assert sent(1.2, lease_s=0.0)[0] == 2.9  # the cap is the lease's
 
     def test_moving_away_fast_is_still_allowed(self) -> None:
         w = self.world()
