@@ -7,6 +7,7 @@ Both fronts use :func:`add_arguments` / :func:`config_from_args`: ``coophaul onb
 from __future__ import annotations
 
 import argparse
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -112,6 +113,23 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
         raise CoophaulError(f"--speedup: must be in 0.1..50, got {args.speedup}")
     if args.link == "can" and args.can_interface != "virtual" and not args.can_channel:
         raise CoophaulError(f"--can-channel: required with --can-interface {args.can_interface}")
+    if args.max_seconds is not None and not (math.isfinite(args.max_seconds) and args.max_seconds > 0):
+        raise CoophaulError(f"--max-seconds: must be a finite number > 0, got {args.max_seconds}")
+    if args.link == "mavlink":  # the port plan is only imported where it is used (it loads the MAVLink dialect)
+        from onboard.links.mavlink_link import MavlinkPorts
+        from onboard.links.mavlink_mapping import MAX_TRUCK
+
+        plan = MavlinkPorts()
+        lo = 1 - min(plan.gcs, plan.firmware(0), plan.peer(0))
+        hi = 65535 - max(plan.gcs, plan.firmware(MAX_TRUCK), plan.peer(MAX_TRUCK))
+        if not lo <= args.port_offset <= hi:
+            raise CoophaulError(f"--port-offset: must be in {lo}..{hi} (every MAVLink port in 1..65535), "
+                                f"got {args.port_offset}")
+    if args.summary is not None:
+        if args.summary.is_dir():
+            raise CoophaulError(f"--summary: is a directory, got {str(args.summary)!r}")
+        if not args.summary.absolute().parent.is_dir():
+            raise CoophaulError(f"--summary: no such directory {str(args.summary.parent)!r}, got {str(args.summary)!r}")
     return RuntimeConfig(
         root=args.root,
         truck=args.truck,

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from onboard.errors import CoophaulError
 
@@ -18,7 +18,7 @@ CONFIG_DIR = Path(__file__).parent / "configs"  # the named setups
 class TrainConfig(BaseModel):
     """How a swarm is trained. Defaults are the study's best setup (maximum belief, no fee)."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, use_attribute_docstrings=True, allow_inf_nan=False)
 
     algo: Literal["ma-ddpg", "iddpg", "maddpg-central"] = "ma-ddpg"
     """``ma-ddpg``: the study's method (actor, partner-action network, critic Q(o, a_self, a_partner) and a
@@ -98,6 +98,17 @@ class TrainConfig(BaseModel):
     checkpoint_every: int = Field(8_000, ge=1)
     """Environment steps per swarm between checkpoints."""
 
+    @model_validator(mode="after")
+    def _replay_can_sample(self) -> TrainConfig:
+        # learning starts once the replay holds max(learning_starts, batch_size) transitions, envs_per_swarm a
+        # step; sampling needs n_step steps stored, so that count must exceed (n_step - 1) * envs_per_swarm
+        floor = (self.n_step - 1) * self.envs_per_swarm + 1
+        if max(self.learning_starts, self.batch_size) < floor:
+            raise ValueError(f"learning_starts: must be >= {floor} ((n_step - 1) * envs_per_swarm + 1, so that "
+                             f"the replay holds n_step steps before the first sample) when batch_size is smaller, "
+                             f"got learning_starts={self.learning_starts}, batch_size={self.batch_size}")
+        return self
+
     def digest(self) -> str:
         return hashlib.sha256(json.dumps(self.model_dump(), sort_keys=True).encode()).hexdigest()[:16]
 
@@ -108,7 +119,9 @@ def named_configs() -> list[str]:
 
 def _format(exc: ValidationError, where: str) -> str:
     err = exc.errors()[0]
-    field = ".".join(str(p) for p in err["loc"]) or "config"
+    if not err["loc"]:  # a check across fields: its message names them
+        return f"{where}: {err['msg'].removeprefix('Value error, ')}"
+    field = ".".join(str(p) for p in err["loc"])
     return f"{where}: {field}: {err['msg']}"
 
 

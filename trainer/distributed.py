@@ -58,9 +58,9 @@ def train_on_dask(cfg: TrainConfig, seeds: list[int], out: Path, address: str, g
     groups = max(1, min(groups, len(seeds)))
     parts = [seeds[i::groups] for i in range(groups)]
     cfg_json = cfg.model_copy(update={"threads": 1}).model_dump_json()  # one thread per worker process
-    out.mkdir(parents=True, exist_ok=True)
-    client = _client(address)
+    client = _client(address)  # refuse an unreachable scheduler before anything is created
     try:
+        out.mkdir(parents=True, exist_ok=True)
         futures = [
             client.submit(_train_group, cfg_json, part, str(out / "groups" / str(k)), resume, pure=False)
             for k, part in enumerate(parts)
@@ -99,6 +99,9 @@ def merge_groups(out: Path, dirs: list[Path], results: list[dict]) -> dict:
 
 
 def dask_runner(address: str) -> Callable[[TrainConfig, list[int], Path], dict]:
+    if address != "local":  # an unreachable scheduler is refused now, before any output is written
+        _client(address).close()
+
     def run(cfg: TrainConfig, seeds: list[int], out: Path) -> dict:
         return train_on_dask(cfg, seeds, out, address, resume=True)
 

@@ -198,7 +198,6 @@ def write_bundle(
     out = Path(out)
     if out.exists() and (not out.is_dir() or any(out.iterdir())):
         raise ExportError(f"{out}: already exists and is not an empty directory (choose a new --out)")
-    out.parent.mkdir(parents=True, exist_ok=True)
     seed = int(run.meta["seeds"][index])
     site = run.site
     common = {
@@ -215,7 +214,11 @@ def write_bundle(
         "obs_dim": str(run.meta["obs_dim"]),
         "n_actions": str(run.meta["n_actions"]),
     }
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    except OSError as exc:
+        raise ExportError(f"--out: cannot create {str(out)!r} ({exc.strerror or type(exc).__name__})") from None
     staging.chmod(0o755)  # mkdtemp's 0700 would make the bundle unreadable to the service that installs it
     try:
         models = {}

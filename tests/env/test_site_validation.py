@@ -3,14 +3,18 @@
 from __future__ import annotations
 
 import copy
+import os
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 import yaml
 
 from onboard.errors import SiteError
 from onboard.site import SHIPPED, load_site, parse_site, shipped_site_path
+
+REPO = Path(__file__).resolve().parents[2]
 
 
 def default_data() -> dict:
@@ -134,3 +138,32 @@ def test_cli_validate_not_yaml(tmp_path) -> None:
     bad.write_text("nodes: [unclosed\n")
     with pytest.raises(SiteError, match="not valid YAML"):
         load_site(bad)
+
+
+def _site_cli(*args: str, cwd: Path = REPO) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "tools", "site", *args], capture_output=True, text=True, timeout=120,
+                          cwd=cwd, env={**os.environ, "PYTHONPATH": str(REPO)})
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["baselines", "default", "--episodes", "-3"], "--episodes: must be >= 1, got -3"),
+    (["baselines", "default", "--episodes", "0"], "--episodes: must be >= 1, got 0"),
+    (["optimal", "default", "--max-states", "-5"], "--max-states: must be >= 1, got -5"),
+    (["optimal", "default", "--max-states", "0"], "--max-states: must be >= 1, got 0"),
+    (["show", "default", "--out", "x.txt"], "--out: must be a .png file, got 'x.txt'"),
+    (["show", "default", "--out", "/proc/x.png"], "--out: cannot write '/proc/x.png'"),
+    (["show", "default", "--out", "sub"], "--out: is a directory"),
+])
+def test_cli_site_bad_options_one_line(tmp_path: Path, args: list[str], message: str) -> None:
+    (tmp_path / "sub").mkdir()
+    proc = _site_cli(*args, cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith("coophaul site: error: ") and message in lines[0], proc.stderr
+    assert [p.name for p in tmp_path.rglob("*")] == ["sub"]  # nothing written
+
+
+def test_cli_site_show_prints_the_path_it_wrote(tmp_path: Path) -> None:
+    proc = _site_cli("show", "default", "--out", "noext", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "wrote noext.png" and [p.name for p in tmp_path.iterdir()] == ["noext.png"]

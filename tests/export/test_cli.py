@@ -48,6 +48,21 @@ def test_keys_new_writes_a_private_0600_key_and_a_public_key(tmp_path: Path) -> 
     assert priv.read_bytes() != before
 
 
+@pytest.mark.parametrize(("out", "needle"), [
+    ("FILE", "--out: not a directory"),
+    ("FILE/sub", "--out: cannot create directory"),
+    ("/proc/coophaul-keys", "--out: cannot create directory"),
+    ("KEYS", "signing.pub: exists and is not a regular file"),
+])
+def test_keys_new_refuses_a_bad_out_before_writing(tmp_path: Path, out: str, needle: str) -> None:
+    (tmp_path / "FILE").write_text("x")
+    (tmp_path / "KEYS" / "signing.pub").mkdir(parents=True)  # a directory where the public key goes
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    one_line_error(coophaul("keys", "new", "--out", out.replace("FILE", str(tmp_path / "FILE")).replace(
+        "KEYS", str(tmp_path / "KEYS")), "--force"), "coophaul keys: error:", needle)
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before  # no signing.key written
+
+
 def test_export_without_a_key_says_to_run_keys_new(run_dir: Path, tmp_path: Path) -> None:
     one_line_error(coophaul("export", run_dir, "--out", tmp_path / "b"), "coophaul keys new", "--key")
     assert not (tmp_path / "b").exists()
@@ -60,6 +75,18 @@ def test_export_refuses_a_key_others_can_read(run_dir: Path, keys: tuple[Path, P
     one_line_error(coophaul("export", run_dir, "--out", tmp_path / "b", "--key", loose), "chmod 600")
     one_line_error(coophaul("export", run_dir, "--out", tmp_path / "b", "--key", tmp_path / "nope.key"),
                    "no such key file", "coophaul keys new")
+
+
+def test_export_refuses_a_public_key_and_an_unwritable_out(run_dir: Path, keys: tuple[Path, Path],
+                                                           tmp_path: Path) -> None:
+    pub = tmp_path / "signing.pub"
+    pub.write_bytes(keys[1].read_bytes())
+    os.chmod(pub, 0o644)
+    proc = coophaul("export", run_dir, "--out", tmp_path / "b", "--key", pub)
+    one_line_error(proc, "a public key, not the private signing key")
+    assert "chmod" not in proc.stderr and not (tmp_path / "b").exists()
+    one_line_error(coophaul("export", run_dir, "--out", "/proc/coophaul-b1", "--key", keys[0]),
+                   "coophaul export: error: --out: cannot create '/proc/coophaul-b1'")
 
 
 def test_export_cli_writes_a_bundle_that_verifies(run_dir: Path, keys: tuple[Path, Path], tmp_path: Path) -> None:
@@ -97,6 +124,31 @@ def test_flash_to_a_local_directory(bundle: Path, keys: tuple[Path, Path], tmp_p
                          (["--truck", "1", "--site", "three-trucks"], "bundle is for site")):
         one_line_error(coophaul("flash", bundle, "--target", tmp_path / "other", "--pub", keys[1], *args), needle)
         assert not (tmp_path / "other").exists()  # refused before anything was written
+
+
+@pytest.mark.parametrize(("target", "extra", "needle"), [
+    ("", [], "--target: empty"),
+    ("  ", [], "--target: empty"),
+    ("truck1:/opt/coophaul", [], "ssh://truck1/opt/coophaul"),
+    ("truck1:rel", [], "ssh://truck1/rel"),
+    ("FILE", [], "is not a directory"),
+    ("FILE/sub", [], "is not a directory"),
+    ("DIR/t", ["--remote-python", "python3"], "--remote-python: only for an ssh://"),
+    ("DIR/t", ["--remote-pub", "/x/signing.pub"], "--remote-pub: only for an ssh://"),
+    ("DIR/t", ["--ssh-config", "/dev/null"], "--ssh-config: only for an ssh://"),
+    ("DIR/t", ["--ssh-option", "Port=22"], "--ssh-option: only for an ssh://"),
+])
+def test_flash_refuses_a_bad_local_target(bundle: Path, keys: tuple[Path, Path], tmp_path: Path, target: str,
+                                          extra: list[str], needle: str) -> None:
+    work = tmp_path / "work"
+    work.mkdir()
+    (work / "FILE").write_text("x")
+    target = target.replace("FILE", str(work / "FILE")).replace("DIR", str(work))
+    proc = subprocess.run([sys.executable, "-m", "tools", "flash", str(bundle), "--target", target, "--truck", "0",
+                           "--pub", str(keys[1]), "--site", "default", *extra], cwd=work,
+                          env={**os.environ, "PYTHONPATH": str(REPO)}, capture_output=True, text=True, timeout=120)
+    one_line_error(proc, "coophaul flash: error:", needle)
+    assert sorted(p.name for p in work.iterdir()) == ["FILE"]  # nothing installed, not even in the cwd
 
 
 def test_every_command_explains_itself() -> None:

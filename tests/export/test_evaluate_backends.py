@@ -8,8 +8,10 @@ import sys
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 from onboard.policy import onnx_policy
+from tests.export.test_cli import coophaul, one_line_error
 from tools.commands.keys import load_signing_key, new_keypair
 from trainer.config import load_config
 from trainer.env.task import TaskConfig
@@ -44,3 +46,15 @@ def test_onnx_backend_matches_torch(tmp_path: Path) -> None:
     by_onnx = cli("--backend", "onnx", "--bundle", str(tmp_path / "bundle"))
     assert by_onnx["swarms"][0]["test_steps"] == by_torch["swarms"][0]["test_steps"]
     assert by_onnx["optimal_steps"] == by_torch["optimal_steps"] == 69
+
+
+@pytest.mark.parametrize(("extra", "message"), [
+    (["--random-starts", "-4"], "--random-starts: must be >= 0, got -4"),
+    (["--bundle", "BUNDLE"], "--bundle: only with --backend onnx"),
+    (["--backend", "torch", "--bundle", "BUNDLE"], "--bundle: only with --backend onnx"),
+])
+def test_evaluate_refuses_bad_options_in_one_line(run_dir: Path, bundle: Path, extra: list[str], message: str) -> None:
+    before = sorted(run_dir.iterdir())
+    one_line_error(coophaul("evaluate", run_dir, *[str(bundle) if a == "BUNDLE" else a for a in extra]),
+                   "coophaul evaluate: error: ", message)
+    assert sorted(run_dir.iterdir()) == before

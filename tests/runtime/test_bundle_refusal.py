@@ -100,6 +100,25 @@ def test_refuses_a_root_with_no_bundle_through_the_cli(tmp_path: Path, greedy_bu
     assert len(lines) == 1 and lines[0].startswith("coophaul onboard: error: ") and "no bundle installed" in lines[0]
 
 
+@pytest.mark.parametrize(("extra", "needle"), [
+    (["--max-seconds", "-1"], "--max-seconds: must be a finite number > 0, got -1.0"),
+    (["--max-seconds", "0"], "--max-seconds: must be a finite number > 0, got 0.0"),
+    (["--max-seconds", "nan"], "--max-seconds: must be a finite number > 0, got nan"),
+    (["--link", "mavlink", "--port-offset", "-20000"], "--port-offset: must be in -14549..50582"),
+    (["--link", "mavlink", "--port-offset", "60000"], "--port-offset: must be in -14549..50582"),
+    (["--summary", "MISSING/s.json"], "--summary: no such directory"),
+    (["--summary", "ROOT"], "--summary: is a directory"),
+])
+def test_bad_runtime_options_are_refused_before_starting(tmp_path: Path, extra: list[str], needle: str) -> None:
+    extra = [a.replace("MISSING", str(tmp_path / "missing")).replace("ROOT", str(tmp_path)) for a in extra]
+    proc = run_python(["-m", "tools", "onboard", "--root", str(tmp_path), "--truck", "0", "--can-interface", "virtual",
+                       "--max-seconds", "1", *extra])
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith("coophaul onboard: error: ") and needle in lines[0], lines[0]
+    assert list(tmp_path.iterdir()) == []  # no summary, no directory
+
+
 def test_a_good_bundle_starts_and_stops_cleanly(tmp_path: Path, greedy_bundle: tuple[Path, Path, Path]) -> None:
     """The control case: the same command on the good bundle runs (1 s), brakes, and exits 0 with a summary."""
     bundle, _, pub = greedy_bundle

@@ -3,9 +3,14 @@
 from __future__ import annotations
 
 import json
+import os
+import subprocess
+import sys
 from pathlib import Path
 
-from tests.runtime.conftest import run_python
+import pytest
+
+from tests.runtime.conftest import REPO, run_python
 
 
 def test_the_latency_bench_reports_back_to_back_and_paced_decisions(greedy_bundle: tuple[Path, Path, Path]) -> None:
@@ -29,3 +34,21 @@ def test_the_latency_bench_refuses_a_missing_model_in_one_line(tmp_path: Path) -
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
     assert len(lines) == 1 and "none.onnx" in lines[0] and "Traceback" not in done.stderr
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["env", "--seconds", "-1"], "--seconds: must be a finite number > 0, got -1.0"),
+    (["env", "--seconds", "nan"], "--seconds: must be a finite number > 0, got nan"),
+    (["onboard", "--jitter-seconds", "-5"], "--jitter-seconds: must be a finite number > 0, got -5.0"),
+    (["onboard", "--decisions", "0"], "--decisions: must be >= 1, got 0"),
+    (["onboard", "--decisions", "-5"], "--decisions: must be >= 1, got -5"),
+    (["sim", "--speedup", "-3"], "--speedup: must be in 0.1..50, got -3.0"),
+    (["sim", "--speedup", "nan"], "--speedup: must be in 0.1..50, got nan"),
+])
+def test_bench_refuses_bad_options_before_starting(tmp_path: Path, args: list[str], message: str) -> None:
+    proc = subprocess.run([sys.executable, "-m", "tools", "bench", *args], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=30, env={**os.environ, "PYTHONPATH": str(REPO)})
+    lines = proc.stderr.splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert lines[0] == f"coophaul bench: error: {message}"
+    assert list(tmp_path.iterdir()) == []

@@ -115,3 +115,32 @@ def test_corrupt_or_mismatched_checkpoint_is_refused(tmp_path: Path) -> None:
     proc = subprocess.run([*_train_cmd(tmp_path / "run", 800), "--resume"], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+
+
+REPO = Path(__file__).resolve().parents[2]
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["train", "--out", "F"], "--out: 'F' is not a directory"),
+    (["train", "--out", "F/run"], "--out: 'F' is not a directory"),
+    (["train", "--out", "run", "--seed-base", "-1"], "--seed-base: must be >= 0, got -1"),
+    (["train", "--out", "run", "--set", "learning_starts=0", "--set", "batch_size=1"],
+     "learning_starts: must be >= 17"),
+    *[(["train", "--out", "run", "--set", f"{field}=.inf"], f"{field}: Input should be a finite number")
+      for field in ("updates_per_step", "step_cost", "lr_actor", "grad_clip", "eps_ladder", "actor_temperature")],
+    (["train", "--out", "run", "--set", "step_cost=.nan"], "step_cost: Input should be a finite number"),
+    (["train", "--out", "run", "--dask", "bogus"], "--dask: expected tcp://HOST:PORT or 'local', got 'bogus'"),
+    (["train", "--out", "run", "--dask", "tcp://127.0.0.1:1"], "--dask tcp://127.0.0.1:1: cannot reach"),
+    (["reproduce", "--out", "F"], "--out: 'F' is not a directory"),
+    (["reproduce", "--out", "rep", "--set", "bogus=1"], "bogus: Extra inputs are not permitted"),
+    (["reproduce", "--out", "rep", "--dask", "bogus"], "--dask: expected tcp://HOST:PORT or 'local', got 'bogus'"),
+])
+def test_bad_train_and_reproduce_options_are_refused_before_any_output(tmp_path: Path, args: list[str],
+                                                                      message: str) -> None:
+    (tmp_path / "F").write_text("x")
+    proc = subprocess.run([sys.executable, "-m", "tools", *args, "--quiet"], cwd=tmp_path, capture_output=True,
+                          text=True, timeout=120, env={**os.environ, "PYTHONPATH": str(REPO)})
+    lines = proc.stderr.splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith(f"coophaul {args[0]}: error: ") and message in lines[0], lines[0]
+    assert [p.name for p in tmp_path.iterdir()] == ["F"]  # no run directory created

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 from pathlib import Path
 
 from onboard.errors import CoophaulError
@@ -47,6 +48,15 @@ def register(sub: argparse._SubParsersAction) -> None:
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.suite not in SUITES:
         raise CoophaulError(f"suite: unknown benchmark {args.suite!r} (have: {', '.join(SUITES)})")
+    for name, value in (("--seconds", args.seconds), ("--jitter-seconds", args.jitter_seconds)):
+        if not (math.isfinite(value) and value > 0):
+            raise CoophaulError(f"{name}: must be a finite number > 0, got {value}")
+    if args.decisions < 1:
+        raise CoophaulError(f"--decisions: must be >= 1, got {args.decisions}")
+    if args.paced < 0:
+        raise CoophaulError(f"--paced: must be >= 0, got {args.paced}")
+    if not 0.1 <= args.speedup <= 50.0:
+        raise CoophaulError(f"--speedup: must be in 0.1..50, got {args.speedup}")
     from rich.console import Console
 
     console = Console(stderr=True)

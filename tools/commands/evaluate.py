@@ -6,6 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
+from onboard.errors import CoophaulError
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -24,6 +26,11 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_evaluate(args: argparse.Namespace) -> int:
+    if args.random_starts < 0:
+        raise CoophaulError(f"--random-starts: must be >= 0, got {args.random_starts}")
+    if args.bundle is not None and args.backend != "onnx":
+        raise CoophaulError(f"--bundle: only with --backend onnx (the {args.backend} backend scores the run's "
+                            f"actors), got {str(args.bundle)!r}")
     from trainer.evaluate import evaluate_run
 
     report = evaluate_run(args.run_dir, args.backend, args.bundle, args.random_starts)

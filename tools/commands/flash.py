@@ -88,7 +88,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pub", type=Path, required=True, metavar="KEY", help="signing.pub to verify the bundle with")
     p.add_argument("--site", required=True, metavar="SITE",
                    help="the site the truck works on (shipped name or YAML path); the bundle must be for it")
-    p.add_argument("--remote-python", default="python3", metavar="CMD",
+    p.add_argument("--remote-python", metavar="CMD",
                    help="ssh only: the Python on the truck that has coophaul[onboard] (default python3)")
     p.add_argument("--remote-pub", metavar="PATH",
                    help="ssh only: verify on the truck with this key file already there (default: send --pub "
@@ -100,19 +100,45 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_flash)
 
 
+def _check_target(args: argparse.Namespace) -> SshTarget | None:
+    """Refuse a malformed target, or options that do not apply to it, before anything is read or written."""
+    target = args.target
+    if target.startswith("ssh://"):
+        return SshTarget.parse(target)
+    if "://" in target:
+        raise FlashError(f"--target: {target!r}: only a directory or ssh://host/path")
+    if not target.strip():
+        raise FlashError("--target: empty; give the truck's bundle root, a directory or ssh://host/path")
+    if re.match(r"[^/]*:", target):  # scp's host:path, which would be taken as a local relative path
+        host, _, path = target.partition(":")
+        raise FlashError(f"--target: {target!r} looks like scp's host:path; "
+                         f"write ssh://{host}/{path.lstrip('/')} (or ./{target} for a local directory)")
+    ssh_only = [name for name, given in (("--remote-python", args.remote_python is not None),
+                                         ("--remote-pub", args.remote_pub is not None),
+                                         ("--ssh-config", args.ssh_config is not None),
+                                         ("--ssh-option", bool(args.ssh_option))) if given]
+    if ssh_only:
+        raise FlashError(f"{ssh_only[0]}: only for an ssh://host/path target, got local directory {target!r}")
+    for p in (Path(target), *Path(target).parents):  # the first part that exists must be a directory
+        if p.exists():
+            if not p.is_dir():
+                raise FlashError(f"--target: {str(p)!r} is not a directory, got {target!r}")
+            break
+    return None
+
+
 def cmd_flash(args: argparse.Namespace) -> int:
     from rich.console import Console
 
+    ssh_target = _check_target(args)
     site = load_site(args.site)
     pub = load_public_key(args.pub)
     console = Console(stderr=True)
     with console.status("verifying the bundle...") as status:
         # refuse here, before anything is sent
         info = verify_bundle(args.bundle, pub, args.truck, site.sha256, actor_io=actor_io(site))
-        if args.target.startswith("ssh://"):
-            result = flash_ssh(args, SshTarget.parse(args.target), site.sha256, status.update)
-        elif "://" in args.target:
-            raise FlashError(f"--target: {args.target!r}: only a directory or ssh://host/path")
+        if ssh_target is not None:
+            result = flash_ssh(args, ssh_target, site.sha256, status.update)
         else:
             result = install_bundle(args.bundle, args.target, args.truck, pub, site.sha256).as_json()
     result = {"target": args.target, "truck": args.truck, **result}
@@ -214,7 +240,7 @@ def flash_ssh(args: argparse.Namespace, target: SshTarget, site_sha256: str, say
                 say(f"copying the bundle to {target.dest}:{incoming}...")
                 _run([*scp, str(parcel), f"{target.scp_dest}:{root}/incoming/"], f"scp to {target.dest}")
                 say(f"installing on {target.dest}...")
-                python = " ".join(q(w) for w in shlex.split(args.remote_python))
+                python = " ".join(q(w) for w in shlex.split(args.remote_python or "python3"))
                 install = (f"{python} -m onboard.bundle install {q(incoming + '/bundle')} --root {q(root)} "
                            f"--truck {int(args.truck)} --pub {q(remote_pub)} --site-sha256 {q(site_sha256)} --json")
                 out = _run([*ssh, f"{install}; rc=$?; rm -rf -- {q(incoming)}; exit $rc"], f"install on {target.dest}")

@@ -31,12 +31,21 @@ class SigningKeyError(CoophaulError):
 def new_keypair(out: str | os.PathLike, force: bool = False) -> tuple[Path, Path, str]:
     """Write ``signing.key`` and ``signing.pub`` into ``out``; returns their paths and the key id."""
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
+    if out.exists() and not out.is_dir():
+        raise SigningKeyError(f"--out: not a directory, got {str(out)!r}")
     priv_path, pub_path = out / PRIVATE, out / PUBLIC
-    for p in (priv_path, pub_path):
+    for p in (priv_path, pub_path):  # both checked before either is written: never a half-replaced pair
+        if p.exists() and not p.is_file():
+            raise SigningKeyError(f"{p}: exists and is not a regular file; remove it first")
         if p.exists() and not force:
             raise SigningKeyError(f"{p}: already exists (a bundle signed with a new key will not verify on trucks "
                             "that hold the old signing.pub); pass --force to replace it")
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise SigningKeyError(f"--out: cannot create directory {str(out)!r} ({exc.strerror})") from None
+    if not os.access(out, os.W_OK | os.X_OK):
+        raise SigningKeyError(f"--out: directory not writable, got {str(out)!r}")
     key = Ed25519PrivateKey.generate()
     pem = key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8,
                             serialization.NoEncryption())
@@ -61,6 +70,9 @@ def load_signing_key(path: str | os.PathLike) -> Ed25519PrivateKey:
         raise SigningKeyError(f"{path}: no such key file (create one with `coophaul keys new --out DIR`)") from None
     except OSError as exc:
         raise SigningKeyError(f"{path}: cannot read key ({exc.strerror})") from None
+    if b"PUBLIC KEY-----" in data:  # checked before the permissions: chmod advice is wrong for a public key
+        raise SigningKeyError(f"{path}: a public key, not the private signing key (pass signing.key, not "
+                              "signing.pub)")
     if mode & (stat.S_IRWXG | stat.S_IRWXO):
         raise SigningKeyError(f"{path}: permissions {stat.S_IMODE(mode):04o} let others read the signing key; "
                         f"run `chmod 600 {path}`")

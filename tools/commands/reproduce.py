@@ -6,7 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
-from tools.commands.train import parse_overrides
+from tools.commands.train import check_dask_address, check_out_dir, parse_overrides
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,12 +41,19 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         if bad:
             raise CoophaulError(f"--only {bad[0]}: unknown setup (have: {', '.join(known)})")
         setups = tuple(known[n] for n in args.only)
+    check_out_dir(args.out)
+    check_dask_address(args.dask)
+    overrides = parse_overrides(args.set)
+    from trainer.config import load_config
+
+    for setup in setups:  # a bad --set is refused before the out directory or the optimum search
+        load_config(setup.name, **overrides)
     runner = None
     if args.dask:
         from trainer.distributed import dask_runner
 
         runner = dask_runner(args.dask)
-    report = reproduce(args.swarms, args.out, parse_overrides(args.set), quiet=args.quiet, setups=setups,
+    report = reproduce(args.swarms, args.out, overrides, quiet=args.quiet, setups=setups,
                        runner=runner)
     if args.json:
         print(json.dumps(report, default=float))

@@ -6,6 +6,7 @@ import argparse
 import json
 from pathlib import Path
 
+from onboard.errors import CoophaulError
 from onboard.site import SHIPPED, load_site
 
 
@@ -25,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     s = actions.add_parser("show", help="draw the site map to a PNG")
     s.add_argument("site", metavar="SITE")
-    s.add_argument("--out", type=Path, default=Path("map.png"), help="PNG to write (default: map.png)")
+    s.add_argument("--out", type=Path, default=Path("map.png"),
+                   help="PNG to write (default: map.png; .png is added to a name without a suffix)")
     s.add_argument("--json", action="store_true")
     s.set_defaults(func=cmd_show)
 
@@ -80,9 +82,20 @@ def cmd_validate(args: argparse.Namespace) -> int:
 
 
 def cmd_show(args: argparse.Namespace) -> int:
+    out: Path = args.out
+    if out.is_dir():
+        raise CoophaulError(f"--out: is a directory, give a PNG file name, got {str(out)!r}")
+    if not out.suffix:
+        out = out.with_suffix(".png")  # what matplotlib would write; printed as written
+    elif out.suffix.lower() != ".png":
+        raise CoophaulError(f"--out: must be a .png file, got {str(out)!r}")
+    site = load_site(args.site)
     from tools.site_plot import draw_site
 
-    out = draw_site(load_site(args.site), args.out)
+    try:
+        out = draw_site(site, out)
+    except OSError as exc:
+        raise CoophaulError(f"--out: cannot write {str(out)!r} ({exc.strerror or type(exc).__name__})") from None
     print(json.dumps({"site": args.site, "png": str(out)}) if args.json else f"wrote {out}")
     return 0
 
@@ -91,6 +104,8 @@ def cmd_optimal(args: argparse.Namespace) -> int:
     from trainer.env.task import TaskConfig
     from trainer.planning.optimal import solve
 
+    if args.max_states < 1:
+        raise CoophaulError(f"--max-states: must be >= 1, got {args.max_states}")
     load_site(args.site)  # validate first: a clear error before any search
     result = solve(TaskConfig(site=args.site), max_states=args.max_states)
     if args.json:
@@ -107,6 +122,8 @@ def cmd_optimal(args: argparse.Namespace) -> int:
 def cmd_baselines(args: argparse.Namespace) -> int:
     from trainer.baselines.report import baseline_report
 
+    if args.episodes < 1:
+        raise CoophaulError(f"--episodes: must be >= 1, got {args.episodes}")
     load_site(args.site)
     report = baseline_report(args.site, random_episodes=args.episodes)
     if args.json:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from urllib.parse import urlsplit
 
 import yaml
 
@@ -19,6 +20,28 @@ def parse_overrides(pairs: list[str]) -> dict:
         key, value = pair.split("=", 1)
         out[key.strip()] = yaml.safe_load(value)
     return out
+
+
+def check_out_dir(out: Path) -> None:
+    """Refuse an ``--out`` that cannot become a directory, before anything is created."""
+    for p in (out, *out.parents):  # the first part that exists must be a directory
+        if p.exists():
+            if not p.is_dir():
+                raise CoophaulError(f"--out: {str(p)!r} is not a directory, got {str(out)!r}")
+            return
+
+
+def check_dask_address(address: str | None) -> None:
+    """Refuse a malformed ``--dask`` address before anything is created (reachability is checked on connect)."""
+    if address is None or address == "local":
+        return
+    parts = urlsplit(address)
+    try:
+        port = parts.port
+    except ValueError:
+        port = None
+    if parts.scheme != "tcp" or not parts.hostname or port is None or parts.path not in ("", "/"):
+        raise CoophaulError(f"--dask: expected tcp://HOST:PORT or 'local', got {address!r}")
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -50,6 +73,10 @@ def cmd_train(args: argparse.Namespace) -> int:
 
     if args.seeds < 1:
         raise CoophaulError(f"--seeds: must be >= 1, got {args.seeds}")
+    if args.seed_base < 0:
+        raise CoophaulError(f"--seed-base: must be >= 0, got {args.seed_base}")
+    check_out_dir(args.out)
+    check_dask_address(args.dask)
     cfg = load_config(args.config, **parse_overrides(args.set))
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
     if args.dask:
