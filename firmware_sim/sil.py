@@ -517,7 +517,8 @@ class Sil:
             "runtimes": [{"truck": i, "decisions": s.get("decisions"), "delivered": s.get("delivered"),
                           "jitter_ms": s.get("jitter_ms"), "decision_us": s.get("decision_us"),
                           "rss_mb": s.get("rss_mb"), "peak_rss_mb": s.get("peak_rss_mb"),
-                          "startup_vetoes": s.get("startup_vetoes"), "forbidden_modules": s.get("forbidden_modules"),
+                          "rss_parts_mb": s.get("rss_parts_mb"), "startup_vetoes": s.get("startup_vetoes"),
+                          "forbidden_modules": s.get("forbidden_modules"),
                           "fixes": s.get("fixes"), "send_errors": s.get("send_errors"),
                           "backlog": s.get("backlog"), "stalls": self.stalls[i]} for i, s in enumerate(sums)],
             "link_stats": {

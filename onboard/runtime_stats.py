@@ -32,6 +32,23 @@ def settle_heap() -> None:
     gc.freeze()
 
 
+def rss_parts_mb() -> dict[str, float]:
+    """This process's resident memory by kind (MB, from /proc; empty elsewhere): ``anon`` is its own heap and
+    stacks; ``file`` is pages of mapped files — mostly shared libraries, shared with every process that maps
+    them, and more of them resident the more of the library files the page cache holds (a venv installed a
+    minute ago: ~17 MB more here for the same process)."""
+    out: dict[str, float] = {}
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith(("RssAnon:", "RssFile:", "RssShmem:")):
+                    key, value = line.split()[:2]
+                    out[key[3:-1].lower()] = round(int(value) / 1024.0, 1)
+    except OSError:
+        pass
+    return out
+
+
 def rss_mb() -> tuple[float, float]:
     """(current, peak) resident set size of this process in MB, from /proc; (nan, nan) elsewhere."""
     cur = peak = float("nan")

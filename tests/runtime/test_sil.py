@@ -46,6 +46,8 @@ def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[
     for rt in result["runtimes"]:
         assert rt["forbidden_modules"] == []
         assert rt["rss_mb"] > 0  # reported; the 150 MB memory target is shown by `coophaul bench onboard`
+        parts = rt["rss_parts_mb"]  # its own memory, and shared libraries' pages
+        assert parts["anon"] > 10 and parts["file"] > 10 and abs(parts["anon"] + parts["file"] - rt["rss_mb"]) < 5
         assert rt["send_errors"] == 0
     stats = result["link_stats"]
     assert all(v["delivered"] > 100 for s in stats["runtimes"].values() for v in s.values())
