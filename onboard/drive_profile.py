@@ -27,7 +27,17 @@ from dataclasses import dataclass, replace
 from functools import cached_property
 
 from onboard.control import FollowerConfig, PathFollower, TruckGeometry
+from onboard.errors import CoophaulError
 from onboard.site import Site
+
+SPEEDUP_MIN, SPEEDUP_MAX = 0.1, 50.0  # the speed-ups a drive profile accepts
+
+
+def check_speedup(value: float, option: str = "--speedup") -> float:
+    """``value`` if it is a speed-up a drive profile accepts, else a one-line error naming ``option``."""
+    if not SPEEDUP_MIN <= value <= SPEEDUP_MAX:  # NaN fails too
+        raise CoophaulError(f"{option}: must be in {SPEEDUP_MIN:g}..{SPEEDUP_MAX:g}, got {value}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -41,8 +51,8 @@ class DriveProfile:
     """Offset to the right of the flow line in cells that hold more than one truck, in map units."""
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.speedup) and 0.1 <= self.speedup <= 50.0):
-            raise ValueError(f"speedup: must be in 0.1..50, got {self.speedup}")
+        if not (math.isfinite(self.speedup) and SPEEDUP_MIN <= self.speedup <= SPEEDUP_MAX):
+            raise ValueError(f"speedup: must be in {SPEEDUP_MIN:g}..{SPEEDUP_MAX:g}, got {self.speedup}")
 
     @cached_property
     def geometry(self) -> TruckGeometry:

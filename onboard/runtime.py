@@ -68,7 +68,7 @@ from onboard.messages import (
 from onboard.observation import LAYOUT_VERSION, TruckObservation, actor_io, site_obs_dim
 from onboard.pacing import sleep_until
 from onboard.runtime_config import RuntimeConfig, add_arguments, config_from_args
-from onboard.runtime_stats import Samples, VetoLog, forbidden_modules_loaded, rss_mb, rss_parts_mb, settle_heap
+from onboard.runtime_stats import Samples, VetoLog, forbidden_modules_loaded, memory_mb, settle_heap
 from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer, Veto
 from onboard.site import Site, load_site
 from onboard.standoff import (
@@ -749,7 +749,7 @@ class RuntimeLoop:
 
     def summary(self) -> dict[str, Any]:
         core = self.core
-        cur, peak = rss_mb()
+        mem = memory_mb()
         x, y, h, v = core.pose.pose
         return {
             "truck": core.truck,
@@ -789,9 +789,10 @@ class RuntimeLoop:
             "ticks": self.ticks,
             "jitter_ms": {**self.jitter_s.summary(1e3), "overruns": self.overruns, "spin_ms": self.config.spin_ms},
             "decision_us": core.decision_us.summary(1.0, 1),
-            "rss_mb": round(cur, 1),
-            "peak_rss_mb": round(peak, 1),
-            "rss_parts_mb": rss_parts_mb(),  # anon (its own) and file (shared libraries' pages) of rss_mb
+            "rss_mb": round(mem["rss"], 1),
+            "peak_rss_mb": round(mem["peak"], 1),
+            # anon (its own) and file (shared libraries' pages) of rss_mb
+            "rss_parts_mb": {k: round(mem[k], 1) for k in ("anon", "file", "shmem") if k in mem},
             "send_errors": self.send_errors,
             "relayed_estops": self.relayed_estops,
             "backlog": {"backdated": self.backdated, "max_backdate_ms": round(self.max_backdate_s * 1e3, 1)},

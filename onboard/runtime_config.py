@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from onboard.drive_profile import check_speedup
 from onboard.errors import CoophaulError
 
 LINK_NAMES = ("can", "mavlink")
@@ -109,8 +110,7 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
     if not 0.0 <= args.spin_ms <= 1e3 / args.control_hz:
         raise CoophaulError(f"--spin-ms: must be in 0..{1e3 / args.control_hz:g} (one control period), "
                             f"got {args.spin_ms}")
-    if not 0.1 <= args.speedup <= 50.0:
-        raise CoophaulError(f"--speedup: must be in 0.1..50, got {args.speedup}")
+    check_speedup(args.speedup)
     if args.link == "can" and args.can_interface != "virtual" and not args.can_channel:
         raise CoophaulError(f"--can-channel: required with --can-interface {args.can_interface}")
     if args.max_seconds is not None and not (math.isfinite(args.max_seconds) and args.max_seconds > 0):

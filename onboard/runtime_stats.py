@@ -7,6 +7,7 @@ the tests read one summary format (:meth:`RuntimeStats.as_dict`).
 from __future__ import annotations
 
 import gc
+import math
 import sys
 from collections import deque
 from collections.abc import Iterable
@@ -32,36 +33,26 @@ def settle_heap() -> None:
     gc.freeze()
 
 
-def rss_parts_mb() -> dict[str, float]:
-    """This process's resident memory by kind (MB, from /proc; empty elsewhere): ``anon`` is its own heap and
-    stacks; ``file`` is pages of mapped files — mostly shared libraries, shared with every process that maps
-    them, and more of them resident the more of the library files the page cache holds (a venv installed a
-    minute ago: ~17 MB more here for the same process)."""
-    out: dict[str, float] = {}
+_STATUS_MB = {"VmRSS:": "rss", "VmHWM:": "peak", "RssAnon:": "anon", "RssFile:": "file", "RssShmem:": "shmem"}
+
+
+def memory_mb() -> dict[str, float]:
+    """This process's memory from one read of /proc (MB): ``rss`` and its ``peak``, and the resident set by kind —
+    ``anon``, its own heap and stacks; ``file``, pages of mapped files, mostly shared libraries, shared with every
+    process that maps them and more of them resident the more of the library files the page cache holds (a venv
+    installed a minute ago: ~17 MB more here for the same process); ``shmem``. ``rss`` and ``peak`` are nan, and
+    the kinds absent, where /proc is not."""
+    out = {"rss": math.nan, "peak": math.nan}
     try:
         with open("/proc/self/status") as f:
             for line in f:
-                if line.startswith(("RssAnon:", "RssFile:", "RssShmem:")):
-                    key, value = line.split()[:2]
-                    out[key[3:-1].lower()] = round(int(value) / 1024.0, 1)
+                key, _, rest = line.partition("\t")
+                name = _STATUS_MB.get(key)
+                if name is not None:
+                    out[name] = int(rest.split()[0]) / 1024.0
     except OSError:
         pass
     return out
-
-
-def rss_mb() -> tuple[float, float]:
-    """(current, peak) resident set size of this process in MB, from /proc; (nan, nan) elsewhere."""
-    cur = peak = float("nan")
-    try:
-        with open("/proc/self/status") as f:
-            for line in f:
-                if line.startswith("VmRSS:"):
-                    cur = int(line.split()[1]) / 1024.0
-                elif line.startswith("VmHWM:"):
-                    peak = int(line.split()[1]) / 1024.0
-    except OSError:
-        pass
-    return cur, peak
 
 
 class Samples:

@@ -310,13 +310,16 @@ class SafetyLayer:
             if toward <= 0.0:
                 continue
             theirs = max(0.0, -(p.vx_mps * rx + p.vy_mps * ry) / d)
-            gap = (d - c.separation_sigma_k * math.hypot(own.position_sigma_m, p.position_sigma_m)
-                   - c.min_separation_m - theirs * c.reaction_s)
+            gap = d - self._margin_m(own, p) - c.min_separation_m - theirs * c.reaction_s
             if gap <= 0.0:
                 return 0.0
             closing = b * (math.sqrt(t * t + 2.0 * gap / b) - t)  # v t + v^2 / 2b = gap
             cap = min(cap, closing / toward)
         return cap
+
+    def _margin_m(self, own: OwnState, peer: PeerEstimate) -> float:
+        """What the separation is judged short by for our two position uncertainties (k sigma)."""
+        return self.config.separation_sigma_k * math.hypot(own.position_sigma_m, peer.position_sigma_m)
 
     def _in_slow_zone(self, own: OwnState, fresh: Sequence[PeerEstimate]) -> bool:
         zone = self.config.slow_zone_m
@@ -328,7 +331,7 @@ class SafetyLayer:
         c = self.config
         rx, ry = own.x_m - peer.x_m, own.y_m - peer.y_m
         d = math.hypot(rx, ry)
-        margin = c.separation_sigma_k * math.hypot(own.position_sigma_m, peer.position_sigma_m)
+        margin = self._margin_m(own, peer)
         ch, sh = math.cos(own.heading_rad), math.sin(own.heading_rad)
         if d > 0.0:
             ux, uy = rx / d, ry / d  # from the peer towards us

@@ -12,8 +12,19 @@ import importlib
 import importlib.util
 import os
 import sys
+from pathlib import Path
 
 from onboard.errors import CoophaulError
+
+
+def check_dir_path(path: str | os.PathLike, option: str) -> None:
+    """Refuse a ``path`` given as ``option`` that cannot become a directory — the first part of it that exists
+    is not one — before anything is created."""
+    for p in (Path(path), *Path(path).parents):
+        if p.exists():
+            if not p.is_dir():
+                raise CoophaulError(f"{option}: {str(p)!r} is not a directory, got {str(path)!r}")
+            return
 
 # modules in tools.commands, in --help order; a command whose module is not installed is not offered
 COMMANDS = ("train", "evaluate", "reproduce", "export", "keys", "site", "sim", "onboard", "flash", "monitor", "bench")

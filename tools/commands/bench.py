@@ -7,6 +7,7 @@ import json
 import math
 from pathlib import Path
 
+from onboard.drive_profile import check_speedup
 from onboard.errors import CoophaulError
 
 SUITES = ("env", "train", "onboard", "sim")
@@ -55,8 +56,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise CoophaulError(f"--decisions: must be >= 1, got {args.decisions}")
     if args.paced < 0:
         raise CoophaulError(f"--paced: must be >= 0, got {args.paced}")
-    if not 0.1 <= args.speedup <= 50.0:
-        raise CoophaulError(f"--speedup: must be in 0.1..50, got {args.speedup}")
+    check_speedup(args.speedup)
     from rich.console import Console
 
     console = Console(stderr=True)

@@ -28,6 +28,7 @@ from onboard.bundle import install_bundle, load_public_key, verify_bundle
 from onboard.errors import CoophaulError
 from onboard.observation import actor_io
 from onboard.site import load_site
+from tools.cli import check_dir_path
 
 SSH_TIMEOUT_S = 300  # one ssh/scp step; a bundle is a few hundred KB
 CONNECT_S = 30
@@ -119,11 +120,7 @@ def _check_target(args: argparse.Namespace) -> SshTarget | None:
                                          ("--ssh-option", bool(args.ssh_option))) if given]
     if ssh_only:
         raise FlashError(f"{ssh_only[0]}: only for an ssh://host/path target, got local directory {target!r}")
-    for p in (Path(target), *Path(target).parents):  # the first part that exists must be a directory
-        if p.exists():
-            if not p.is_dir():
-                raise FlashError(f"--target: {str(p)!r} is not a directory, got {target!r}")
-            break
+    check_dir_path(target, "--target")
     return None
 
 

@@ -6,7 +6,8 @@ import argparse
 import json
 from pathlib import Path
 
-from tools.commands.train import check_dask_address, check_out_dir, parse_overrides
+from tools.cli import check_dir_path
+from tools.commands.train import check_dask_address, parse_overrides
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -41,7 +42,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
         if bad:
             raise CoophaulError(f"--only {bad[0]}: unknown setup (have: {', '.join(known)})")
         setups = tuple(known[n] for n in args.only)
-    check_out_dir(args.out)
+    check_dir_path(args.out, "--out")
     check_dask_address(args.dask)
     overrides = parse_overrides(args.set)
     from trainer.config import load_config

@@ -7,8 +7,13 @@ import json
 import signal
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from onboard.site import Site
 
 TIMEOUT_STEPS = 540  # the default --timeout, in decision steps (a finished test task takes 70-150 of them)
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
@@ -54,12 +59,11 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_sim)
 
 
-def checked_options(args: argparse.Namespace) -> float:
+def checked_options(args: argparse.Namespace, site: Site) -> float:
     """Validate the options both modes share, in one line each, before anything starts; returns the timeout (s),
-    defaulted by decision steps."""
-    from onboard.drive_profile import DriveProfile
+    defaulted by decision steps on ``site``."""
+    from onboard.drive_profile import DriveProfile, check_speedup
     from onboard.errors import CoophaulError
-    from onboard.site import load_site
 
     if not 0.0 <= args.fix_dropout <= 1.0:
         raise CoophaulError(f"--fix-dropout: must be a probability in [0, 1], got {args.fix_dropout:g}")
@@ -74,10 +78,9 @@ def checked_options(args: argparse.Namespace) -> float:
             if given:
                 raise CoophaulError(f"{name}: not with --lockstep (one process: no links, no files to keep, "
                                     "only the runtimes stall)")
-    if not 0.1 <= args.speedup <= 50.0:  # NaN fails too
-        raise CoophaulError(f"--speedup: must be in 0.1..50, got {args.speedup:g}")
+    check_speedup(args.speedup)
     if args.timeout is None:
-        return TIMEOUT_STEPS * DriveProfile(load_site(args.site), speedup=args.speedup).step_s
+        return TIMEOUT_STEPS * DriveProfile(site, speedup=args.speedup).step_s
     if not args.timeout > 0.0:
         raise CoophaulError(f"--timeout: must be > 0 s, got {args.timeout:g}")
     return float(args.timeout)
@@ -98,7 +101,7 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
     if args.pub is None:
         raise CoophaulError("--lockstep: needs --pub, the bundle's signing.pub (its actors are verified as on a truck)")
     site = load_site(args.site)
-    timeout_s = checked_options(args)
+    timeout_s = checked_options(args, site)
     actors = bundle_actors(args.bundle, site, args.pub, args.trucks)
 
     def say(r: LockstepResult) -> None:
@@ -118,11 +121,12 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.lockstep is not None:
         return cmd_lockstep(args)
     from firmware_sim.sil import SilConfig, run_sil
+    from onboard.site import load_site
 
     for sig in (signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, _interrupt)
 
-    timeout_s = checked_options(args)
+    timeout_s = checked_options(args, load_site(args.site))
     config = SilConfig(bundle=args.bundle, site=args.site, link=args.link, trucks=args.trucks, pub=args.pub,
                        timeout_s=timeout_s, speedup=args.speedup, port_offset=args.port_offset,
                        fix_dropout=args.fix_dropout, workdir=args.keep, stall_ms=args.stall_ms,

@@ -10,6 +10,7 @@ from urllib.parse import urlsplit
 import yaml
 
 from onboard.errors import CoophaulError
+from tools.cli import check_dir_path
 
 
 def parse_overrides(pairs: list[str]) -> dict:
@@ -20,15 +21,6 @@ def parse_overrides(pairs: list[str]) -> dict:
         key, value = pair.split("=", 1)
         out[key.strip()] = yaml.safe_load(value)
     return out
-
-
-def check_out_dir(out: Path) -> None:
-    """Refuse an ``--out`` that cannot become a directory, before anything is created."""
-    for p in (out, *out.parents):  # the first part that exists must be a directory
-        if p.exists():
-            if not p.is_dir():
-                raise CoophaulError(f"--out: {str(p)!r} is not a directory, got {str(out)!r}")
-            return
 
 
 def check_dask_address(address: str | None) -> None:
@@ -75,7 +67,7 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CoophaulError(f"--seeds: must be >= 1, got {args.seeds}")
     if args.seed_base < 0:
         raise CoophaulError(f"--seed-base: must be >= 0, got {args.seed_base}")
-    check_out_dir(args.out)
+    check_dir_path(args.out, "--out")
     check_dask_address(args.dask)
     cfg = load_config(args.config, **parse_overrides(args.set))
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
