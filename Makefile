@@ -4,6 +4,10 @@
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.coophaul-installed
+# what a truck gets: the runtime alone (its extra, no torch), reinstalled when the runtime's files change
+ONBOARD_VENV ?= .venv-onboard
+ONBOARD_STAMP := $(ONBOARD_VENV)/.coophaul-installed
+ONBOARD_FILES := pyproject.toml $(shell find onboard -type f \( -name '*.py' -o -name '*.yaml' -o -name '*.dbc' \))
 OUT ?= out
 export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 
@@ -12,6 +16,10 @@ export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
 $(STAMP): pyproject.toml tools/setup.sh
 	bash tools/setup.sh $(VENV)
 	touch $(STAMP)
+
+$(ONBOARD_STAMP): $(ONBOARD_FILES) tools/setup.sh
+	bash tools/setup.sh --onboard $(ONBOARD_VENV)
+	touch $(ONBOARD_STAMP)
 
 setup: $(STAMP)
 
@@ -33,8 +41,9 @@ demo: $(STAMP)
 lint: $(STAMP)
 	$(BIN)/ruff check .
 
-test: $(STAMP) lint
-	$(BIN)/python -m pytest -q
+# the onboard-only install runs the runtime too (tests/runtime/test_isolation.py)
+test: $(STAMP) $(ONBOARD_STAMP) lint
+	COOPHAUL_ONBOARD_PYTHON=$(abspath $(ONBOARD_VENV))/bin/python $(BIN)/python -m pytest -q
 
 bench: $(STAMP)
 	$(BIN)/coophaul bench env

@@ -1,11 +1,20 @@
 #!/usr/bin/env bash
 # Set up a virtual environment with everything coophaul needs (idempotent).
-#   tools/setup.sh [VENV_DIR]       default: .venv
+#   tools/setup.sh [VENV_DIR]                 default: .venv
+#   tools/setup.sh --onboard [VENV_DIR]       default: .venv-onboard: what a truck gets, the runtime alone
+#                                             (pip install ".[onboard]", not editable, no torch)
 # torch is pinned to 2.13.0 (the CPU build); installing it first keeps pip from
 # resolving a newer, multi-GB CUDA build for any package that asks for torch.
 set -euo pipefail
-venv="${1:-.venv}"
 cd "$(dirname "$0")/.."
+if [ "${1:-}" = "--onboard" ]; then
+  venv="${2:-.venv-onboard}"
+  [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+  "$venv/bin/python" -m pip install --quiet ".[onboard]"  # a local directory is reinstalled every time
+  echo "coophaul: onboard-only environment ready in $venv"
+  exit 0
+fi
+venv="${1:-.venv}"
 if [ ! -x "$venv/bin/python" ]; then
   python3 -m venv "$venv"
 fi

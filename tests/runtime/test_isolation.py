@@ -21,7 +21,7 @@ from onboard.bundle import install_bundle
 from onboard.runtime_stats import FORBIDDEN_PACKAGES
 from onboard.site import load_site
 
-from .conftest import REPO, run_python
+from .conftest import run_python
 
 # Makes every import of a forbidden package raise, then runs the runtime's main with the given argv.
 BLOCKED_MAIN = """
@@ -126,8 +126,9 @@ def test_the_runtime_runs_in_an_onboard_only_install(root: Path, tmp_path: Path,
                            "--summary", str(summary)], capture_output=True, text=True, env=env, cwd="/", timeout=60)
     assert proc.returncode == 0, proc.stderr
     assert json.loads(summary.read_text())["ticks"] > 20
-    assert str(REPO) not in subprocess.run([python, "-c", "import onboard; print(onboard.__file__)"],
-                                           capture_output=True, text=True, env=env, cwd="/").stdout
+    where = subprocess.run([python, "-c", "import onboard; print(onboard.__file__)"],
+                           capture_output=True, text=True, env=env, cwd="/").stdout.strip()
+    assert Path(where).parent.parent.name == "site-packages"  # the installed copy, not this checkout's
 
 
 def test_python_m_onboard_runtime_help_explains_itself() -> None:
