@@ -98,6 +98,11 @@ class SilConfig:
     monitor: bool = False
     """Open a ground-station link of the SIL's own (needed for :meth:`Sil.estop`). Off by default: decoding
     every frame of the bus costs the SIL a sixth of a core that the trucks' real-time loops can use."""
+    ros_monitor: bool = False
+    """Also run the ROS 2 monitor (``coophaul monitor``, :mod:`tools.monitor`) as a process of its own on its own
+    link: one more slcan hub port, or the ground-station port (then without the SIL's own ``monitor``)."""
+    ros_record: Path | None = None
+    """With ``ros_monitor``: the MCAP file it records into."""
 
 
 def resign_copy(bundle: Path, dest: Path, keydir: Path) -> Path:
@@ -157,6 +162,11 @@ class Sil:
             raise SilError(f"--link: must be can or mavlink, got {config.link!r}")
         if not config.bundle.is_dir():
             raise SilError(f"--bundle: {config.bundle}: no such bundle directory")
+        if config.ros_monitor and config.monitor and config.link == "mavlink":
+            raise SilError("ros_monitor: over MAVLink it takes the ground-station port, which the SIL's own monitor "
+                           "would take too; run one of them")
+        if config.ros_record is not None and not config.ros_monitor:
+            raise SilError("--record: needs --ros (the ROS 2 monitor records it)")
         self.n = n
         self._own_dir = config.workdir is None
         self.dir = Path(tempfile.mkdtemp(prefix="coophaul-sil-")) if config.workdir is None else config.workdir
@@ -172,6 +182,8 @@ class Sil:
         self.world_final: dict[str, Any] = {}
         self.peer_states: dict[int, TruckState] = {}
         self.monitor: Link | None = None
+        self.ros_monitor: subprocess.Popen[bytes] | None = None
+        self.ros_summary: dict[str, Any] | None = None  # what the ROS 2 monitor printed when it stopped
         self._monitor_out: queue.Queue[EStop] = queue.Queue()
         self._threads: list[threading.Thread] = []
         self._stopping = threading.Event()
@@ -216,11 +228,12 @@ class Sil:
         runtime_args: list[list[str]] = []
         monitor_channel: str | None = None
         if cfg.link == "can":
-            ports = self._start_hub(2 * n + (1 if cfg.monitor else 0))
+            ports = self._start_hub(2 * n + (1 if cfg.monitor else 0) + (1 if cfg.ros_monitor else 0))
             world_args += ["--can-channels", ",".join(ports[:n])]
             runtime_args = [["--link", "can", "--can-interface", "slcan", "--can-channel", ports[n + i]]
                             for i in range(n)]
             monitor_channel = ports[2 * n] if cfg.monitor else None
+            ros_link = ["--link", "can", "--can-interface", "slcan", "--can-channel", ports[-1]]
         else:
             from onboard.links.mavlink_keys import generate_key, save_key
 
@@ -231,6 +244,7 @@ class Sil:
             world_args += ["--key", str(key), "--port-offset", str(self.port_offset)]
             runtime_args = [["--link", "mavlink", "--key", str(key), "--port-offset", str(self.port_offset)]
                             for _ in range(n)]
+            ros_link = runtime_args[0]
         self.say(f"starting the world and {n} truck runtimes over {cfg.link} (speed-up {cfg.speedup:g})")
         self.world = self._spawn(world_args, "world", pipe_stdout=True)
         self._thread(self._read_world, "sil-world")
@@ -242,6 +256,11 @@ class Sil:
         if cfg.monitor:
             self.monitor = self._open_monitor(monitor_channel)
             self._thread(self._run_monitor, "sil-monitor")
+        if cfg.ros_monitor:
+            record = [] if cfg.ros_record is None else ["--record", str(Path(cfg.ros_record).absolute())]
+            self.ros_monitor = self._spawn([sys.executable, "-m", "tools", "monitor", "--site", cfg.site, "--trucks",
+                                            str(n), "--exit-with-parent", "--json", *ros_link, *record], "ros_monitor",
+                                           pipe_stdout=True)
         if cfg.stall_ms > 0.0:
             self._thread(self._run_stalls, "sil-stalls")
         if not self.world_ready.wait(START_TIMEOUT_S):
@@ -427,7 +446,18 @@ class Sil:
     # ------------------------------------------------------------------ shut-down
 
     def stop(self) -> None:
-        """SIGTERM every runtime (they brake, disarm, write their summaries), then the world, then the hub."""
+        """SIGTERM the ROS 2 monitor (it ends its MCAP file and prints its summary), every runtime (they brake,
+        disarm, write their summaries), then the world, then the hub."""
+        mon = self.ros_monitor
+        if mon is not None and mon.poll() is None:
+            mon.send_signal(signal.SIGTERM)
+            try:
+                out, _ = mon.communicate(timeout=STOP_TIMEOUT_S)
+                lines = out.decode(errors="replace").strip().splitlines()
+                self.ros_summary = json.loads(lines[-1]) if lines else None
+            except (subprocess.TimeoutExpired, ValueError):
+                mon.kill()
+                mon.wait(5)
         procs = [p for p in self.runtimes if p is not None]
         for p in procs:
             if p.poll() is None:
@@ -453,7 +483,7 @@ class Sil:
     def close(self) -> None:
         """Make sure nothing is left running; remove the temporary directory."""
         self._stopping.set()
-        for p in [*self.runtimes, self.world, self.hub]:
+        for p in [self.ros_monitor, *self.runtimes, self.world, self.hub]:  # the monitor first: its MCAP ends whole
             if p is not None and p.poll() is None:
                 with contextlib.suppress(OSError):
                     p.terminate()
@@ -468,7 +498,7 @@ class Sil:
             with contextlib.suppress(CoophaulError, OSError):
                 self.monitor.close()
             self.monitor = None
-        for p in [self.hub, self.world]:
+        for p in [self.hub, self.world, self.ros_monitor]:
             if p is not None and p.stdout is not None:
                 p.stdout.close()
         for f in self._logs:
@@ -514,6 +544,7 @@ class Sil:
                        "target": self.config.stall_target} if self.config.stall_ms > 0.0 else None,
             "bundle_id": self.bundle_id,
             "signature": self.signature,
+            "ros_monitor": self.ros_summary if self.config.ros_monitor else None,
             "runtimes": [{"truck": i, "decisions": s.get("decisions"), "delivered": s.get("delivered"),
                           "jitter_ms": s.get("jitter_ms"), "decision_us": s.get("decision_us"),
                           "rss_mb": s.get("rss_mb"), "peak_rss_mb": s.get("peak_rss_mb"),

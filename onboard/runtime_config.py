@@ -102,6 +102,29 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="stop (brake and disarm) when the starting process exits (used by coophaul sim)")
 
 
+def check_out_file(path: Path, option: str) -> Path:
+    """``path`` if a file can be written there (not a directory, its directory exists), else a one-line error."""
+    if path.is_dir():
+        raise CoophaulError(f"{option}: is a directory, got {str(path)!r}")
+    if not path.absolute().parent.is_dir():
+        raise CoophaulError(f"{option}: no such directory {str(path.parent)!r}, got {str(path)!r}")
+    return path
+
+
+def check_port_offset(offset: int, option: str = "--port-offset") -> int:
+    """``offset`` if it keeps every MAVLink port of the plan (any truck id) in 1..65535, else a one-line error."""
+    # the port plan is only imported where it is used (it loads the MAVLink dialect)
+    from onboard.links.mavlink_link import MavlinkPorts
+    from onboard.links.mavlink_mapping import MAX_TRUCK
+
+    plan = MavlinkPorts()
+    lo = 1 - min(plan.gcs, plan.firmware(0), plan.peer(0))
+    hi = 65535 - max(plan.gcs, plan.firmware(MAX_TRUCK), plan.peer(MAX_TRUCK))
+    if not lo <= offset <= hi:
+        raise CoophaulError(f"{option}: must be in {lo}..{hi} (every MAVLink port in 1..65535), got {offset}")
+    return offset
+
+
 def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
     if args.truck < 0:
         raise CoophaulError(f"--truck: must be >= 0, got {args.truck}")
@@ -115,21 +138,10 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
         raise CoophaulError(f"--can-channel: required with --can-interface {args.can_interface}")
     if args.max_seconds is not None and not (math.isfinite(args.max_seconds) and args.max_seconds > 0):
         raise CoophaulError(f"--max-seconds: must be a finite number > 0, got {args.max_seconds}")
-    if args.link == "mavlink":  # the port plan is only imported where it is used (it loads the MAVLink dialect)
-        from onboard.links.mavlink_link import MavlinkPorts
-        from onboard.links.mavlink_mapping import MAX_TRUCK
-
-        plan = MavlinkPorts()
-        lo = 1 - min(plan.gcs, plan.firmware(0), plan.peer(0))
-        hi = 65535 - max(plan.gcs, plan.firmware(MAX_TRUCK), plan.peer(MAX_TRUCK))
-        if not lo <= args.port_offset <= hi:
-            raise CoophaulError(f"--port-offset: must be in {lo}..{hi} (every MAVLink port in 1..65535), "
-                                f"got {args.port_offset}")
+    if args.link == "mavlink":
+        check_port_offset(args.port_offset)
     if args.summary is not None:
-        if args.summary.is_dir():
-            raise CoophaulError(f"--summary: is a directory, got {str(args.summary)!r}")
-        if not args.summary.absolute().parent.is_dir():
-            raise CoophaulError(f"--summary: no such directory {str(args.summary.parent)!r}, got {str(args.summary)!r}")
+        check_out_file(args.summary, "--summary")
     return RuntimeConfig(
         root=args.root,
         truck=args.truck,

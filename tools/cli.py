@@ -26,8 +26,31 @@ def check_dir_path(path: str | os.PathLike, option: str) -> None:
                 raise CoophaulError(f"{option}: {str(p)!r} is not a directory, got {str(path)!r}")
             return
 
-# modules in tools.commands, in --help order; a command whose module is not installed is not offered
+# modules in tools.commands, in --help order; a command whose module is not installed is not offered, and one
+# whose packages are not (an onboard-only install on a truck has no torch, pydantic or rclpy) says so when run
 COMMANDS = ("train", "evaluate", "reproduce", "export", "keys", "site", "sim", "onboard", "flash", "monitor", "bench")
+# the extra that brings a command's packages (the rest need the train extra's)
+EXTRAS = {"monitor": "ros", "keys": "onboard", "onboard": "onboard", "flash": "onboard"}
+
+
+def _unavailable(sub: argparse._SubParsersAction, name: str, missing: str | None) -> None:
+    """A stand-in for a command this install cannot run: listed, and refused in one line when run."""
+    extra = EXTRAS.get(name, "train")
+    p = sub.add_parser(name, help=f"(not in this install: needs {missing}, from the {extra} extra)", add_help=False)
+
+    def refuse(_args: argparse.Namespace) -> int:
+        raise _missing(missing, name)
+
+    p.set_defaults(func=refuse, unavailable=True)
+
+
+def _missing(module: str | None, command: str) -> CoophaulError:
+    extra = EXTRAS.get(command, "train")
+    return CoophaulError(f"needs the package {module!r}, which this install lacks: pip install "
+                         f"'coophaul[{extra}]' (an onboard-only install runs `onboard`, `flash` and `keys`)")
+
+
+OUR_PACKAGES = ("onboard", "trainer", "firmware_sim", "tools", "tests")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -38,17 +61,28 @@ def build_parser() -> argparse.ArgumentParser:
     )
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
-        if importlib.util.find_spec(f"tools.commands.{name}") is not None:
+        if importlib.util.find_spec(f"tools.commands.{name}") is None:
+            continue
+        try:
             importlib.import_module(f"tools.commands.{name}").register(sub)
+        except ModuleNotFoundError as exc:
+            _unavailable(sub, name, exc.name)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     parser = build_parser()
-    args = parser.parse_args(argv)
+    args, unknown = parser.parse_known_args(argv)
+    if unknown and not getattr(args, "unavailable", False):
+        parser.parse_args(argv)  # argparse's own one-line error for what it does not know
     try:
-        return int(args.func(args) or 0)
+        try:
+            return int(args.func(args) or 0)
+        except ModuleNotFoundError as exc:  # a package of an extra this install lacks (not one of ours)
+            if exc.name is None or exc.name.split(".")[0] in OUR_PACKAGES:
+                raise
+            raise _missing(exc.name, args.command) from None
     except CoophaulError as exc:
         print(f"coophaul {args.command}: error: {exc}", file=sys.stderr)
         return 2

@@ -10,6 +10,7 @@ cd "$(dirname "$0")/.."
 if [ "${1:-}" = "--onboard" ]; then
   venv="${2:-.venv-onboard}"
   [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+  rm -rf build  # setuptools' scratch: a file deleted from the tree would otherwise still be installed
   "$venv/bin/python" -m pip install --quiet ".[onboard]"  # a local directory is reinstalled every time
   echo "coophaul: onboard-only environment ready in $venv"
   exit 0
@@ -20,5 +21,5 @@ if [ ! -x "$venv/bin/python" ]; then
 fi
 "$venv/bin/python" -m pip install --quiet --upgrade pip
 "$venv/bin/python" -m pip install --quiet "torch==2.13.0"
-"$venv/bin/python" -m pip install --quiet -e ".[dev,dask]"
+"$venv/bin/python" -m pip install --quiet -e ".[dev,dask,ros]"
 echo "coophaul: environment ready in $venv"

@@ -20,7 +20,7 @@ def greedy_bundle(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path,
     return make_bundle(tmp_path_factory.mktemp("greedy"))
 
 
-def run_python(args: list[str], timeout: float = 60.0) -> subprocess.CompletedProcess[str]:
-    """``python ARGS`` from the repository root, output captured as text."""
+def run_python(args: list[str], timeout: float = 60.0, cwd: Path = REPO) -> subprocess.CompletedProcess[str]:
+    """``python ARGS`` from the repository root (or ``cwd``), output captured as text."""
     env = {**os.environ, "PYTHONPATH": str(REPO)}
-    return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=timeout, cwd=REPO, env=env)
+    return subprocess.run([sys.executable, *args], capture_output=True, text=True, timeout=timeout, cwd=cwd, env=env)

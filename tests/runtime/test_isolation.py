@@ -129,6 +129,14 @@ def test_the_runtime_runs_in_an_onboard_only_install(root: Path, tmp_path: Path,
     where = subprocess.run([python, "-c", "import onboard; print(onboard.__file__)"],
                            capture_output=True, text=True, env=env, cwd="/").stdout.strip()
     assert Path(where).parent.parent.name == "site-packages"  # the installed copy, not this checkout's
+    # the `coophaul` command there lists every command, and one that needs a missing extra says which in one line
+    coophaul = str(Path(python).with_name("coophaul"))
+    listed = subprocess.run([coophaul, "--help"], capture_output=True, text=True, env=env, cwd="/")
+    assert listed.returncode == 0 and "onboard" in listed.stdout and "not in this install" in listed.stdout
+    train = subprocess.run([coophaul, "train", "--config", "maximum-fee0"], capture_output=True, text=True, env=env,
+                           cwd="/")
+    assert train.returncode == 2 and "pip install 'coophaul[train]'" in train.stderr
+    assert len(train.stderr.strip().splitlines()) == 1, train.stderr
 
 
 def test_python_m_onboard_runtime_help_explains_itself() -> None:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import importlib.util
 import json
 import signal
 import sys
@@ -49,6 +50,10 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--stall-target", choices=("runtimes", "world", "all"), default="runtimes",
                    help="what --stall-ms stops: a truck runtime, the world process, or either (default runtimes)")
     p.add_argument("--keep", type=Path, metavar="DIR", help="keep roots, logs and summaries in DIR")
+    p.add_argument("--ros", action="store_true",
+                   help="also run the ROS 2 monitor (coophaul monitor) on a link of its own: watch the fleet in "
+                   "RViz or Foxglove while it runs (needs the ros extra)")
+    p.add_argument("--record", type=Path, metavar="FILE.mcap", help="with --ros: the MCAP file it records into")
     p.add_argument("--lockstep", type=int, metavar="SEEDS",
                    help="instead of processes and links, run the fleet in one process on a simulated clock "
                    "(firmware_sim.lockstep: deterministic, ~100x real time) for SEEDS sensor-noise seeds from "
@@ -74,10 +79,21 @@ def checked_options(args: argparse.Namespace, site: Site) -> float:
                             f"{args.stall_ms:g} ms (the shortest gap is half of it)")
     if args.lockstep is not None:
         for given, name in ((args.keep is not None, "--keep"), (args.port_offset is not None, "--port-offset"),
+                            (args.ros, "--ros"), (args.record is not None, "--record"),
                             (args.stall_target != "runtimes", f"--stall-target {args.stall_target}")):
             if given:
                 raise CoophaulError(f"{name}: not with --lockstep (one process: no links, no files to keep, "
                                     "only the runtimes stall)")
+    if args.record is not None:
+        if not args.ros:
+            raise CoophaulError("--record: needs --ros (the ROS 2 monitor records the MCAP file)")
+        from onboard.runtime_config import check_out_file
+
+        check_out_file(args.record, "--record")
+    if args.ros and importlib.util.find_spec("rclpy") is None:
+        from tools.commands.monitor import ROS_MISSING
+
+        raise CoophaulError(f"--ros: {ROS_MISSING}")
     check_speedup(args.speedup)
     if args.timeout is None:
         return TIMEOUT_STEPS * DriveProfile(site, speedup=args.speedup).step_s
@@ -130,7 +146,8 @@ def cmd_sim(args: argparse.Namespace) -> int:
     config = SilConfig(bundle=args.bundle, site=args.site, link=args.link, trucks=args.trucks, pub=args.pub,
                        timeout_s=timeout_s, speedup=args.speedup, port_offset=args.port_offset,
                        fix_dropout=args.fix_dropout, workdir=args.keep, stall_ms=args.stall_ms,
-                       stall_every_s=args.stall_every, stall_target=args.stall_target)
+                       stall_every_s=args.stall_every, stall_target=args.stall_target, ros_monitor=args.ros,
+                       ros_record=args.record)
     result = run_sil(config, progress=lambda msg: print(f"coophaul sim: {msg}", file=sys.stderr, flush=True))
     if args.json:
         print(json.dumps(result))

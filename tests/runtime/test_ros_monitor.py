@@ -1,0 +1,201 @@
+"""The ROS 2 monitor: the fleet as DESIGN.md's topics, seen by another ROS 2 process, and recorded as MCAP.
+
+The feature test runs the SIL (real runtime processes over each wire) with ``coophaul monitor`` as a process of
+its own on a link of its own, and a listener node in a third process (:mod:`tests.runtime.ros_listener`, as
+RViz or Foxglove would be); it checks what the listener heard against the world's ground truth and the MCAP
+file against what the monitor published. The others drive the monitor's node from a real python-can bus in
+this process: a truck that falls silent turns STALE.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import pytest
+import rclpy
+from mcap.reader import make_reader
+from mcap_ros2.decoder import DecoderFactory
+from rclpy.signals import SignalHandlerOptions
+
+from firmware_sim.sil import Sil, SilConfig
+from onboard.actions import action_names
+from onboard.links.base import Role
+from onboard.links.can_link import CanLink
+from onboard.messages import TruckState, stale_after_s
+from onboard.site import load_site
+from tools.monitor import ros_convert as rc
+from tools.monitor.mcap_record import McapRecorder, msg_definition
+from tools.monitor.node import FleetMonitor
+
+from .conftest import REPO, run_python
+
+LISTENER = Path(__file__).with_name("ros_listener.py")
+
+
+def _say(msg: str) -> None:
+    print(f"sil: {msg}", file=sys.stderr, flush=True)
+
+
+def _recorded(path: Path) -> dict[str, list[Any]]:
+    out: dict[str, list[Any]] = {}
+    with path.open("rb") as f:
+        for _, channel, _, msg in make_reader(f, decoder_factories=[DecoderFactory()]).iter_decoded_messages():
+            out.setdefault(channel.topic, []).append(msg)
+    return out
+
+
+@pytest.mark.parametrize("link", ["can", "mavlink"])
+def test_the_monitor_shows_the_fleet_to_another_ros_node_and_records_it(greedy_bundle: tuple[Path, Path, Path],
+                                                                         link: str, tmp_path: Path) -> None:
+    bundle, _, pub = greedy_bundle
+    site = load_site("default")
+    listener = subprocess.Popen([sys.executable, str(LISTENER), str(site.n_trucks)], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True, cwd=REPO, env=dict(os.environ))
+    try:
+        assert listener.stderr is not None and "listening" in listener.stderr.readline()
+        mcap = tmp_path / "fleet.mcap"
+        config = SilConfig(bundle, link=link, pub=pub, timeout_s=150.0, speedup=6.0, workdir=tmp_path / "sil",
+                           ros_monitor=True, ros_record=mcap)
+        with Sil(config, _say) as sil:
+            result = sil.run()
+            final = {t["truck"]: t for t in (sil.world_final or sil.world_status).get("trucks", [])}
+        time.sleep(1.0)  # the last messages in flight
+    finally:
+        listener.send_signal(signal.SIGTERM)
+        out, err = listener.communicate(timeout=30)
+    heard = json.loads(out.strip().splitlines()[-1])
+    _say(f"{link}: finished {result['finished']}, monitor {result['ros_monitor']}, listener "
+         f"{ {k: heard[k] for k in ('diagnostics', 'markers', 'levels')} }")
+    assert result["finished"]
+    mon = result["ros_monitor"]
+    assert mon is not None and mon["trucks_heard"] == [0, 1], err
+    names = set(action_names(site))
+    for t in range(site.n_trucks):
+        assert mon["published"][f"/truck_{t}/odom"] >= 100  # about 10 states a second for half a minute
+        odom = heard["odom"][str(t)]
+        assert odom["n"] >= 50 and odom["frame"] == "map" and odom["child"] == f"truck_{t}/base_link"
+        # where the other process last saw the truck is where the world left it (both stand at the end)
+        assert math.hypot(odom["x"] - final[t]["x_m"], odom["y"] - final[t]["y_m"]) < 0.3, (odom, final[t])
+        acts = heard["actions"][str(t)]
+        assert set(acts) <= names and len(set(acts)) >= 2
+        assert heard["levels"][f"coophaul/truck_{t}"][0] == 0  # OK while the fleet ran
+    xs = [n.xy[0] * site.scale_m for n in site.nodes]
+    ys = [n.xy[1] * site.scale_m for n in site.nodes]
+    x0, y0, x1, y1 = heard["bbox"]
+    assert min(xs) - 1.0 <= x0 and x1 <= max(xs) + 1.0 and min(ys) - 1.0 <= y0 and y1 <= max(ys) + 1.0
+    assert heard["diagnostics"] >= 10 and heard["markers"] >= 10
+    assert {"roads", "nodes", "node_names", "trucks", "truck_names"} <= set(heard["marker_namespaces"])
+    assert heard["node_names"] == sorted(n.id for n in site.nodes)
+    # the file holds every message the monitor published, and each decodes with its recorded schema
+    recorded = _recorded(mcap)
+    assert {k: len(v) for k, v in recorded.items()} == mon["published"]
+    assert mon["recorded"]["messages"] == sum(mon["published"].values())
+    last = recorded["/truck_0/pose"][-1]
+    assert math.hypot(last.pose.position.x - final[0]["x_m"], last.pose.position.y - final[0]["y_m"]) < 0.3
+
+
+def _state(truck: int, x: float, loaded: bool, action: int) -> TruckState:
+    return TruckState(truck, x, 0.5, 0.3, 0.2, 0, loaded, False, 1, action)
+
+
+def test_a_truck_that_falls_silent_turns_stale_and_one_never_heard_is_stale_from_the_start(tmp_path: Path) -> None:
+    site = load_site("default")
+    channel = f"mon-{os.getpid()}"
+    truck = CanLink.open("virtual", channel, truck=0, role=Role.RUNTIME)
+    ground = CanLink.open("virtual", channel, truck=None, role=Role.MONITOR)
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("coophaul_monitor_test")
+    recorder = McapRecorder(tmp_path / "m.mcap")
+    monitor = FleetMonitor(node, ground, site, [0, 1], recorder=recorder, fleet_hz=10.0)
+    stop = threading.Event()
+    runner = threading.Thread(target=monitor.run, args=(stop,), daemon=True)
+    try:
+        runner.start()
+        for k in range(10):  # 1 s of states at 10 Hz, the action changing once
+            truck.send(_state(0, 1.0 + 0.05 * k, k >= 5, 1 if k < 5 else 2))
+            time.sleep(0.1)
+        time.sleep(stale_after_s(TruckState) + 0.5)  # then silence
+    finally:
+        stop.set()
+        runner.join(5)
+        recorder.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+        truck.close()
+        ground.close()
+    rec = _recorded(tmp_path / "m.mcap")
+    assert len(rec["/truck_0/odom"]) == 10 and "/truck_1/odom" not in rec
+    assert [m.data for m in rec["/truck_0/action"]] == ["exit_0", "exit_1"]  # only when it changes
+    assert rec["/truck_0/odom"][-1].pose.pose.position.x == pytest.approx(1.45, abs=0.01)  # CAN's resolution
+
+    def level(msg: Any, truck: int) -> int:
+        return msg.status[truck].level if isinstance(msg.status[truck].level, int) else msg.status[truck].level[0]
+
+    diags = rec["/diagnostics"]
+    levels0 = [level(d, 0) for d in diags]
+    heard_at = next(i for i, v in enumerate(levels0) if v == 0)
+    assert all(v == 0 for v in levels0[heard_at:heard_at + 8])  # OK while it talks
+    assert levels0[-1] == 3 and "no state for" in diags[-1].status[0].message  # STALE once silent
+    assert all(level(d, 1) == 3 and d.status[1].message == "never heard" for d in diags)
+    colours = [next((round(m.color.r, 2), round(m.color.a, 2)) for m in arr.markers if m.ns == "trucks" and m.id == 0)
+               for arr in rec["/site/markers"] if any(m.ns == "trucks" for m in arr.markers)]
+    empty, loaded, stale = ((round(c[0], 2), round(c[3], 2)) for c in (rc.EMPTY_RGBA, rc.LOADED_RGBA, rc.STALE_RGBA))
+    assert colours[0] == empty and loaded in colours and colours[-1] == stale  # empty, then loaded, then silent
+    assert not any(m.ns == "trucks" and m.id == 1 for m in rec["/site/markers"][-1].markers)  # never heard: not drawn
+
+
+def test_each_schema_lists_every_type_it_uses_once_and_a_recorded_message_reads_back_equal(tmp_path: Path) -> None:
+    odom = msg_definition("nav_msgs/msg/Odometry")
+    deps = [line[5:] for line in odom.splitlines() if line.startswith("MSG: ")]
+    assert len(deps) == len(set(deps))
+    assert {"std_msgs/Header", "builtin_interfaces/Time", "geometry_msgs/PoseWithCovariance",
+            "geometry_msgs/TwistWithCovariance", "geometry_msgs/Quaternion", "geometry_msgs/Vector3"} <= set(deps)
+    assert "visualization_msgs/Marker" in msg_definition("visualization_msgs/msg/MarkerArray")
+    s = _state(1, 2.5, True, 3)
+    rec = McapRecorder(tmp_path / "one.mcap")
+    rec.write("/truck_1/odom", rc.odometry(s, 1234.5), 1)
+    rec.close()
+    (back,) = _recorded(tmp_path / "one.mcap")["/truck_1/odom"]
+    assert (back.pose.pose.position.x, back.pose.pose.position.y) == (2.5, 0.5)
+    assert 2.0 * math.atan2(back.pose.pose.orientation.z, back.pose.pose.orientation.w) == pytest.approx(0.3)
+    assert (back.header.stamp.sec, back.header.stamp.nanosec) == (1234, 500_000_000)
+    assert back.child_frame_id == "truck_1/base_link" and back.twist.twist.linear.x == pytest.approx(0.2)
+
+
+@pytest.mark.parametrize(("argv", "says"), [
+    (["monitor", "--link", "mavlink"], "--key: required with --link mavlink"),
+    (["monitor", "--can-interface", "slcan"], "--can-channel: required"),
+    (["monitor", "--link", "can", "--can-interface", "virtual", "--record", "/nonexistent/x.mcap"],
+     "--record: no such directory"),
+    (["monitor", "--can-interface", "virtual", "--trucks", "3"], "--trucks: must be in 1..2"),
+    (["monitor", "--can-interface", "virtual", "--fleet-hz", "0"], "--fleet-hz: must be in 0.1..50"),
+    (["monitor", "--can-interface", "virtual", "--max-seconds", "nan"], "--max-seconds: must be a finite number"),
+    (["sim", "--bundle", "{bundle}", "--record", "x.mcap"], "--record: needs --ros"),
+    (["sim", "--bundle", "{bundle}", "--lockstep", "1", "--pub", "{pub}", "--ros"], "--ros: not with --lockstep"),
+])
+def test_bad_monitor_options_are_refused_in_one_line(argv: list[str], says: str, tmp_path: Path,
+                                                      greedy_bundle: tuple[Path, Path, Path]) -> None:
+    bundle, _, pub = greedy_bundle
+    argv = [a.format(bundle=bundle, pub=pub) for a in argv]
+    proc = run_python(["-m", "tools", *argv], cwd=tmp_path)
+    assert proc.returncode == 2 and says in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1 and list(tmp_path.iterdir()) == []
+
+
+def test_the_monitor_runs_for_its_max_seconds_on_a_bus_with_nobody_and_says_so(tmp_path: Path) -> None:
+    proc = run_python(["-m", "tools", "monitor", "--can-interface", "virtual", "--max-seconds", "1.5", "--json",
+                       "--record", str(tmp_path / "empty.mcap")])
+    assert proc.returncode == 0, proc.stderr
+    summary = json.loads(proc.stdout)
+    assert summary["trucks_heard"] == [] and summary["published"]["/diagnostics"] >= 2
+    rec = _recorded(tmp_path / "empty.mcap")
+    assert all(s.message == "never heard" for s in rec["/diagnostics"][-1].status)

@@ -1,0 +1,140 @@
+"""``coophaul monitor [--link can|mavlink] [--record FILE.mcap]``: the fleet in ROS 2 (see :mod:`tools.monitor`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import signal
+import sys
+import threading
+from pathlib import Path
+from typing import Any
+
+from onboard.errors import CoophaulError
+from onboard.runtime_config import LINK_NAMES, check_out_file, check_port_offset
+
+ROS_MISSING = ("the ROS 2 monitor needs rclpy and the message packages: pip install -e '.[ros]' "
+               "(ROS 2 Jazzy wheels, Python 3.11)")
+
+
+def register(sub: argparse._SubParsersAction) -> None:
+    p = sub.add_parser(
+        "monitor",
+        help="watch the fleet in ROS 2 (and record it as MCAP)",
+        description="A ground station on its own link that hears every truck's broadcast state and publishes "
+        "it to ROS 2: /truck_<id>/odom (nav_msgs/Odometry), /truck_<id>/pose (geometry_msgs/PoseStamped), "
+        "/truck_<id>/action (std_msgs/String, when it changes), /site/markers (visualization_msgs/MarkerArray) "
+        "and /diagnostics (diagnostic_msgs/DiagnosticArray), frames map and truck_<id>/base_link. It sends "
+        "nothing to the trucks. ROS discovery stays on this host (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) "
+        "unless the environment says otherwise. Runs until SIGINT/SIGTERM or --max-seconds; prints a summary.",
+    )
+    p.add_argument("--link", choices=LINK_NAMES, default="can",
+                   help="can: one more node on the trucks' CAN bus; mavlink: the ground-station port "
+                   "127.0.0.1:14550, signed (default can)")
+    p.add_argument("--site", default="default", metavar="SITE", help="site name or YAML path (default: default)")
+    p.add_argument("--trucks", type=int, metavar="N", help="trucks 0..N-1 to expect (default: the site's)")
+    p.add_argument("--can-interface", default="slcan", metavar="NAME",
+                   help="python-can interface (slcan, socketcan, virtual; default slcan)")
+    p.add_argument("--can-channel", metavar="CHANNEL",
+                   help="CAN channel: serial device or slcan hub pty for slcan, can0 for socketcan")
+    p.add_argument("--key", type=Path, metavar="KEYFILE",
+                   help="the fleet's MAVLink signing key (required with --link mavlink)")
+    p.add_argument("--port-offset", type=int, default=0, metavar="N", help="shift every MAVLink port by N")
+    p.add_argument("--record", type=Path, metavar="FILE.mcap",
+                   help="also write every published message into this MCAP file (Foxglove, mcap tools)")
+    p.add_argument("--fleet-hz", type=float, default=2.0, metavar="HZ",
+                   help="rate of /site/markers and /diagnostics (default 2)")
+    p.add_argument("--max-seconds", type=float, metavar="S", help="stop after S seconds (default: until signalled)")
+    p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
+    p.add_argument("--exit-with-parent", action="store_true",
+                   help="stop when the starting process exits (used by coophaul sim --ros)")
+    p.set_defaults(func=cmd_monitor)
+
+
+def _check(args: argparse.Namespace) -> tuple[Any, list[int]]:
+    """Every option, before anything is opened; returns the site and the trucks."""
+    from onboard.site import load_site
+
+    if args.max_seconds is not None and not (math.isfinite(args.max_seconds) and args.max_seconds > 0):
+        raise CoophaulError(f"--max-seconds: must be a finite number > 0, got {args.max_seconds}")
+    if not (math.isfinite(args.fleet_hz) and 0.1 <= args.fleet_hz <= 50.0):
+        raise CoophaulError(f"--fleet-hz: must be in 0.1..50, got {args.fleet_hz}")
+    if args.link == "can" and args.can_interface != "virtual" and not args.can_channel:
+        raise CoophaulError(f"--can-channel: required with --can-interface {args.can_interface}")
+    if args.link == "mavlink":
+        if args.key is None:
+            raise CoophaulError("--key: required with --link mavlink (the fleet's signing key)")
+        check_port_offset(args.port_offset)
+    if args.record is not None:
+        check_out_file(args.record, "--record")
+    site = load_site(args.site)
+    n = site.n_trucks if args.trucks is None else args.trucks
+    if not 1 <= n <= site.n_trucks:
+        raise CoophaulError(f"--trucks: must be in 1..{site.n_trucks} (site {site.name!r}), got {n}")
+    return site, list(range(n))
+
+
+def _open_link(args: argparse.Namespace, trucks: list[int]) -> Any:
+    from onboard.links.base import Role
+
+    if args.link == "can":
+        from onboard.links.can_link import CanLink
+
+        return CanLink.open(args.can_interface, args.can_channel or "coophaul", truck=None, role=Role.MONITOR)
+    from onboard.links.mavlink_keys import load_key
+    from onboard.links.mavlink_link import MavlinkLink, MavlinkPorts
+
+    return MavlinkLink.monitor(load_key(args.key), peers=trucks, ports=MavlinkPorts().shifted(args.port_offset))
+
+
+def cmd_monitor(args: argparse.Namespace) -> int:
+    site, trucks = _check(args)
+    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    try:
+        import rclpy
+        from rclpy.signals import SignalHandlerOptions
+
+        from tools.monitor.mcap_record import McapRecorder
+        from tools.monitor.node import FleetMonitor
+    except ImportError:
+        raise CoophaulError(ROS_MISSING) from None
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    link = _open_link(args, trucks)
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    recorder = McapRecorder(args.record) if args.record is not None else None
+    node = rclpy.create_node("coophaul_monitor")
+    last, parent = [0.0], os.getppid()
+
+    def progress(m: FleetMonitor) -> None:
+        if args.exit_with_parent and os.getppid() != parent:
+            stop.set()
+        now = m.clock()
+        if now - last[0] >= 5.0:
+            last[0] = now
+            print(f"monitor: heard trucks {sorted(m.states)} of {trucks}, {sum(m.published.values())} messages "
+                  "published", file=sys.stderr, flush=True)
+
+    print(f"monitor: {args.link} link open, publishing to ROS 2 (node coophaul_monitor, discovery "
+          f"{os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']})" + (f", recording {args.record}" if recorder else ""),
+          file=sys.stderr, flush=True)
+    monitor = FleetMonitor(node, link, site, trucks, recorder=recorder, fleet_hz=args.fleet_hz)
+    try:
+        monitor.run(stop, args.max_seconds, progress)
+    finally:
+        if recorder is not None:
+            recorder.close()
+        link.close()
+        node.destroy_node()
+        rclpy.try_shutdown()
+    summary = monitor.summary()
+    if args.json:
+        print(json.dumps(summary))
+    else:
+        print(f"monitor: heard trucks {summary['trucks_heard']}; published "
+              + ", ".join(f"{topic} {count}" for topic, count in summary["published"].items())
+              + (f"; recorded {recorder.messages} messages in {recorder.path}" if recorder else ""))
+    return 0

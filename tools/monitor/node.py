@@ -1,0 +1,112 @@
+"""The monitor's ROS 2 node: every truck state heard on the link, published (and recorded) as it comes.
+
+Per state: ``/truck_<id>/odom`` and ``/truck_<id>/pose``; ``/truck_<id>/action`` when the action changes. At
+``fleet_hz`` (and once at start): ``/site/markers`` and ``/diagnostics``. The markers' topic keeps its last
+message for late subscribers (transient local), so RViz or Foxglove opened later still draws the site.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections import Counter
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from rclpy.node import Node
+from rclpy.qos import DurabilityPolicy, QoSProfile
+from std_msgs.msg import String
+
+from onboard.errors import CoophaulError
+from onboard.links.base import Link
+from onboard.messages import TruckState, stale_after_s
+from onboard.site import Site
+
+from . import ros_convert as rc
+from .mcap_record import McapRecorder
+
+MARKERS_TOPIC = "/site/markers"
+DIAGNOSTICS_TOPIC = "/diagnostics"
+
+
+class FleetMonitor:
+    """Hears ``link`` (a ground-station link: it sends nothing) and publishes on ``node``."""
+
+    def __init__(self, node: Node, link: Link, site: Site, trucks: Sequence[int], *,
+                 recorder: McapRecorder | None = None, fleet_hz: float = 2.0,
+                 clock: Callable[[], float] = time.time) -> None:
+        from diagnostic_msgs.msg import DiagnosticArray
+        from geometry_msgs.msg import PoseStamped
+        from nav_msgs.msg import Odometry
+        from visualization_msgs.msg import MarkerArray
+
+        self.node, self.link, self.site, self.trucks = node, link, site, list(trucks)
+        self.recorder, self.fleet_period_s, self.clock = recorder, 1.0 / fleet_hz, clock
+        self.drawing = rc.SiteDrawing.of(site)
+        self.stale_s = stale_after_s(TruckState)
+        self.states: dict[int, TruckState] = {}
+        self.heard_at: dict[int, float] = {}
+        self._actions: dict[int, int] = {}
+        self.published: Counter[str] = Counter()
+        self._types = {"odom": Odometry, "pose": PoseStamped, "action": String}
+        self._pubs: dict[str, Any] = {
+            MARKERS_TOPIC: node.create_publisher(MarkerArray, MARKERS_TOPIC,
+                                                 QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)),
+            DIAGNOSTICS_TOPIC: node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10),
+        }
+        for truck in self.trucks:
+            for leaf, msg_type in self._types.items():
+                topic = rc.truck_topic(truck, leaf)
+                self._pubs[topic] = node.create_publisher(msg_type, topic, 10)
+        self.ignored = 0  # states of trucks not on this site
+
+    def _publish(self, topic: str, msg: Any, t_s: float) -> None:
+        self._pubs[topic].publish(msg)
+        self.published[topic] += 1
+        if self.recorder is not None:
+            self.recorder.write(topic, msg, int(t_s * 1e9))
+
+    def on_state(self, s: TruckState, t_s: float) -> None:
+        if s.truck not in self.trucks:
+            self.ignored += 1
+            return
+        self.states[s.truck], self.heard_at[s.truck] = s, t_s
+        self._publish(rc.truck_topic(s.truck, "odom"), rc.odometry(s, t_s), t_s)
+        self._publish(rc.truck_topic(s.truck, "pose"), rc.pose(s, t_s), t_s)
+        if self._actions.get(s.truck) != s.action:
+            self._actions[s.truck] = s.action
+            self._publish(rc.truck_topic(s.truck, "action"), rc.action(self.drawing, s), t_s)
+
+    def publish_fleet(self, t_s: float) -> None:
+        ages = {k: t_s - v for k, v in self.heard_at.items()}
+        stale = {k: age > self.stale_s for k, age in ages.items()}
+        self._publish(MARKERS_TOPIC, rc.site_markers(self.drawing, self.states, stale, t_s), t_s)
+        self._publish(DIAGNOSTICS_TOPIC,
+                      rc.diagnostics(self.drawing, self.site, self.trucks, self.states, ages, self.stale_s, t_s), t_s)
+
+    def run(self, stop: threading.Event, max_seconds: float | None = None,
+            progress: Callable[[FleetMonitor], None] | None = None) -> None:
+        """Until ``stop`` is set, ``max_seconds`` have passed, or the link closes."""
+        start = time.monotonic()
+        next_fleet = start
+        while not stop.is_set():
+            now = time.monotonic()
+            if max_seconds is not None and now - start >= max_seconds:
+                return
+            if now >= next_fleet:
+                self.publish_fleet(self.clock())
+                next_fleet = now + self.fleet_period_s
+                if progress is not None:
+                    progress(self)
+            try:
+                msg = self.link.recv(max(0.0, min(0.05, next_fleet - time.monotonic())))
+            except CoophaulError:
+                return
+            if isinstance(msg, TruckState):
+                self.on_state(msg, self.clock())
+
+    def summary(self) -> dict[str, Any]:
+        return {"trucks_heard": sorted(self.states), "published": dict(sorted(self.published.items())),
+                "ignored_states": self.ignored, "link": self.link.stats.as_dict(),
+                "recorded": None if self.recorder is None else {"path": str(self.recorder.path),
+                                                                "messages": self.recorder.messages}}
