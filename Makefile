@@ -36,7 +36,9 @@ demo: $(STAMP)
 	$(BIN)/coophaul evaluate $(OUT)/demo-run --backend onnx --bundle $(OUT)/demo-bundle
 	@# the in-the-loop run prints its own verdict ("finished"); the quick one-seed swarm does not always learn the
 	@# task (evaluate says so above), and then cannot finish in the loop either: that verdict ends the demo, not make
-	-$(BIN)/coophaul sim --bundle $(OUT)/demo-bundle --pub $(OUT)/keys/signing.pub --trucks 2 --link can
+	@# the ROS 2 monitor watches it (one more node on the bus) and records it: open $(OUT)/fleet.mcap in Foxglove
+	-$(BIN)/coophaul sim --bundle $(OUT)/demo-bundle --pub $(OUT)/keys/signing.pub --trucks 2 --link can \
+		--ros --record $(OUT)/fleet.mcap
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

@@ -55,8 +55,11 @@ def _recorded(path: Path) -> dict[str, list[Any]]:
 
 @pytest.mark.parametrize("link", ["can", "mavlink"])
 def test_the_monitor_shows_the_fleet_to_another_ros_node_and_records_it(greedy_bundle: tuple[Path, Path, Path],
-                                                                         link: str, tmp_path: Path) -> None:
+                                                                         link: str, tmp_path: Path,
+                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     bundle, _, pub = greedy_bundle
+    # a ROS graph of its own: another monitor on this host (a user's, another test run's) publishes the same topics
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     site = load_site("default")
     listener = subprocess.Popen([sys.executable, str(LISTENER), str(site.n_trucks)], stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True, cwd=REPO, env=dict(os.environ))
