@@ -34,8 +34,9 @@ demo: $(STAMP)
 	test -f $(OUT)/keys/signing.key || $(BIN)/coophaul keys new --out $(OUT)/keys
 	$(BIN)/coophaul export $(OUT)/demo-run --out $(OUT)/demo-bundle --key $(OUT)/keys/signing.key
 	$(BIN)/coophaul evaluate $(OUT)/demo-run --backend onnx --bundle $(OUT)/demo-bundle
-	@# the in-the-loop run prints its own verdict ("finished"); the quick one-seed swarm does not always learn the
-	@# task (evaluate says so above), and then cannot finish in the loop either: that verdict ends the demo, not make
+	@# the in-the-loop run ends with its own one-line verdict ("finished: 8/8 loads ..."); the quick one-seed swarm
+	@# does not always learn the task (evaluate says so above), and then cannot finish in the loop either: that
+	@# verdict ends the demo, not make
 	@# the ROS 2 monitor watches it (one more node on the bus) and records it: open $(OUT)/fleet.mcap in Foxglove
 	-$(BIN)/coophaul sim --bundle $(OUT)/demo-bundle --pub $(OUT)/keys/signing.pub --trucks 2 --link can \
 		--ros --record $(OUT)/fleet.mcap

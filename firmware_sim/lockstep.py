@@ -25,7 +25,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 from firmware_sim.firmware import FirmwareConfig, TruckFirmware
-from firmware_sim.world import World
+from firmware_sim.world import World, floor_mm
 from onboard.arrival import in_send_order
 from onboard.bundle import PublicKeyLike
 from onboard.drive_profile import DriveProfile
@@ -56,7 +56,7 @@ class LockstepResult:
         return {"seed": self.seed, "finished": self.finished, "delivered": self.delivered,
                 "target_loads": self.target_loads, "decision_steps": self.decision_steps,
                 "sim_s": round(self.sim_s, 2), "collisions": self.collisions,
-                "min_distance_m": round(self.min_distance_m, 3), "vetoes": self.vetoes, "stalls": self.stalls}
+                "min_distance_m": floor_mm(self.min_distance_m), "vetoes": self.vetoes, "stalls": self.stalls}
 
 
 def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup: float = 6.0,
@@ -152,6 +152,6 @@ def run_seeds(site: Site, actors: Sequence[Actor], seeds: Sequence[int], *, spee
         "decision_steps_median": done[len(done) // 2] if done else None,
         "decision_steps_range": [done[0], done[-1]] if done else None,
         "runs_with_violations": sum(r.collisions > 0 for r in runs),
-        "min_distance_m": round(min(r.min_distance_m for r in runs), 3) if runs else None,
+        "min_distance_m": floor_mm(min(r.min_distance_m for r in runs)) if runs else None,
         "runs": [r.as_dict() for r in runs],
     }

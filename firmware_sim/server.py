@@ -28,7 +28,7 @@ from pathlib import Path
 from typing import Any, TextIO
 
 from firmware_sim.firmware import FirmwareConfig, TruckFirmware
-from firmware_sim.world import World
+from firmware_sim.world import World, floor_mm
 from onboard.arrival import in_send_order
 from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
@@ -101,7 +101,7 @@ class WorldServer:
         w = self.world
         return {"delivered": w.delivered, "target_loads": w.target_loads, "finished": w.finished,
                 "collisions": w.collisions, "closest": w.closest,
-                "min_distance_m": None if w.min_distance_m == float("inf") else round(w.min_distance_m, 3),
+                "min_distance_m": None if w.min_distance_m == float("inf") else floor_mm(w.min_distance_m),
                 "trucks": [{**s, **fw.stats()} for s, fw in zip(w.snapshot(), self.firmware, strict=True)]}
 
     def serve(self, max_seconds: float | None = None, until_done: bool = False, exit_with_parent: bool = False) -> None:
@@ -223,6 +223,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name, value in (("--fix-dropout", args.fix_dropout), ("--outliers", args.outliers)):
             if not 0.0 <= value <= 1.0:
                 raise CoophaulError(f"{name}: must be a probability in [0, 1], got {value}")
+        if args.link == "mavlink":
+            from onboard.runtime_config import check_port_offset
+
+            check_port_offset(args.port_offset)
         profile = DriveProfile(site, speedup=args.speedup)
         channels = [c for c in args.can_channels.split(",") if c]
         links = open_firmware_links(args.link, n, can_interface=args.can_interface, can_channels=channels,

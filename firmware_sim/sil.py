@@ -18,6 +18,7 @@ Everything binds to 127.0.0.1 or is a pty; nothing leaves the machine.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import json
 import os
 import queue
@@ -105,6 +106,16 @@ class SilConfig:
     """With ``ros_monitor``: the MCAP file it records into."""
 
 
+def _absolute_paths(config: SilConfig) -> SilConfig:
+    """``config`` with its paths made absolute: a site file given by a relative path included."""
+    site = str(Path(config.site).absolute()) if Path(config.site).is_file() else config.site
+    return dataclasses.replace(
+        config, site=site, bundle=config.bundle.absolute(),
+        pub=None if config.pub is None else config.pub.absolute(),
+        workdir=None if config.workdir is None else config.workdir.absolute(),
+        ros_record=None if config.ros_record is None else config.ros_record.absolute())
+
+
 def resign_copy(bundle: Path, dest: Path, keydir: Path) -> Path:
     """Copy ``bundle`` to ``dest`` and sign it with a new key; returns that key's public half (PEM file).
 
@@ -149,6 +160,7 @@ class Sil:
     """One SIL run; use as a context manager so every process is cleaned up whatever happens."""
 
     def __init__(self, config: SilConfig, progress: Callable[[str], None] | None = None) -> None:
+        config = _absolute_paths(config)  # the processes start in the repository root, not in the caller's directory
         self.config = config
         self.say = progress or (lambda _msg: None)
         self.site: Site = load_site(config.site)
@@ -167,6 +179,11 @@ class Sil:
                            "would take too; run one of them")
         if config.ros_record is not None and not config.ros_monitor:
             raise SilError("--record: needs --ros (the ROS 2 monitor records it)")
+        if config.workdir is not None and config.workdir.exists():
+            if not config.workdir.is_dir():
+                raise SilError(f"--keep: not a directory, got {str(config.workdir)!r}")
+            if any(config.workdir.iterdir()):
+                raise SilError(f"--keep: {str(config.workdir)!r} is not empty; name a new or empty directory")
         self.n = n
         self._own_dir = config.workdir is None
         self.dir = Path(tempfile.mkdtemp(prefix="coophaul-sil-")) if config.workdir is None else config.workdir
@@ -257,15 +274,17 @@ class Sil:
             self.monitor = self._open_monitor(monitor_channel)
             self._thread(self._run_monitor, "sil-monitor")
         if cfg.ros_monitor:
-            record = [] if cfg.ros_record is None else ["--record", str(Path(cfg.ros_record).absolute())]
+            record = [] if cfg.ros_record is None else ["--record", str(cfg.ros_record)]
             self.ros_monitor = self._spawn([sys.executable, "-m", "tools", "monitor", "--site", cfg.site, "--trucks",
                                             str(n), "--exit-with-parent", "--json", *ros_link, *record], "ros_monitor",
                                            pipe_stdout=True)
         if cfg.stall_ms > 0.0:
             self._thread(self._run_stalls, "sil-stalls")
-        if not self.world_ready.wait(START_TIMEOUT_S):
+        deadline = time.monotonic() + START_TIMEOUT_S
+        while not self.world_ready.wait(0.2):  # a process that fails at start is reported at once
             self._check_alive()
-            raise SilError(f"the world did not start within {START_TIMEOUT_S:g} s (log: {self.dir / 'world.log'})")
+            if time.monotonic() > deadline:
+                raise SilError(f"the world did not start within {START_TIMEOUT_S:g} s (log: {self.dir / 'world.log'})")
 
     def _start_hub(self, ports: int) -> list[str]:
         self.hub = subprocess.Popen(
@@ -386,7 +405,8 @@ class Sil:
                 self.stalls[who] += 1
 
     def _check_alive(self) -> None:
-        for name, proc in [("world", self.world), *((f"truck_{i}", p) for i, p in enumerate(self.runtimes))]:
+        for name, proc in [("world", self.world), *((f"truck_{i}", p) for i, p in enumerate(self.runtimes)),
+                           ("ros_monitor", self.ros_monitor)]:
             if proc is None or proc.poll() is None:
                 continue
             if name.startswith("truck_") and int(name[6:]) in self.killed:

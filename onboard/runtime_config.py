@@ -87,8 +87,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help=f"Ed25519 public key bundles must verify with (default ROOT/{DEFAULT_PUB})")
     p.add_argument("--port-offset", type=int, default=0, metavar="N", help="shift every MAVLink port by N (tests)")
     p.add_argument("--speedup", type=float, default=1.0, metavar="K",
-                   help="drive K times faster than the nominal RC truck (same paths; the SIL uses 8); "
-                   "must match the firmware")
+                   help="drive K times faster than the nominal RC truck (same paths; default 1: the RC truck's own "
+                   "speed, 2 s a decision step on the default site; coophaul sim uses 6); must match the firmware")
     p.add_argument("--control-hz", type=float, default=50.0, metavar="HZ", help="control loop rate (default 50)")
     p.add_argument("--spin-ms", type=float, default=1.0, metavar="MS",
                    help="the end of each control period spent polling the clock instead of asleep, so ticks wake "

@@ -9,6 +9,7 @@ process dies makes its peer veto ``peer_stale`` and stand.
 
 from __future__ import annotations
 
+import os
 import sys
 import time
 from pathlib import Path
@@ -28,10 +29,12 @@ def _say(msg: str) -> None:
 
 @pytest.mark.parametrize("link", LINKS)
 def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[Path, Path, Path], link: str,
-                                                           tmp_path: Path) -> None:
+                                                           tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     bundle, _, pub = greedy_bundle
-    result = run_sil(SilConfig(bundle, link=link, pub=pub, timeout_s=150.0, speedup=SPEEDUP, workdir=tmp_path / "sil"),
-                     _say)
+    # paths as a user types them, relative to a directory of their own (the processes start elsewhere)
+    monkeypatch.chdir(tmp_path)
+    result = run_sil(SilConfig(Path(os.path.relpath(bundle)), link=link, pub=Path(os.path.relpath(pub)),
+                               timeout_s=150.0, speedup=SPEEDUP, workdir=Path("sil")), _say)
     _say(f"{link}: finished {result['finished']} in {result['decision_steps']} decision steps, {result['wall_s']} s, "
          f"vetoes {result['vetoes']}, closest {result['min_distance_m']} m ({result.get('closest')})")
     for key in ("site", "link", "trucks", "finished", "decision_steps", "wall_s", "loads_delivered", "vetoes",

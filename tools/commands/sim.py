@@ -8,7 +8,7 @@ import json
 import signal
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:
     from onboard.site import Site
@@ -94,6 +94,10 @@ def checked_options(args: argparse.Namespace, site: Site) -> float:
         from tools.commands.monitor import ROS_MISSING
 
         raise CoophaulError(f"--ros: {ROS_MISSING}")
+    if args.port_offset is not None and args.link == "mavlink":
+        from onboard.runtime_config import check_port_offset
+
+        check_port_offset(args.port_offset)
     check_speedup(args.speedup)
     if args.timeout is None:
         return TIMEOUT_STEPS * DriveProfile(site, speedup=args.speedup).step_s
@@ -149,8 +153,15 @@ def cmd_sim(args: argparse.Namespace) -> int:
                        stall_every_s=args.stall_every, stall_target=args.stall_target, ros_monitor=args.ros,
                        ros_record=args.record)
     result = run_sil(config, progress=lambda msg: print(f"coophaul sim: {msg}", file=sys.stderr, flush=True))
-    if args.json:
-        print(json.dumps(result))
-    else:
-        print(json.dumps(result, indent=2))
+    print(json.dumps(result) if args.json else json.dumps(result, indent=2))
+    print(f"coophaul sim: {verdict(result)}", file=sys.stderr, flush=True)
     return 0 if result["finished"] else 1
+
+
+def verdict(result: dict[str, Any]) -> str:
+    """The run in one line: finished or not, loads, decision steps, the closest approach and violations."""
+    closest = result.get("min_distance_m")
+    return (f"{'finished' if result['finished'] else 'NOT finished'}: {result['loads_delivered']}/"
+            f"{result['target_loads']} loads over {result['link']} in {result['decision_steps']} decision steps "
+            f"({result['wall_s']:.0f} s), closest approach {'-' if closest is None else f'{closest:.3f} m'}, "
+            f"{result['collisions']} separation violations")
