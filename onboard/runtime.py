@@ -54,6 +54,7 @@ from onboard.control import cell_centre_m
 from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
 from onboard.estimation import PeerEstimate, PeerTracker, PoseFilter
+from onboard.link_health import LinkHealth
 from onboard.mapmatch import OFF_MAP, MapMatcher
 from onboard.messages import (
     ArmCommand,
@@ -642,6 +643,7 @@ class RuntimeLoop:
         self._t_drain = -math.inf
         self._stop = False
         self._t0_wall = time.time()
+        self.health = LinkHealth()
 
     def request_stop(self, *_: object) -> None:
         self._stop = True
@@ -673,6 +675,8 @@ class RuntimeLoop:
                 if now >= next_summary:
                     self.write_summary()
                     next_summary = now + 1.0
+                    for line in self.health.lines(now, self.links.stats()):  # so a mis-set truck says why it stands
+                        _log(f"onboard truck {cfg.truck}: {line}")
                     if cfg.exit_with_parent and os.getppid() != parent:
                         _log(f"onboard truck {cfg.truck}: the starting process is gone; stopping")
                         break

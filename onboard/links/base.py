@@ -73,6 +73,7 @@ class LinkStats:
     delivered: int = 0  # messages handed to the caller by recv()
     ignored: int = 0  # valid messages addressed to another role or truck
     dropped: int = 0  # frames lost to a full receive buffer before they were decoded
+    own_id: int = 0  # truck states that claim this link's own truck: another node broadcasting as this truck
     rejected: dict[Reason, int] = field(default_factory=_zero_reasons)
 
     def reject(self, reason: Reason) -> None:
@@ -88,6 +89,7 @@ class LinkStats:
             "delivered": self.delivered,
             "ignored": self.ignored,
             "dropped": self.dropped,
+            "own_id": self.own_id,
             "rejected": {r.value: n for r, n in self.rejected.items()},
         }
 
@@ -225,6 +227,8 @@ class Link(ABC):
                 self._inbox.append(msg)
             else:
                 self.stats.ignored += 1
+                if type(msg) is TruckState and self.truck is not None and truck_of(msg) == self.truck:
+                    self.stats.own_id += 1
         return True
 
     def _check_open(self) -> None:
