@@ -16,6 +16,9 @@ On a truck, under its ``root``::
     root/bundles/<id>/            verified copies; ``id`` = first 16 hex of sha256(manifest.json)
     root/current  -> bundles/<id>  the active bundle: a symlink, switched with os.replace
     root/previous -> bundles/<id>  the one before it, kept for :func:`rollback`
+    root/signing.pub               the key the runtime verifies ``current`` with (written by an install
+                                   with ``provision_pub`` when missing; a different one is never replaced
+                                   unless asked)
 
 An install copies into a staging directory, verifies the copy (what is installed is what
 was verified), renames it into ``bundles/`` and only then switches ``current``. Killed at
@@ -69,6 +72,7 @@ MODEL_METADATA_KEYS = (
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
 _HEX64 = re.compile(r"[0-9a-f]{64}")
 _KEY_ID = re.compile(r"[0-9a-f]{16}")
+PUB_NAME = "signing.pub"  # ROOT/signing.pub: the runtime's default trust anchor (runtime_config.DEFAULT_PUB)
 
 PublicKeyLike = Ed25519PublicKey | bytes | str | os.PathLike
 
@@ -117,10 +121,11 @@ class InstallResult:
     path: Path  # root/bundles/<id>
     previous: str | None  # id of the bundle that was current before, if any
     unchanged: bool  # the bundle was already current
+    pub_written: bool = False  # root/signing.pub was written (provisioned or deliberately replaced)
 
     def as_json(self) -> dict[str, Any]:
         return {"bundle_id": self.bundle_id, "path": str(self.path), "previous": self.previous,
-                "unchanged": self.unchanged}
+                "unchanged": self.unchanged, "pub_written": self.pub_written}
 
 
 # --------------------------------------------------------------------------- keys and writing
@@ -411,12 +416,74 @@ def _link_id(root: Path, name: str) -> str | None:
 @contextlib.contextmanager
 def _locked(root: Path) -> Iterator[None]:
     """One install at a time per root (a second one waits), across processes."""
-    with open(root / ".install.lock", "a+") as f:
+    try:
+        f = open(root / ".install.lock", "a+")  # noqa: SIM115  (closed by the with below)
+    except OSError as exc:
+        raise BundleError(f"{root}: cannot lock the bundle root ({exc.strerror or type(exc).__name__})") from None
+    with f:
         fcntl.flock(f, fcntl.LOCK_EX)
         try:
             yield
         finally:
             fcntl.flock(f, fcntl.LOCK_UN)
+
+
+def _check_root(root: Path, must_exist: bool) -> None:
+    """Refuse a root that is not a directory (or, with ``must_exist``, is missing) before anything is created."""
+    if root.is_dir():
+        return
+    if os.path.lexists(root):
+        raise BundleError(f"{root}: not a directory (give the truck's bundle root)")
+    if must_exist:
+        raise BundleError(f"{root}: no such directory (not a truck's bundle root)")
+    for p in root.parents:
+        if p.exists():
+            if not p.is_dir():
+                raise BundleError(f"{root}: cannot create the bundle root ({p} is not a directory)")
+            return
+
+
+def _pub_needs_writing(root: Path, key: Ed25519PublicKey, replace: bool) -> bool:
+    """Whether ``root/signing.pub`` must be written to hold ``key``; a different key there is refused unless
+    ``replace`` (it is the truck's trust anchor: never swapped silently)."""
+    path = root / PUB_NAME
+    if not os.path.lexists(path):
+        return True
+    if path.is_dir():
+        raise BundleError(f"{path}: is a directory, not the truck's public key; remove it first")
+    if replace:
+        return True
+    how = "pass --replace-pub to replace it deliberately, or remove the file"
+    try:
+        held = load_public_key(path)
+    except BundleError:
+        raise BundleError(f"{path}: not a readable Ed25519 public key; {how}") from None
+    if held.public_bytes_raw() == key.public_bytes_raw():
+        return False
+    raise BundleError(f"{path}: this truck trusts another signing key (key id {key_id(held)}, not "
+                      f"{key_id(key)}); {how}")
+
+
+def _write_pub(root: Path, key: Ed25519PublicKey) -> None:
+    """Write ``root/signing.pub`` atomically (a temporary file renamed over it), mode 0644."""
+    pem = key.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    tmp = root / f".{PUB_NAME}.tmp-{os.getpid()}"
+    try:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        with os.fdopen(fd, "wb") as f:
+            os.fchmod(f.fileno(), 0o644)
+            f.write(pem)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, root / PUB_NAME)
+        _fsync_dir(root)
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise BundleError(f"{root / PUB_NAME}: cannot write the public key "
+                          f"({exc.strerror or type(exc).__name__})") from None
 
 
 def current_bundle(root: str | os.PathLike) -> Path | None:
@@ -432,16 +499,25 @@ def install_bundle(
     public_key: PublicKeyLike,
     site_sha256: str,
     layout_version: int = LAYOUT_VERSION,
+    provision_pub: bool = False,
+    replace_pub: bool = False,
 ) -> InstallResult:
     """Verify ``src``, copy it under ``root/bundles/``, verify the copy, then switch ``root/current`` to it.
 
     Keeps the bundle that was current as ``root/previous`` (for :func:`rollback`) and deletes older ones.
+    With ``provision_pub``, also makes ``public_key`` the root's ``signing.pub`` (what the runtime verifies
+    with) where it has none; one holding another key is refused before anything changes, unless ``replace_pub``.
     """
     src, root = Path(src), Path(root)
     key = load_public_key(public_key)
     info = verify_bundle(src, key, truck, site_sha256, layout_version)
+    _check_root(root, must_exist=False)
+    write_pub = provision_pub and _pub_needs_writing(root, key, replace_pub)
     bundles = root / "bundles"
-    bundles.mkdir(parents=True, exist_ok=True)
+    try:
+        bundles.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise BundleError(f"{root}: cannot create the bundle root ({exc.strerror or type(exc).__name__})") from None
     for name in ("current", "previous"):
         if (root / name).exists() and not (root / name).is_symlink():
             raise BundleError(f"{root / name}: exists and is not a symlink (this root is not managed by coophaul)")
@@ -451,7 +527,10 @@ def install_bundle(
         old = _link_id(root, "current")
         dest = bundles / info.bundle_id
         if old == info.bundle_id and _verifies(dest, key, truck, site_sha256, layout_version):
-            return InstallResult(info.bundle_id, dest, _link_id(root, "previous"), unchanged=True)
+            if write_pub:
+                _write_pub(root, key)
+            return InstallResult(info.bundle_id, dest, _link_id(root, "previous"), unchanged=True,
+                                 pub_written=write_pub)
         if not _verifies(dest, key, truck, site_sha256, layout_version):
             _stage(src, bundles, dest, [*info.manifest["files"], MANIFEST, SIGNATURE],
                    lambda p: verify_bundle(p, key, truck, site_sha256, layout_version))
@@ -459,7 +538,9 @@ def install_bundle(
             _point(root, "previous", f"bundles/{old}")
         _point(root, "current", f"bundles/{info.bundle_id}")  # the commit point
         _prune(root)
-    return InstallResult(info.bundle_id, dest, old, unchanged=False)
+        if write_pub:
+            _write_pub(root, key)
+    return InstallResult(info.bundle_id, dest, old, unchanged=False, pub_written=write_pub)
 
 
 def _stage(src: Path, bundles: Path, dest: Path, names: list[str], check: Callable[[Path], Any]) -> None:
@@ -501,8 +582,12 @@ def _prune(root: Path) -> None:
 
 
 def rollback(root: str | os.PathLike) -> str:
-    """Make ``previous`` current again (and the current one previous); returns the now-current id."""
+    """Make ``previous`` current again (and the current one previous); returns the now-current id.
+
+    A second rollback therefore undoes the first.
+    """
     root = Path(root)
+    _check_root(root, must_exist=True)
     with _locked(root):
         cur, prev = _link_id(root, "current"), _link_id(root, "previous")
         if prev is None or not (root / "bundles" / prev).is_dir():
@@ -681,9 +766,16 @@ def _parser() -> argparse.ArgumentParser:
         a.add_argument("--site-sha256", required=True, help="sha256 of this truck's site (coophaul site validate)")
         a.add_argument("--layout-version", type=int, default=LAYOUT_VERSION,
                        help=f"observation layout this runtime encodes (default {LAYOUT_VERSION})")
+        if name == "install":
+            a.add_argument("--provision-pub", action="store_true",
+                           help=f"also make --pub ROOT/{PUB_NAME} (the key the runtime verifies with) where the "
+                           "root has none; a different one there is refused, nothing installed")
+            a.add_argument("--replace-pub", action="store_true",
+                           help=f"with --provision-pub: replace a ROOT/{PUB_NAME} that holds another key (the "
+                           "previous bundle, signed with it, stops verifying)")
         a.add_argument("--json", action="store_true", help="print the result as one JSON line")
-    r = sub.add_parser("rollback", help="make the previous bundle current again")
-    r.add_argument("--root", type=Path, required=True)
+    r = sub.add_parser("rollback", help="make the previous bundle current again (a second rollback undoes it)")
+    r.add_argument("--root", type=Path, required=True, help="the truck's bundle root (holds current)")
     r.add_argument("--json", action="store_true")
     return p
 
@@ -699,10 +791,15 @@ def main(argv: list[str] | None = None) -> int:
             result = {"bundle_id": info.bundle_id, "model": str(info.model), "site": info.site}
             text = f"{args.bundle}: ok (bundle {info.bundle_id}, truck {args.truck}, site {info.site})"
         else:
-            res = install_bundle(args.bundle, args.root, args.truck, args.pub, args.site_sha256, args.layout_version)
+            if args.replace_pub and not args.provision_pub:
+                raise BundleError("--replace-pub: only with --provision-pub")
+            res = install_bundle(args.bundle, args.root, args.truck, args.pub, args.site_sha256, args.layout_version,
+                                 provision_pub=args.provision_pub, replace_pub=args.replace_pub)
             result = res.as_json()
             text = (f"bundle {res.bundle_id} already current at {args.root}" if res.unchanged else
                     f"installed bundle {res.bundle_id} at {args.root}/current (previous: {res.previous or 'none'})")
+            if res.pub_written:
+                text += f"; wrote {args.root / PUB_NAME}"
     except CoophaulError as exc:
         print(f"onboard.bundle {args.action}: error: {exc}", file=sys.stderr)
         return 2

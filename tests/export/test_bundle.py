@@ -277,3 +277,76 @@ def test_onboard_modules_stay_light() -> None:
             "{'torch', 'onnx', 'trainer', 'tools', 'firmware_sim'}); print(bad); sys.exit(1 if bad else 0)")
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
     assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def onboard_bundle(*args: str | Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "onboard.bundle", *map(str, args)], cwd=REPO, capture_output=True,
+                          text=True, timeout=120)
+
+
+def one_line_error(proc: subprocess.CompletedProcess, *needles: str) -> None:
+    assert proc.returncode == 2, proc.stderr
+    assert len(proc.stderr.splitlines()) == 1, proc.stderr
+    for n in needles:
+        assert n in proc.stderr, proc.stderr
+
+
+def test_onboard_bundle_cli_refuses_a_missing_or_file_root_in_one_line(bundle: Path, keys: tuple[Path, Path],
+                                                                       tmp_path: Path) -> None:
+    (tmp_path / "afile").write_text("x")
+    one_line_error(onboard_bundle("rollback", "--root", tmp_path / "nope"), "onboard.bundle rollback: error:",
+                   "no such directory")
+    assert not (tmp_path / "nope").exists()  # no lock file, no root made up
+    one_line_error(onboard_bundle("rollback", "--root", tmp_path / "afile"), "not a directory")
+    for root in (tmp_path / "afile", tmp_path / "afile" / "sub"):
+        one_line_error(onboard_bundle("install", bundle, "--root", root, "--truck", "0", "--pub", keys[1],
+                                      "--site-sha256", SITE.sha256),
+                       "onboard.bundle install: error:", "not a directory")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["afile"] and (tmp_path / "afile").read_text() == "x"
+
+
+def test_install_provisions_signing_pub_and_never_swaps_another_key(bundle: Path, other_bundle: Path,
+                                                                   keys: tuple[Path, Path], tmp_path: Path) -> None:
+    """`python -m onboard.bundle install --provision-pub` (what an ssh flash runs): ROOT/signing.pub, 0644."""
+    root = tmp_path / "truck"
+    base = ["--root", root, "--truck", "0", "--pub", keys[1], "--site-sha256", SITE.sha256, "--json"]
+    first = onboard_bundle("install", bundle, *base, "--provision-pub")
+    assert first.returncode == 0, first.stderr
+    assert json.loads(first.stdout)["pub_written"] is True
+    pub = root / ob.PUB_NAME
+    assert ob.load_public_key(pub).public_bytes_raw() == ob.load_public_key(keys[1]).public_bytes_raw()
+    assert pub.stat().st_mode & 0o777 == 0o644
+    assert not [p for p in root.iterdir() if ".tmp-" in p.name]
+    again = onboard_bundle("install", bundle, *base, "--provision-pub")  # same key: left as it is
+    assert again.returncode == 0 and json.loads(again.stdout)["pub_written"] is False
+
+    stranger = tmp_path / "stranger.pub"
+    stranger.write_bytes(ob.load_public_key(Ed25519PrivateKey.generate().public_key()).public_bytes(
+        ob.serialization.Encoding.PEM, ob.serialization.PublicFormat.SubjectPublicKeyInfo))
+    pub.write_bytes(stranger.read_bytes())  # the truck trusts another key
+    before = {p.name: os.readlink(p) if p.is_symlink() else None for p in root.iterdir()}
+    one_line_error(onboard_bundle("install", other_bundle, *base, "--provision-pub"), "trusts another signing key",
+                   "--replace-pub")
+    assert pub.read_bytes() == stranger.read_bytes()
+    assert {p.name: os.readlink(p) if p.is_symlink() else None for p in root.iterdir()} == before
+    assert current_bundle(root).name == bid(bundle)
+
+    replaced = onboard_bundle("install", other_bundle, *base, "--provision-pub", "--replace-pub")
+    assert replaced.returncode == 0, replaced.stderr
+    assert json.loads(replaced.stdout)["pub_written"] is True and pub.read_bytes() == keys[1].read_bytes()
+    assert current_bundle(root).name == bid(other_bundle)
+    one_line_error(onboard_bundle("install", bundle, *base, "--replace-pub"), "only with --provision-pub")
+
+
+def test_install_without_provision_pub_writes_no_key(bundle: Path, keys: tuple[Path, Path], tmp_path: Path) -> None:
+    install(bundle, tmp_path / "truck", keys)
+    assert not (tmp_path / "truck" / ob.PUB_NAME).exists()
+
+
+def test_a_second_rollback_undoes_the_first(bundle: Path, other_bundle: Path, keys: tuple[Path, Path],
+                                            tmp_path: Path) -> None:
+    install(bundle, tmp_path, keys)
+    install(other_bundle, tmp_path, keys)
+    back = onboard_bundle("rollback", "--root", tmp_path)
+    assert back.returncode == 0 and bid(bundle) in back.stdout
+    assert rollback(tmp_path) == bid(other_bundle)

@@ -12,9 +12,12 @@ from pathlib import Path
 import pytest
 
 from onboard.bundle import current_bundle, load_public_key, verify_bundle
+from onboard.links.mavlink_keys import load_key
+from onboard.runtime import load_actor
+from onboard.runtime_config import RuntimeConfig
 from tests.export.conftest import SEEDS, SITE
 from tools.cli import main
-from tools.commands.keys import load_signing_key
+from tools.commands.keys import load_signing_key, new_keypair
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -124,6 +127,66 @@ def test_flash_to_a_local_directory(bundle: Path, keys: tuple[Path, Path], tmp_p
                          (["--truck", "1", "--site", "three-trucks"], "bundle is for site")):
         one_line_error(coophaul("flash", bundle, "--target", tmp_path / "other", "--pub", keys[1], *args), needle)
         assert not (tmp_path / "other").exists()  # refused before anything was written
+
+
+def test_flash_provisions_signing_pub_so_the_runtime_verifies_with_its_default(bundle: Path, other_bundle: Path,
+                                                                              keys: tuple[Path, Path],
+                                                                              tmp_path: Path) -> None:
+    """README's flash -> onboard steps: `onboard --root ROOT` reads ROOT/signing.pub unless told otherwise."""
+    root = tmp_path / "t0"
+    proc = coophaul("flash", bundle, "--target", root, "--truck", "0", "--pub", keys[1], "--site", "default")
+    assert proc.returncode == 0, proc.stderr
+    assert f"wrote {root}/signing.pub" in proc.stdout
+    config = RuntimeConfig(root=root, truck=0)
+    assert config.pub_path == root / "signing.pub" and stat.S_IMODE(config.pub_path.stat().st_mode) == 0o644
+    _, bundle_id = load_actor(root, config.pub_path, 0, SITE)
+    assert bundle_id == current_bundle(root).name
+
+    _, stranger, _ = new_keypair(tmp_path / "stranger")
+    (root / "signing.pub").write_bytes(stranger.read_bytes())  # this truck trusts another key
+    before = sorted((str(p.relative_to(root)), p.is_symlink() and os.readlink(p)) for p in root.rglob("*"))
+    one_line_error(coophaul("flash", other_bundle, "--target", root, "--truck", "0", "--pub", keys[1], "--site",
+                            "default"), "coophaul flash: error:", "trusts another signing key", "--replace-pub")
+    assert sorted((str(p.relative_to(root)), p.is_symlink() and os.readlink(p)) for p in root.rglob("*")) == before
+    assert (root / "signing.pub").read_bytes() == stranger.read_bytes()
+
+    replaced = coophaul("flash", other_bundle, "--target", root, "--truck", "0", "--pub", keys[1], "--site",
+                        "default", "--replace-pub", "--json")
+    assert replaced.returncode == 0, replaced.stderr
+    assert json.loads(replaced.stdout)["pub_written"] is True
+    assert load_actor(root, config.pub_path, 0, SITE)[1] == json.loads(replaced.stdout)["bundle_id"]
+
+
+def test_keys_fleet_writes_a_0600_mavlink_key_and_refuses_to_overwrite(tmp_path: Path) -> None:
+    proc = coophaul("keys", "fleet", "--out", tmp_path / "k")
+    assert proc.returncode == 0, proc.stderr
+    key_file = tmp_path / "k" / "fleet.key"
+    assert len(proc.stdout.splitlines()) == 1
+    assert "ROOT/fleet.key" in proc.stdout and f"coophaul monitor --link mavlink --key {key_file}" in proc.stdout
+    assert stat.S_IMODE(key_file.stat().st_mode) == 0o600
+    before = load_key(key_file)
+    assert len(before) == 32
+    one_line_error(coophaul("keys", "fleet", "--out", tmp_path / "k"), "coophaul keys: error:", "already exists",
+                   "--force")
+    assert load_key(key_file) == before
+    key_file.chmod(0o644)
+    forced = coophaul("keys", "fleet", "--out", tmp_path / "k", "--force", "--json")
+    assert forced.returncode == 0 and json.loads(forced.stdout) == {"fleet_key": str(key_file)}
+    assert load_key(key_file) != before and stat.S_IMODE(key_file.stat().st_mode) == 0o600
+
+
+@pytest.mark.parametrize(("out", "needle"), [
+    ("FILE", "--out: not a directory"),
+    ("FILE/sub", "--out: cannot create directory"),
+    ("KEYS", "fleet.key: exists and is not a regular file"),
+])
+def test_keys_fleet_refuses_a_bad_out_before_writing(tmp_path: Path, out: str, needle: str) -> None:
+    (tmp_path / "FILE").write_text("x")
+    (tmp_path / "KEYS" / "fleet.key").mkdir(parents=True)
+    before = sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*"))
+    one_line_error(coophaul("keys", "fleet", "--out", out.replace("FILE", str(tmp_path / "FILE")).replace(
+        "KEYS", str(tmp_path / "KEYS")), "--force"), "coophaul keys: error:", needle)
+    assert sorted(p.relative_to(tmp_path) for p in tmp_path.rglob("*")) == before
 
 
 @pytest.mark.parametrize(("target", "extra", "needle"), [

@@ -2,7 +2,8 @@
 
 The server has its own host key, accepts one client key made here, listens on 127.0.0.1 only, and
 is stopped at the end. Where no sshd is installed the ssh tests are skipped (saying so); the local
-target is tested in test_cli.py either way.
+target is tested in test_cli.py either way, and the flash's ssh steps (staging, install, clean-up) also run
+against stand-in ``ssh``/``scp`` commands that run the remote side on this machine.
 """
 
 from __future__ import annotations
@@ -22,11 +23,15 @@ from pathlib import Path
 import pytest
 
 from onboard.bundle import current_bundle, verify_bundle
+from onboard.runtime import load_actor
 from tests.export.conftest import SITE
 from tools.commands.keys import new_keypair
 
 REPO = Path(__file__).resolve().parents[2]
 SSHD = shutil.which("sshd") or "/usr/sbin/sshd"
+# the truck's Python, running this checkout's onboard package (not whichever one the interpreter has installed)
+REMOTE_PYTHON = f"env PYTHONPATH={REPO} {sys.executable}"
+NO_COOPHAUL = f"{sys.executable} -I -S"  # a Python on the truck without coophaul (no site-packages, no cwd)
 
 
 def free_port() -> int:
@@ -85,21 +90,23 @@ def sshd(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Server]:
         proc.wait(timeout=10)
 
 
-def flash(bundle: Path, target: str, *extra: str | Path) -> subprocess.CompletedProcess:
+def flash(bundle: Path, target: str, *extra: str | Path, env: dict[str, str] | None = None
+          ) -> subprocess.CompletedProcess:
     return subprocess.run([sys.executable, "-m", "tools", "flash", str(bundle), "--target", target,
-                           *map(str, extra)], cwd=REPO, capture_output=True, text=True, timeout=120)
+                           *map(str, extra)], cwd=REPO, capture_output=True, text=True, timeout=120, env=env)
 
 
 def test_flash_over_ssh_installs_on_the_remote(sshd: Server, bundle: Path, other_bundle: Path,
                                                keys: tuple[Path, Path], tmp_path: Path) -> None:
     root = tmp_path / "truck root"  # a space: remote paths must be quoted
     target = f"ssh://{sshd.user}@127.0.0.1:{sshd.port}{root}"
-    common = ["--truck", "1", "--pub", keys[1], "--site", "default", "--remote-python", sys.executable,
+    common = ["--truck", "1", "--pub", keys[1], "--site", "default", "--remote-python", REMOTE_PYTHON,
               *sshd.client_opts, "--json"]
     first = flash(bundle, target, *common)
     assert first.returncode == 0, first.stderr
-    assert json.loads(first.stdout)["previous"] is None
+    assert json.loads(first.stdout)["previous"] is None and json.loads(first.stdout)["pub_written"] is True
     verify_bundle(current_bundle(root), keys[1], 1, SITE.sha256)
+    assert load_actor(root, root / "signing.pub", 1, SITE)[1] == current_bundle(root).name  # the runtime's default
     second = flash(other_bundle, target, *common)
     assert second.returncode == 0, second.stderr
     assert current_bundle(root).name == json.loads(second.stdout)["bundle_id"] != json.loads(first.stdout)["bundle_id"]
@@ -111,7 +118,7 @@ def test_the_remote_refuses_with_its_own_key_and_keeps_the_version(sshd: Server,
     """The truck verifies with the key it holds (--remote-pub): a bundle signed by another key is refused there."""
     root = tmp_path / "truck"
     target = f"ssh://{sshd.user}@127.0.0.1:{sshd.port}{root}"
-    base = ["--truck", "0", "--pub", keys[1], "--site", "default", "--remote-python", sys.executable,
+    base = ["--truck", "0", "--pub", keys[1], "--site", "default", "--remote-python", REMOTE_PYTHON,
             *sshd.client_opts]
     assert flash(bundle, target, *base).returncode == 0
     before = current_bundle(root)
@@ -136,3 +143,90 @@ def test_malformed_ssh_targets_are_refused(bundle: Path, keys: tuple[Path, Path]
         proc = flash(bundle, target, "--truck", "0", "--pub", keys[1], "--site", "default")
         assert proc.returncode == 2 and len(proc.stderr.splitlines()) == 1, (target, proc.stderr)
         assert "--target" in proc.stderr
+
+
+def test_a_truck_without_coophaul_names_remote_python_and_leaves_nothing(sshd: Server, bundle: Path,
+                                                                         keys: tuple[Path, Path],
+                                                                         tmp_path: Path) -> None:
+    root = tmp_path / "fresh"
+    proc = flash(bundle, f"ssh://{sshd.user}@127.0.0.1:{sshd.port}{root}", "--truck", "0", "--pub", keys[1],
+                 "--site", "default", "--remote-python", NO_COOPHAUL, *sshd.client_opts)
+    assert proc.returncode == 2 and len(proc.stderr.splitlines()) == 1, proc.stderr
+    assert "No module named" in proc.stderr and "--remote-python" in proc.stderr
+    assert not root.exists()  # the root and its incoming/ that flash made are gone again
+
+
+# --------------------------------------------------------------------------- stand-in ssh and scp
+
+FAKE_SSH = """\
+import os, subprocess, sys, time
+argv = sys.argv[1:]
+if "-N" in argv:  # the ControlMaster: 'authenticated' once its socket exists; runs until stopped
+    sock = next(o.split("=", 1)[1] for o in argv if o.startswith("ControlPath="))
+    open(sock, "w").close()
+    while True:
+        time.sleep(1)
+cmd = argv[argv.index("--") + 2]
+sys.exit(subprocess.run(["sh", "-c", cmd]).returncode)
+"""
+FAKE_SCP = """\
+import shutil, sys
+src, dest = sys.argv[sys.argv.index("--") + 1:]
+path = dest.split(":", 1)[1]
+shutil.copytree(src, path.rstrip("/") + "/" + src.rstrip("/").rsplit("/", 1)[-1], symlinks=True)
+"""
+
+
+@pytest.fixture
+def fake_ssh(tmp_path: Path) -> dict[str, str]:
+    """An environment whose ``ssh`` and ``scp`` run the 'remote' commands here, as sshd would."""
+    bin_dir = tmp_path / "fake-bin"
+    bin_dir.mkdir()
+    for name, code in (("ssh", FAKE_SSH), ("scp", FAKE_SCP)):
+        (bin_dir / name).write_text(f"#!{sys.executable}\n{code}")
+        (bin_dir / name).chmod(0o755)
+    return {**os.environ, "PATH": f"{bin_dir}:{os.environ['PATH']}", "PYTHONPATH": str(REPO)}
+
+
+def test_flash_over_ssh_provisions_signing_pub_and_refuses_another(fake_ssh: dict[str, str], bundle: Path,
+                                                                   other_bundle: Path, keys: tuple[Path, Path],
+                                                                   tmp_path: Path) -> None:
+    root = tmp_path / "truck"
+    target = f"ssh://truck{root}"
+    base = ["--truck", "0", "--pub", keys[1], "--site", "default", "--remote-python", REMOTE_PYTHON]
+    first = flash(bundle, target, *base, env=fake_ssh)
+    assert first.returncode == 0, first.stderr
+    assert f"wrote {target}/signing.pub" in first.stdout
+    assert load_actor(root, root / "signing.pub", 0, SITE)[1] == current_bundle(root).name
+    assert list((root / "incoming").iterdir()) == []
+
+    _, stranger, _ = new_keypair(tmp_path / "stranger")
+    (root / "signing.pub").write_bytes(stranger.read_bytes())
+    before = current_bundle(root)
+    proc = flash(other_bundle, target, *base, env=fake_ssh)
+    assert proc.returncode == 2 and len(proc.stderr.splitlines()) == 1, proc.stderr
+    assert "trusts another signing key" in proc.stderr and "--replace-pub" in proc.stderr
+    assert current_bundle(root) == before and (root / "signing.pub").read_bytes() == stranger.read_bytes()
+    assert list((root / "incoming").iterdir()) == []
+
+    replaced = flash(other_bundle, target, *base, "--replace-pub", "--json", env=fake_ssh)
+    assert replaced.returncode == 0, replaced.stderr
+    assert load_actor(root, root / "signing.pub", 0, SITE)[1] == json.loads(replaced.stdout)["bundle_id"]
+
+
+@pytest.mark.parametrize("existing", [False, True])
+def test_flash_over_ssh_to_a_truck_without_coophaul(fake_ssh: dict[str, str], bundle: Path, keys: tuple[Path, Path],
+                                                    tmp_path: Path, existing: bool) -> None:
+    """The error names --remote-python; the incoming/ (and root) that flash made are removed again."""
+    root = tmp_path / "truck"
+    if existing:
+        root.mkdir()
+        (root / "keep").write_text("x")
+    proc = flash(bundle, f"ssh://truck{root}", "--truck", "0", "--pub", keys[1], "--site", "default",
+                 "--remote-python", NO_COOPHAUL, env=fake_ssh)
+    assert proc.returncode == 2 and len(proc.stderr.splitlines()) == 1, proc.stderr
+    assert "No module named" in proc.stderr and "--remote-python" in proc.stderr
+    if existing:
+        assert sorted(p.name for p in root.iterdir()) == ["keep"]
+    else:
+        assert not root.exists()

@@ -3,7 +3,9 @@
 The bundle is verified here first (nothing is sent that the truck would refuse), then installed by
 :func:`onboard.bundle.install_bundle` — in a local directory directly, or on a remote truck over
 ssh/scp (BatchMode: keys only, never a password prompt), where ``python -m onboard.bundle install``
-verifies it again after the transfer and switches ``current`` atomically.
+verifies it again after the transfer and switches ``current`` atomically. Either way ``ROOT/signing.pub``
+(the key the runtime verifies with) is provisioned from the verifying key where the root has none; one
+holding another key is refused, nothing installed, unless ``--replace-pub``.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from onboard.bundle import install_bundle, load_public_key, verify_bundle
+from onboard.bundle import PUB_NAME, install_bundle, load_public_key, verify_bundle
 from onboard.errors import CoophaulError
 from onboard.observation import actor_io
 from onboard.site import load_site
@@ -81,7 +83,9 @@ def register(sub: argparse._SubParsersAction) -> None:
         "ROOT/bundles/<id>/ and an atomically switched ROOT/current symlink (ROOT/previous keeps the "
         "last version for rollback). An interrupted flash leaves the previous version active. "
         "For ssh://[user@]host[:port]/ROOT the bundle is copied with scp and installed by "
-        "`python -m onboard.bundle install` on the truck, which verifies it again.",
+        "`python -m onboard.bundle install` on the truck, which verifies it again. ROOT/signing.pub, the key "
+        "the runtime verifies with, is written from the verifying key where the root has none; a root that "
+        "trusts another key is refused (--replace-pub to replace it).",
     )
     p.add_argument("bundle", type=Path, metavar="BUNDLE", help="bundle directory from `coophaul export`")
     p.add_argument("--target", required=True, metavar="DIR|ssh://host/path", help="the truck's bundle root")
@@ -89,6 +93,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--pub", type=Path, required=True, metavar="KEY", help="signing.pub to verify the bundle with")
     p.add_argument("--site", required=True, metavar="SITE",
                    help="the site the truck works on (shipped name or YAML path); the bundle must be for it")
+    p.add_argument("--replace-pub", action="store_true",
+                   help=f"replace a ROOT/{PUB_NAME} that holds another key (the truck's trust anchor; its "
+                   "previous bundle, signed with the old key, stops verifying)")
     p.add_argument("--remote-python", metavar="CMD",
                    help="ssh only: the Python on the truck that has coophaul[onboard] (default python3)")
     p.add_argument("--remote-pub", metavar="PATH",
@@ -137,7 +144,8 @@ def cmd_flash(args: argparse.Namespace) -> int:
         if ssh_target is not None:
             result = flash_ssh(args, ssh_target, site.sha256, status.update)
         else:
-            result = install_bundle(args.bundle, args.target, args.truck, pub, site.sha256).as_json()
+            result = install_bundle(args.bundle, args.target, args.truck, pub, site.sha256, provision_pub=True,
+                                    replace_pub=args.replace_pub).as_json()
     result = {"target": args.target, "truck": args.truck, **result}
     if args.json:
         print(json.dumps(result))
@@ -146,6 +154,8 @@ def cmd_flash(args: argparse.Namespace) -> int:
     else:
         print(f"flashed bundle {info.bundle_id} to truck {args.truck} at {args.target} "
               f"(previous: {result.get('previous') or 'none'})")
+    if result.get("pub_written") and not args.json:
+        print(f"wrote {args.target.rstrip('/')}/{PUB_NAME} (the key the runtime verifies with)")
     return 0
 
 
@@ -171,6 +181,17 @@ def _run(cmd: list[str], what: str) -> str:
         lines = [ln for ln in proc.stderr.strip().splitlines() if ln.strip()]
         raise FlashError(f"{what}: {lines[-1] if lines else f'exit code {proc.returncode}'}")
     return proc.stdout
+
+
+def _install_failed(exc: FlashError, python: str) -> FlashError:
+    """The remote install's error, with what to do where the truck's Python lacks (this) coophaul."""
+    msg = str(exc)
+    if ("No module named" in msg and "onboard" in msg) or msg.endswith("not found"):
+        return FlashError(f"{msg} ({python} on the truck has no coophaul: pip install 'coophaul[onboard]' there, "
+                          "or pass --remote-python CMD, e.g. --remote-python /opt/coophaul/venv/bin/python)")
+    if "unrecognized arguments" in msg:
+        return FlashError(f"{msg} (the truck's coophaul is older than this one; upgrade it there)")
+    return exc
 
 
 @contextlib.contextmanager
@@ -231,7 +252,8 @@ def flash_ssh(args: argparse.Namespace, target: SshTarget, site_sha256: str, say
         with _ssh_master(opts, port, target) as mux:
             ssh = ["ssh", *opts, *mux, *(["-p", *port] if port else []), "--", target.dest]
             scp = ["scp", "-B", "-q", "-r", *opts, *mux, *(["-P", *port] if port else []), "--"]
-            _run([*ssh, f"mkdir -p -- {q(root + '/incoming')}"], f"ssh {target.dest}")
+            made = _run([*ssh, f"[ -d {q(root)} ] || echo root; [ -d {q(root + '/incoming')} ] || echo incoming; "
+                               f"mkdir -p -- {q(root + '/incoming')}"], f"ssh {target.dest}").split()
             done = False
             try:
                 say(f"copying the bundle to {target.dest}:{incoming}...")
@@ -239,14 +261,22 @@ def flash_ssh(args: argparse.Namespace, target: SshTarget, site_sha256: str, say
                 say(f"installing on {target.dest}...")
                 python = " ".join(q(w) for w in shlex.split(args.remote_python or "python3"))
                 install = (f"{python} -m onboard.bundle install {q(incoming + '/bundle')} --root {q(root)} "
-                           f"--truck {int(args.truck)} --pub {q(remote_pub)} --site-sha256 {q(site_sha256)} --json")
-                out = _run([*ssh, f"{install}; rc=$?; rm -rf -- {q(incoming)}; exit $rc"], f"install on {target.dest}")
+                           f"--truck {int(args.truck)} --pub {q(remote_pub)} --site-sha256 {q(site_sha256)} "
+                           f"--provision-pub {'--replace-pub ' if args.replace_pub else ''}--json")
+                try:
+                    out = _run([*ssh, f"{install}; rc=$?; rm -rf -- {q(incoming)}; exit $rc"],
+                               f"install on {target.dest}")
+                except FlashError as exc:
+                    raise _install_failed(exc, python) from None
                 done = True
             finally:
-                if not done:  # best effort: never mask the real error
+                if not done:  # best effort: never mask the real error; rmdir removes only what stayed empty
+                    undo = [f"rm -rf -- {q(incoming)}"]
+                    undo += [f"rmdir -- {q(root + '/incoming')}"] if "incoming" in made else []
+                    undo += [f"rmdir -- {q(root)}"] if "root" in made else []
                     with contextlib.suppress(OSError, subprocess.TimeoutExpired):
-                        subprocess.run([*ssh, f"rm -rf -- {q(incoming)}"], capture_output=True, timeout=60,
-                                       stdin=subprocess.DEVNULL)
+                        subprocess.run([*ssh, "{ " + "; ".join(undo) + "; } 2>/dev/null"], capture_output=True,
+                                       timeout=60, stdin=subprocess.DEVNULL)
     try:
         return json.loads(out.strip().splitlines()[-1])
     except (ValueError, IndexError):
