@@ -59,6 +59,9 @@ def build_parser() -> argparse.ArgumentParser:
         description="Autonomous RC dump trucks that learn to cooperate (game-theoretic MA-DDPG), "
         "with no central coordinator.",
     )
+    from onboard import __version__
+
+    parser.add_argument("--version", action="version", version=f"coophaul {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for name in COMMANDS:
         if importlib.util.find_spec(f"tools.commands.{name}") is None:

@@ -44,6 +44,9 @@ def test_the_latency_bench_refuses_a_missing_model_in_one_line(tmp_path: Path) -
     (["onboard", "--decisions", "-5"], "--decisions: must be >= 1, got -5"),
     (["sim", "--speedup", "-3"], "--speedup: must be in 0.1..50, got -3.0"),
     (["sim", "--speedup", "nan"], "--speedup: must be in 0.1..50, got nan"),
+    (["env", "--fuzz"], "--fuzz: only for bench onboard, not env (it would be ignored)"),
+    (["train", "--decisions", "500"], "--decisions: only for bench onboard, not train (it would be ignored)"),
+    (["env", "--link", "can"], "--link: only for bench onboard and sim, not env (it would be ignored)"),
 ])
 def test_bench_refuses_bad_options_before_starting(tmp_path: Path, args: list[str], message: str) -> None:
     proc = subprocess.run([sys.executable, "-m", "tools", "bench", *args], cwd=tmp_path, capture_output=True,

@@ -13,6 +13,9 @@ from onboard.errors import CoophaulError
 SUITES = ("env", "train", "onboard", "sim")
 
 
+_DEFAULTS: dict[str, object] = {}
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bench",
@@ -44,11 +47,22 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speedup", type=float, default=6.0, help="sim: drive profile speed-up (default 6)")
     p.add_argument("--json", action="store_true", help="print JSON only")
     p.set_defaults(func=cmd_bench)
+    _DEFAULTS.update({dest: p.get_default(dest) for dest in OPTION_SUITES})
+
+
+# the suites each option is for (not --site and --json: every suite's); one given to another suite is refused
+OPTION_SUITES = {"seconds": ("env",), "config": ("train",), "quick": ("train",), "decisions": ("onboard",),
+                 "paced": ("onboard",), "jitter_seconds": ("onboard",), "fuzz": ("onboard",),
+                 "link": ("onboard", "sim"), "bundle": ("sim",), "pub": ("sim",), "speedup": ("sim",)}
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
     if args.suite not in SUITES:
         raise CoophaulError(f"suite: unknown benchmark {args.suite!r} (have: {', '.join(SUITES)})")
+    for dest, suites in OPTION_SUITES.items():
+        if args.suite not in suites and getattr(args, dest) != _DEFAULTS[dest]:
+            raise CoophaulError(f"--{dest.replace('_', '-')}: only for bench {' and '.join(suites)}, "
+                                f"not {args.suite} (it would be ignored)")
     for name, value in (("--seconds", args.seconds), ("--jitter-seconds", args.jitter_seconds)):
         if not (math.isfinite(value) and value > 0):
             raise CoophaulError(f"{name}: must be a finite number > 0, got {value}")
