@@ -26,6 +26,8 @@ setup: $(STAMP)
 # The main job: a quick swarm on the default site, trained, exported, scored (torch and ONNX), then run in the
 # loop: simulated firmware + one onboard runtime process per truck over CAN.
 demo: $(STAMP)
+	@# the demo's own outputs from a previous run go first (train and export refuse to replace them); the keys stay
+	rm -rf $(OUT)/demo-run $(OUT)/demo-bundle $(OUT)/fleet.mcap
 	$(BIN)/coophaul site validate default
 	$(BIN)/coophaul site show default --out $(OUT)/default-map.png
 	$(BIN)/coophaul site baselines default

@@ -290,8 +290,9 @@ def parse_manifest(data: bytes) -> dict[str, Any]:
 def read_manifest(path: str | os.PathLike) -> dict[str, Any]:
     """A bundle's manifest, structure-checked but *not* signature-checked (for local evaluation only)."""
     path = Path(path)
+    data = _read_small(path / MANIFEST, MAX_MANIFEST_BYTES, "not a bundle", str(path))  # names the path itself
     try:
-        return parse_manifest(_read_small(path / MANIFEST, MAX_MANIFEST_BYTES, "not a bundle", str(path)))
+        return parse_manifest(data)
     except BundleError as exc:
         raise BundleError(f"{path}: {exc}") from None
 
@@ -353,6 +354,18 @@ def _verify(path: Path, key: Ed25519PublicKey, truck: int, site_sha256: str, lay
     _check_files(path, m["files"])
     return BundleInfo(path, bundle_id(data), truck,
                       path / m["models"][str(truck)], m)
+
+
+def verify_files(path: str | os.PathLike, manifest: dict[str, Any]) -> None:
+    """Check that ``path`` holds exactly the files ``manifest`` lists, with their sizes and sha256 — what
+    :func:`verify_bundle` checks after the signature, for a manifest read with :func:`read_manifest`."""
+    path = Path(path)
+    try:
+        _check_files(path, manifest["files"])
+    except BundleError as exc:
+        raise BundleError(f"{path}: {exc}") from None
+    except OSError as exc:
+        raise BundleError(f"{path}: cannot read bundle ({exc.strerror or type(exc).__name__})") from None
 
 
 def _claimed_signer(data: bytes) -> str:

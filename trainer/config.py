@@ -117,11 +117,16 @@ def named_configs() -> list[str]:
     return sorted(p.stem for p in CONFIG_DIR.glob("*.yaml"))
 
 
-def _format(exc: ValidationError, where: str) -> str:
+def _format(exc: ValidationError, where: str, overrides: dict[str, Any] | None = None) -> str:
+    """One line for the first error; a field given in ``overrides`` (``--set``) is blamed on --set, not ``where``."""
     err = exc.errors()[0]
     if not err["loc"]:  # a check across fields: its message names them
         return f"{where}: {err['msg'].removeprefix('Value error, ')}"
     field = ".".join(str(p) for p in err["loc"])
+    if overrides is not None and err["loc"][0] in overrides:
+        if err["type"] == "extra_forbidden":
+            return f"--set {field}={overrides[err['loc'][0]]}: no such config field"
+        return f"--set {field}: {err['msg']}"
     return f"{where}: {field}: {err['msg']}"
 
 
@@ -144,7 +149,7 @@ def load_config(name_or_path: str | Path, **overrides: Any) -> TrainConfig:
     try:
         return TrainConfig(**data)
     except ValidationError as exc:
-        raise CoophaulError(_format(exc, str(path))) from None
+        raise CoophaulError(_format(exc, str(path), overrides)) from None
 
 
 def config_from_dict(data: dict[str, Any], where: str = "config") -> TrainConfig:

@@ -2,12 +2,13 @@
 
 from __future__ import annotations
 
-import json
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from onboard.bundle import PublicKeyLike, read_manifest, verify_bundle, verify_files
 from onboard.errors import CoophaulError
 from trainer.config import config_from_dict
 from trainer.env.task import TaskConfig
@@ -28,8 +29,32 @@ def load_learner(run_dir: Path) -> tuple[dict, Learner]:
     return meta, learner
 
 
+def check_bundle(bundle: Path, run_dir: Path, meta: dict, public_key: PublicKeyLike | None = None) -> dict[str, Any]:
+    """The manifest of ``bundle`` once its files match it (and, given ``public_key``, its signature verifies)
+    and it was exported from the run ``meta`` describes; otherwise a one-line refusal."""
+    manifest = read_manifest(bundle)
+    if public_key is None:
+        verify_files(bundle, manifest)
+    else:
+        verify_bundle(bundle, public_key, 0, manifest["site_sha256"])
+    swarm = manifest.get("swarm")
+    index, seed = (swarm.get("index"), swarm.get("seed")) if isinstance(swarm, dict) else (None, None)
+    seeds, digest = meta["seeds"], str(manifest.get("config_digest"))[:16]
+    if digest != meta["config_digest"]:
+        why = f"config digest {digest}, the run's is {meta['config_digest']}"
+    elif manifest["site_sha256"] != meta["site_sha256"]:
+        why = f"site sha256 {manifest['site_sha256'][:12]}, the run's is {meta['site_sha256'][:12]}"
+    elif isinstance(index, bool) or not isinstance(index, int) or not 0 <= index < len(seeds):
+        why = f"swarm {str(index)[:8]}, the run has swarms 0..{len(seeds) - 1}"
+    elif seeds[index] != seed:
+        why = f"swarm {index} has seed {str(seed)[:12]}, the run's swarm {index} has seed {seeds[index]}"
+    else:
+        return manifest
+    raise CoophaulError(f"{bundle}: exported from another run than {run_dir} (the bundle's {why})")
+
+
 def evaluate_run(run_dir: Path, backend: str = "torch", bundle: Path | None = None,
-                 random_starts: int = 8) -> dict:
+                 random_starts: int = 8, public_key: PublicKeyLike | None = None) -> dict:
     meta, learner = load_learner(run_dir)
     cfg = learner.cfg
     optimum = solve(TaskConfig(site=cfg.site)).optimal_steps
@@ -41,10 +66,7 @@ def evaluate_run(run_dir: Path, backend: str = "torch", bundle: Path | None = No
             raise CoophaulError("--bundle: the onnx backend scores an exported bundle; pass --bundle BUNDLE")
         from onboard.policy import onnx_policy
 
-        manifest_path = bundle / "manifest.json"
-        if not manifest_path.is_file():
-            raise CoophaulError(f"{bundle}: not a bundle (no manifest.json)")
-        swarm = json.loads(manifest_path.read_text())["swarm"]
+        swarm = check_bundle(bundle, run_dir, meta, public_key)["swarm"]
         policy: Callable[[np.ndarray], np.ndarray] = onnx_policy(bundle, meta["trucks"])
         task = TaskConfig(site=cfg.site, fee=cfg.fee, step_cost=cfg.step_cost)
         steps = run_episodes(task, policy, batch=1)
@@ -70,6 +92,7 @@ def evaluate_run(run_dir: Path, backend: str = "torch", bundle: Path | None = No
         "site": meta["site"],
         "backend": backend,
         "optimal_steps": optimum,
+        "random_starts": random_starts,
         "swarms": swarms,
         "finish_rate": float(np.mean([s["finished"] for s in swarms])),
         "median_test_steps": float(np.median(finished)) if finished else None,

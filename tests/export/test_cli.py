@@ -69,6 +69,8 @@ def test_keys_new_refuses_a_bad_out_before_writing(tmp_path: Path, out: str, nee
 def test_export_without_a_key_says_to_run_keys_new(run_dir: Path, tmp_path: Path) -> None:
     one_line_error(coophaul("export", run_dir, "--out", tmp_path / "b"), "coophaul keys new", "--key")
     assert not (tmp_path / "b").exists()
+    usage = coophaul("export", "--help").stdout.split("\n\n")[0]
+    assert " --key KEYFILE " in usage and "[--key" not in usage  # shown as required, as it is
 
 
 def test_export_refuses_a_key_others_can_read(run_dir: Path, keys: tuple[Path, Path], tmp_path: Path) -> None:

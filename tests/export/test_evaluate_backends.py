@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -11,6 +12,7 @@ import numpy as np
 import pytest
 
 from onboard.policy import onnx_policy
+from tests.export.conftest import SEEDS, make_run
 from tests.export.test_cli import coophaul, one_line_error
 from tools.commands.keys import load_signing_key, new_keypair
 from trainer.config import load_config
@@ -58,3 +60,45 @@ def test_evaluate_refuses_bad_options_in_one_line(run_dir: Path, bundle: Path, e
     one_line_error(coophaul("evaluate", run_dir, *[str(bundle) if a == "BUNDLE" else a for a in extra]),
                    "coophaul evaluate: error: ", message)
     assert sorted(run_dir.iterdir()) == before
+
+
+@pytest.mark.parametrize("extra", [[], ["--pub", "PUB"]])
+def test_evaluate_onnx_scores_only_an_intact_bundle_of_this_run(run_dir: Path, bundle: Path, keys: tuple[Path, Path],
+                                                                tmp_path: Path, extra: list[str]) -> None:
+    extra = [str(keys[1]) if a == "PUB" else a for a in extra]
+
+    def evaluate(b: Path, run: Path = run_dir) -> subprocess.CompletedProcess:
+        return coophaul("evaluate", run, "--backend", "onnx", "--bundle", b, "--random-starts", "2", *extra)
+
+    ok = evaluate(bundle)
+    assert ok.returncode == 0 and f"seed {SEEDS[1]}: " in ok.stdout, ok.stderr
+    assert "None" not in ok.stdout  # no "median None steps" when no swarm finished
+    tampered = tmp_path / "tampered"
+    shutil.copytree(bundle, tampered)
+    model = tampered / "truck_0.onnx"
+    data = bytearray(model.read_bytes())
+    data[-1] ^= 1  # same size, other bytes: what `coophaul flash` refuses
+    model.write_bytes(bytes(data))
+    one_line_error(evaluate(tampered), "coophaul evaluate: error: ", "truck_0.onnx: sha256 does not match the manifest")
+    # a bundle of another run (other seeds), and of a run with another config
+    other = make_run(tmp_path / "other", seeds=[4, 12, 30])
+    write_bundle(other, tmp_path / "other-bundle", load_signing_key(keys[0]))
+    one_line_error(evaluate(tmp_path / "other-bundle"), "exported from another run", f"seed {SEEDS[1]}")
+    meta = json.loads((other / "run.json").read_text())
+    (other / "run.json").write_text(json.dumps({**meta, "seeds": SEEDS, "config_digest": "fedcba9876543210"}))
+    one_line_error(evaluate(bundle, other), "exported from another run", "config digest 0123456789abcdef")
+
+
+def test_evaluate_pub_verifies_the_signature(run_dir: Path, bundle: Path, tmp_path: Path) -> None:
+    _, stranger, _ = new_keypair(tmp_path / "keys")
+    one_line_error(coophaul("evaluate", run_dir, "--backend", "onnx", "--bundle", bundle, "--pub", stranger),
+                   "manifest.sig: signature does not verify")
+    one_line_error(coophaul("evaluate", run_dir, "--pub", stranger), "--pub: only with --backend onnx")
+
+
+def test_evaluate_human_output_shows_the_random_starts(run_dir: Path) -> None:
+    proc = coophaul("evaluate", run_dir, "--random-starts", "4")
+    assert proc.returncode == 0, proc.stderr
+    swarm_lines = proc.stdout.splitlines()[1:]
+    assert len(swarm_lines) == len(SEEDS) and all("/4 random starts finished" in line for line in swarm_lines)
+    assert "random starts" not in coophaul("evaluate", run_dir, "--random-starts", "0").stdout

@@ -117,6 +117,27 @@ def test_corrupt_or_mismatched_checkpoint_is_refused(tmp_path: Path) -> None:
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
 
 
+def test_train_refuses_an_out_holding_a_run_unless_resume_or_force(tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    run.mkdir()  # an empty directory is a fine --out; --resume there has nothing to continue: it says so
+    first = subprocess.run([*_train_cmd(run, 400), "--resume"], capture_output=True, text=True, timeout=300)
+    assert first.returncode == 0, first.stderr
+    assert f"coophaul train: --resume: no checkpoint in {run}; starting from the beginning" in first.stderr.splitlines()
+    files = {p.name: p.read_bytes() for p in run.iterdir()}
+    assert {"run.json", "checkpoint.pt", "actors.pt"} <= set(files)
+    for extra, needles in ((["--config", "iddpg"], ["already holds a run", "--resume to continue", "--force"]),
+                           (["--resume", "--force"], ["--force: replaces the run", "pass one of them"])):
+        proc = subprocess.run([*_train_cmd(run, 400), *extra], capture_output=True, text=True, timeout=120)
+        lines = proc.stderr.splitlines()
+        assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+        assert lines[0].startswith("coophaul train: error: ") and all(n in lines[0] for n in needles), lines[0]
+        assert {p.name: p.read_bytes() for p in run.iterdir()} == files  # nothing replaced
+    forced = subprocess.run([*_train_cmd(run, 400), "--config", "iddpg", "--force"], capture_output=True, text=True,
+                            timeout=300)
+    assert forced.returncode == 0, forced.stderr
+    assert json.loads((run / "run.json").read_text())["config"]["algo"] == "iddpg"
+
+
 REPO = Path(__file__).resolve().parents[2]
 
 
@@ -126,13 +147,15 @@ REPO = Path(__file__).resolve().parents[2]
     (["train", "--out", "run", "--seed-base", "-1"], "--seed-base: must be >= 0, got -1"),
     (["train", "--out", "run", "--set", "learning_starts=0", "--set", "batch_size=1"],
      "learning_starts: must be >= 17"),
-    *[(["train", "--out", "run", "--set", f"{field}=.inf"], f"{field}: Input should be a finite number")
+    *[(["train", "--out", "run", "--set", f"{field}=.inf"], f"--set {field}: Input should be a finite number")
       for field in ("updates_per_step", "step_cost", "lr_actor", "grad_clip", "eps_ladder", "actor_temperature")],
-    (["train", "--out", "run", "--set", "step_cost=.nan"], "step_cost: Input should be a finite number"),
+    (["train", "--out", "run", "--set", "step_cost=.nan"], "--set step_cost: Input should be a finite number"),
+    (["train", "--out", "run", "--set", "nosuch=1"], "error: --set nosuch=1: no such config field"),
+    (["train", "--out", "run", "--resume", "--force"], "--force: replaces the run in --out, --resume continues it"),
     (["train", "--out", "run", "--dask", "bogus"], "--dask: expected tcp://HOST:PORT or 'local', got 'bogus'"),
     (["train", "--out", "run", "--dask", "tcp://127.0.0.1:1"], "--dask tcp://127.0.0.1:1: cannot reach"),
     (["reproduce", "--out", "F"], "--out: 'F' is not a directory"),
-    (["reproduce", "--out", "rep", "--set", "bogus=1"], "bogus: Extra inputs are not permitted"),
+    (["reproduce", "--out", "rep", "--set", "bogus=1"], "error: --set bogus=1: no such config field"),
     (["reproduce", "--out", "rep", "--dask", "bogus"], "--dask: expected tcp://HOST:PORT or 'local', got 'bogus'"),
 ])
 def test_bad_train_and_reproduce_options_are_refused_before_any_output(tmp_path: Path, args: list[str],

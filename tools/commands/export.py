@@ -13,6 +13,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "export",
         help="export a trained swarm as a signed ONNX bundle",
+        # --key is required, but checked in cmd_export so that a missing one says how to make a key pair
+        usage="%(prog)s [-h] --out BUNDLE --key KEYFILE [--swarm auto|INDEX] [--json] RUN_DIR",
         description="Export one swarm of a training run: truck_<id>.onnx per truck (input obs "
         "[batch, obs_dim] float32, output probs [batch, n_actions], softmax inside; metadata: observation "
         "layout, action names, site and its sha256, config digest, code version, truck id, swarm seed), "
@@ -24,7 +26,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="bundle directory to create (new or empty)")
     p.add_argument("--swarm", default="auto", metavar="auto|INDEX",
                    help="which swarm: auto (default) = the finished swarm with the fewest test steps, else swarm 0")
-    p.add_argument("--key", type=Path, metavar="KEYFILE", help="signing.key from `coophaul keys new` (required)")
+    p.add_argument("--key", type=Path, metavar="KEYFILE",
+                   help="(required) signing.key to sign with; make a key pair with `coophaul keys new --out DIR`")
     p.add_argument("--json", action="store_true", help="print the result as JSON")
     p.set_defaults(func=cmd_export)
 

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import shutil
+import sys
 from pathlib import Path
 from urllib.parse import urlsplit
 
@@ -36,6 +38,27 @@ def check_dask_address(address: str | None) -> None:
         raise CoophaulError(f"--dask: expected tcp://HOST:PORT or 'local', got {address!r}")
 
 
+# what a run directory holds (``groups/``: a --dask run's group runs); one of them there means --out holds a run
+RUN_FILES = ("run.json", "checkpoint.pt", "actors.pt", "actors_last.pt", "metrics.csv", "results.json", "groups")
+
+
+def check_out(out: Path, resume: bool, force: bool) -> list[str]:
+    """Refuse an ``--out`` that holds a run unless ``--resume`` continues it or ``--force`` replaces it; returns
+    the run files there (for --force to remove)."""
+    if resume and force:
+        raise CoophaulError("--force: replaces the run in --out, --resume continues it; pass one of them")
+    held = [name for name in RUN_FILES if (out / name).exists()]
+    if held and not (resume or force):
+        raise CoophaulError(f"--out: {str(out)!r} already holds a run ({', '.join(held)}); pass --resume to "
+                            "continue it or --force to replace it")
+    return held
+
+
+def has_checkpoint(out: Path) -> bool:
+    """A checkpoint to resume from: the run's own, or a --dask group's."""
+    return (out / "checkpoint.pt").is_file() or any((out / "groups").glob("*/checkpoint.pt"))
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from trainer.config import named_configs
 
@@ -44,14 +67,17 @@ def register(sub: argparse._SubParsersAction) -> None:
         help="train swarms of trucks with MA-DDPG",
         description="Train N independent swarms (one per seed) in the same tensors. Writes RUN_DIR/run.json, "
         "metrics.csv (a row per swarm per test evaluation), checkpoint.pt (atomic; --resume continues it), "
-        "actors.pt and results.json. Named configs: " + ", ".join(named_configs()) + ".",
+        "actors.pt and results.json. A RUN_DIR that already holds a run is refused unless --resume continues it "
+        "or --force replaces it. Named configs: " + ", ".join(named_configs()) + ".",
     )
     p.add_argument("--config", default="maximum-fee0", help="named config or YAML file (default: maximum-fee0)")
     p.add_argument("--seeds", type=int, default=1, help="number of swarms, seeds SEED_BASE.. (default 1)")
     p.add_argument("--seed-base", type=int, default=0, help="first seed (default 0)")
     p.add_argument("--out", type=Path, required=True, help="run directory")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE", help="override a config field")
-    p.add_argument("--resume", action="store_true", help="continue from RUN_DIR/checkpoint.pt")
+    p.add_argument("--resume", action="store_true",
+                   help="continue from RUN_DIR/checkpoint.pt (from the beginning if there is none yet)")
+    p.add_argument("--force", action="store_true", help="replace a run already in RUN_DIR (its files are removed)")
     p.add_argument("--dask", metavar="ADDRESS", help="run on a Dask cluster: tcp://HOST:8786 or 'local'")
     p.add_argument("--workers", type=int, default=2, help="swarm groups to split the seeds into with --dask")
     p.add_argument("--tensorboard", type=Path, metavar="DIR", help="also log scalars to TensorBoard in DIR")
@@ -69,8 +95,18 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CoophaulError(f"--seed-base: must be >= 0, got {args.seed_base}")
     check_dir_path(args.out, "--out")
     check_dask_address(args.dask)
+    held = check_out(args.out, args.resume, args.force)
     cfg = load_config(args.config, **parse_overrides(args.set))
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
+    if args.resume and not has_checkpoint(args.out):
+        print(f"coophaul train: --resume: no checkpoint in {args.out}; starting from the beginning", file=sys.stderr)
+    if args.force:
+        for name in held:  # the old run goes first: a kill must not leave its actors beside the new run.json
+            path = args.out / name
+            if path.is_dir() and not path.is_symlink():
+                shutil.rmtree(path)
+            else:
+                path.unlink()
     if args.dask:
         from trainer.distributed import train_on_dask
 
