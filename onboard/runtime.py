@@ -543,6 +543,9 @@ def load_actor(root: Path, pub: Path, truck: int, site: Site) -> tuple[Any, str]
     current = root / "current"
     if not current.exists():
         raise BundleError(f"{root}: no bundle installed ({current} missing; install one with `coophaul flash`)")
+    if not pub.exists():
+        raise BundleError(f"{pub}: no public key to verify the bundle with (`coophaul flash` puts its --pub there; "
+                          "or pass --pub)")
     return verified_actor(current, pub, truck, site)
 
 

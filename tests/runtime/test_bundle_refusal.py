@@ -100,6 +100,17 @@ def test_refuses_a_root_with_no_bundle_through_the_cli(tmp_path: Path, greedy_bu
     assert len(lines) == 1 and lines[0].startswith("coophaul onboard: error: ") and "no bundle installed" in lines[0]
 
 
+def test_a_root_without_its_public_key_says_where_the_key_goes(tmp_path: Path,
+                                                                greedy_bundle: tuple[Path, Path, Path]) -> None:
+    bundle, _, pub = greedy_bundle
+    install_bundle(bundle, tmp_path / "root", 0, pub, SITE.sha256)  # the installer alone writes no signing.pub
+    proc = run_python(["-m", "tools", "onboard", "--root", str(tmp_path / "root"), "--truck", "0", "--link", "can",
+                       "--can-interface", "virtual", "--max-seconds", "1"])
+    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert "signing.pub: no public key to verify the bundle with" in lines[0] and "--pub" in lines[0]
+
+
 @pytest.mark.parametrize(("extra", "needle"), [
     (["--max-seconds", "-1"], "--max-seconds: must be a finite number > 0, got -1.0"),
     (["--max-seconds", "0"], "--max-seconds: must be a finite number > 0, got 0.0"),
