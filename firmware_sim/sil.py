@@ -47,11 +47,11 @@ from onboard.bundle import (
 )
 from onboard.errors import CoophaulError
 from onboard.links.base import Link, Role
-from onboard.messages import EStop, TruckState
+from onboard.messages import OPERATOR_ESTOP_SOURCE, EStop, TruckState
 from onboard.site import Site, load_site
 
 REPO = Path(__file__).resolve().parents[1]
-OPERATOR_SOURCE = 15  # the e-stop source id of the SIL's ground station (CAN ids carry 0..15)
+OPERATOR_SOURCE = OPERATOR_ESTOP_SOURCE  # the e-stop source of the SIL's ground station
 START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 8.0
 
@@ -104,6 +104,8 @@ class SilConfig:
     link: one more slcan hub port, or the ground-station port (then without the SIL's own ``monitor``)."""
     ros_record: Path | None = None
     """With ``ros_monitor``: the MCAP file it records into."""
+    ros_estop: bool = False
+    """With ``ros_monitor``: it also takes e-stops from ``/fleet/estop`` (``coophaul monitor --estop``)."""
 
 
 def _absolute_paths(config: SilConfig) -> SilConfig:
@@ -275,6 +277,7 @@ class Sil:
             self._thread(self._run_monitor, "sil-monitor")
         if cfg.ros_monitor:
             record = [] if cfg.ros_record is None else ["--record", str(cfg.ros_record)]
+            record += ["--estop"] if cfg.ros_estop else []
             self.ros_monitor = self._spawn([sys.executable, "-m", "tools", "monitor", "--site", cfg.site, "--trucks",
                                             str(n), "--exit-with-parent", "--json", *ros_link, *record], "ros_monitor",
                                            pipe_stdout=True)

@@ -78,6 +78,8 @@ class EStop:
 
 Message = TruckState | FirmwareStatus | PositionFix | DriveCommand | ArmCommand | EStop
 
+OPERATOR_ESTOP_SOURCE = 15  # the e-stop source of a ground station (the DBC's operator console; CAN carries 0..15)
+
 # Nominal rates in Hz: the single source for send periods and staleness.
 RATES: dict[type, float] = {
     TruckState: 10.0,  # and sooner when the speed or the move changes (onboard.runtime, STATE_SPEED_CHANGE_FRACTION)

@@ -106,6 +106,45 @@ def test_the_monitor_shows_the_fleet_to_another_ros_node_and_records_it(greedy_b
     assert math.hypot(last.pose.position.x - final[0]["x_m"], last.pose.position.y - final[0]["y_m"]) < 0.3
 
 
+def _world(sil: Sil) -> list[dict[str, Any]]:
+    return sil.world_status.get("trucks") or []
+
+
+def test_an_estop_published_on_fleet_estop_stops_every_truck_and_its_release_lets_them_go(
+        greedy_bundle: tuple[Path, Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from std_msgs.msg import Bool
+
+    bundle, _, pub = greedy_bundle
+    monkeypatch.setenv("ROS_DOMAIN_ID", str(1 + (os.getpid() + 50) % 100))
+    config = SilConfig(bundle, link="can", pub=pub, timeout_s=120.0, speedup=6.0, workdir=tmp_path / "sil",
+                       ros_monitor=True, ros_estop=True)
+    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+    node = rclpy.create_node("coophaul_test_operator")
+    button = node.create_publisher(Bool, "/fleet/estop", 10)
+    try:
+        with Sil(config, _say) as sil:
+            assert sil.wait_until(lambda: sil.operating() and all(t["odometer_m"] > 1.0 for t in _world(sil)), 60.0,
+                                  "trucks under way")
+            assert sil.wait_until(lambda: node.count_subscribers("/fleet/estop") >= 1, 10.0, "monitor listening")
+            button.publish(Bool(data=True))
+            stopped = sil.wait_until(lambda: all(t["speed_mps"] == 0.0 for t in _world(sil))
+                                     and all("estop" in (sil.summary(i) or {}).get("active_vetoes", [])
+                                             for i in range(sil.n)), 5.0, "e-stop from ROS")
+            assert stopped, _world(sil)
+            odo = [t["odometer_m"] for t in _world(sil)]
+            time.sleep(1.5)  # held: the monitor re-sends it at 2 Hz
+            assert [t["odometer_m"] for t in _world(sil)] == pytest.approx(odo, abs=0.01)
+            button.publish(Bool(data=False))
+            assert sil.wait_until(lambda: any(t["odometer_m"] > o + 0.5 for t, o in zip(_world(sil), odo,
+                                                                                      strict=True)), 10.0, "released")
+            sil.stop()
+            summary = sil.ros_summary
+    finally:
+        node.destroy_node()
+        rclpy.try_shutdown()
+    assert summary is not None and summary["estop"]["last"] is False and summary["estop"]["sent"] >= 4
+
+
 def _state(truck: int, x: float, loaded: bool, action: int) -> TruckState:
     return TruckState(truck, x, 0.5, 0.3, 0.2, 0, loaded, False, 1, action)
 

@@ -27,7 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "it to ROS 2: /truck_<id>/odom (nav_msgs/Odometry), /truck_<id>/pose (geometry_msgs/PoseStamped), "
         "/truck_<id>/action (std_msgs/String, when it changes), /site/markers (visualization_msgs/MarkerArray) "
         "and /diagnostics (diagnostic_msgs/DiagnosticArray), frames map and truck_<id>/base_link. It sends "
-        "nothing to the trucks. ROS discovery stays on this host (ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) "
+        "nothing to the trucks, unless --estop lets /fleet/estop stop them. ROS discovery stays on this host "
+        "(ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) "
         "unless the environment says otherwise. Runs until SIGINT/SIGTERM or --max-seconds; prints a summary.",
     )
     p.add_argument("--link", choices=LINK_NAMES, default="can",
@@ -47,6 +48,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--fleet-hz", type=float, default=2.0, metavar="HZ",
                    help="rate of /site/markers and /diagnostics (default 2)")
     p.add_argument("--max-seconds", type=float, metavar="S", help="stop after S seconds (default: until signalled)")
+    p.add_argument("--estop", action="store_true",
+                   help="also listen on /fleet/estop (std_msgs/Bool): true engages the e-stop on every truck, false "
+                   "releases this monitor's e-stop (the only message it then sends the trucks)")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop when the starting process exits (used by coophaul sim --ros)")
@@ -121,7 +125,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     print(f"monitor: {args.link} link open, publishing to ROS 2 (node coophaul_monitor, discovery "
           f"{os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']})" + (f", recording {args.record}" if recorder else ""),
           file=sys.stderr, flush=True)
-    monitor = FleetMonitor(node, link, site, trucks, recorder=recorder, fleet_hz=args.fleet_hz)
+    monitor = FleetMonitor(node, link, site, trucks, recorder=recorder, fleet_hz=args.fleet_hz, estop=args.estop)
     try:
         monitor.run(stop, args.max_seconds, progress)
     finally:

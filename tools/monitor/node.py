@@ -3,6 +3,11 @@
 Per state: ``/truck_<id>/odom`` and ``/truck_<id>/pose``; ``/truck_<id>/action`` when the action changes. At
 ``fleet_hz`` (and once at start): ``/site/markers`` and ``/diagnostics``. The markers' topic keeps its last
 message for late subscribers (transient local), so RViz or Foxglove opened later still draws the site.
+
+With ``estop`` the node also listens on ``/fleet/estop`` (std_msgs/Bool): true engages the e-stop on every
+truck (:class:`~onboard.messages.EStop` from the operator's source), false releases it — only this source's
+latch, a truck's own or another station's e-stop stays. An engaged e-stop is sent again at ``fleet_hz`` while
+it lasts (a lost frame, a truck restarted meanwhile), a release three times; ``/diagnostics`` carries its state.
 """
 
 from __future__ import annotations
@@ -13,13 +18,14 @@ from collections import Counter
 from collections.abc import Callable, Sequence
 from typing import Any
 
+import rclpy
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from std_msgs.msg import String
 
 from onboard.errors import CoophaulError
 from onboard.links.base import Link
-from onboard.messages import TruckState, stale_after_s
+from onboard.messages import OPERATOR_ESTOP_SOURCE, EStop, TruckState, stale_after_s
 from onboard.site import Site
 
 from . import ros_convert as rc
@@ -27,13 +33,15 @@ from .mcap_record import McapRecorder
 
 MARKERS_TOPIC = "/site/markers"
 DIAGNOSTICS_TOPIC = "/diagnostics"
+ESTOP_TOPIC = "/fleet/estop"
+RELEASE_REPEATS = 3
 
 
 class FleetMonitor:
     """Hears ``link`` (a ground-station link: it sends nothing) and publishes on ``node``."""
 
     def __init__(self, node: Node, link: Link, site: Site, trucks: Sequence[int], *,
-                 recorder: McapRecorder | None = None, fleet_hz: float = 2.0,
+                 recorder: McapRecorder | None = None, fleet_hz: float = 2.0, estop: bool = False,
                  clock: Callable[[], float] = time.time) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseStamped
@@ -59,6 +67,29 @@ class FleetMonitor:
                 topic = rc.truck_topic(truck, leaf)
                 self._pubs[topic] = node.create_publisher(msg_type, topic, 10)
         self.ignored = 0  # states of trucks not on this site
+        self.estop_enabled = estop
+        self.estop: bool | None = None  # what the operator last asked for on ESTOP_TOPIC (None: nothing yet)
+        self.estops_sent = 0
+        self._repeats = 0  # sends still due for the current e-stop state
+        if estop:
+            from std_msgs.msg import Bool
+
+            node.create_subscription(Bool, ESTOP_TOPIC, self._on_estop, 10)
+
+    def _on_estop(self, msg: Any) -> None:
+        self.estop = bool(msg.data)
+        self._repeats = RELEASE_REPEATS  # engaged: re-sent for as long as it lasts (see _send_estop)
+        self._send_estop()
+
+    def _send_estop(self) -> None:
+        if self.estop is None or (not self.estop and self._repeats <= 0):
+            return
+        try:
+            self.link.send(EStop(source=OPERATOR_ESTOP_SOURCE, engaged=self.estop))
+            self.estops_sent += 1
+        except CoophaulError as exc:
+            self.node.get_logger().warning(f"e-stop not sent: {exc}")
+        self._repeats -= 1
 
     def _publish(self, topic: str, msg: Any, t_s: float) -> None:
         self._pubs[topic].publish(msg)
@@ -81,8 +112,10 @@ class FleetMonitor:
         ages = {k: t_s - v for k, v in self.heard_at.items()}
         stale = {k: age > self.stale_s for k, age in ages.items()}
         self._publish(MARKERS_TOPIC, rc.site_markers(self.drawing, self.states, stale, t_s), t_s)
-        self._publish(DIAGNOSTICS_TOPIC,
-                      rc.diagnostics(self.drawing, self.site, self.trucks, self.states, ages, self.stale_s, t_s), t_s)
+        diag = rc.diagnostics(self.drawing, self.site, self.trucks, self.states, ages, self.stale_s, t_s)
+        if self.estop_enabled:
+            diag.status.append(rc.estop_status(self.estop, self.estops_sent))
+        self._publish(DIAGNOSTICS_TOPIC, diag, t_s)
 
     def run(self, stop: threading.Event, max_seconds: float | None = None,
             progress: Callable[[FleetMonitor], None] | None = None) -> None:
@@ -95,9 +128,12 @@ class FleetMonitor:
                 return
             if now >= next_fleet:
                 self.publish_fleet(self.clock())
+                self._send_estop()
                 next_fleet = now + self.fleet_period_s
                 if progress is not None:
                     progress(self)
+            if self.estop_enabled:
+                rclpy.spin_once(self.node, timeout_sec=0.0)  # the operator's /fleet/estop
             try:
                 msg = self.link.recv(max(0.0, min(0.05, next_fleet - time.monotonic())))
             except CoophaulError:
@@ -107,6 +143,7 @@ class FleetMonitor:
 
     def summary(self) -> dict[str, Any]:
         return {"trucks_heard": sorted(self.states), "published": dict(sorted(self.published.items())),
+                "estop": {"last": self.estop, "sent": self.estops_sent} if self.estop_enabled else None,
                 "ignored_states": self.ignored, "link": self.link.stats.as_dict(),
                 "recorded": None if self.recorder is None else {"path": str(self.recorder.path),
                                                                 "messages": self.recorder.messages}}

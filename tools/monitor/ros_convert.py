@@ -170,3 +170,12 @@ def diagnostics(drawing: SiteDrawing, site: Site, expected: Sequence[int], state
                 ("speed_mps", f"{s.speed_mps:.2f}"), ("age_s", f"{age:.2f}"))]
         out.status.append(st)
     return out
+
+
+def estop_status(engaged: bool | None, sent: int) -> DiagnosticStatus:
+    """The monitor's own e-stop: ERROR while it holds the fleet stopped, OK otherwise."""
+    st = DiagnosticStatus(name="coophaul/monitor_estop", hardware_id="monitor")
+    st.level = DiagnosticStatus.ERROR if engaged else DiagnosticStatus.OK
+    st.message = {None: "not used", True: "engaged: every truck held", False: "released"}[engaged]
+    st.values = [KeyValue(key="sent", value=str(sent))]
+    return st
