@@ -123,6 +123,12 @@ class CanSchema:
         spec = self.by_base.get(arbitration_id & ~TRUCK_MASK)
         return None if spec is None else (spec, arbitration_id & TRUCK_MASK)
 
+    def filters_for(self, *kinds: type) -> list[dict[str, int]]:
+        """python-can ``can_filters`` that pass only the frames carrying ``kinds`` (every truck's), so a node that
+        needs few of the bus's frames does not decode the rest."""
+        return [{"can_id": spec.base_id, "can_mask": MAX_STANDARD_ID & ~TRUCK_MASK, "extended": False}
+                for spec in self.by_base.values() if spec.kind in kinds]
+
     def known_ids(self) -> frozenset[int]:
         """Every identifier the schema decodes (each base id with each truck nibble)."""
         return frozenset(base | t for base in self.by_base for t in range(MAX_TRUCK + 1))

@@ -5,8 +5,10 @@ encode errors by field, TruckState's two halves, counter wrap and restart, inter
 from __future__ import annotations
 
 import math
+import os
 import random
 
+import can
 import cantools
 import pytest
 from crccheck.crc import Crc8SaeJ1850
@@ -227,3 +229,18 @@ def test_slcan_device_that_never_answers_is_an_init_error() -> None:
     finally:
         os.close(master)
         os.close(slave)
+
+
+def test_a_node_filtered_to_truck_states_gets_every_trucks_states_and_no_other_frame() -> None:
+    channel = f"filters-{os.getpid()}"
+    schema = load_schema()
+    with can.Bus(interface="virtual", channel=channel) as sender, \
+            can.Bus(interface="virtual", channel=channel, can_filters=schema.filters_for(TruckState)) as monitor:
+        for base in schema.by_base:
+            for truck in (0, 1, 15):
+                sender.send(can.Message(arbitration_id=base | truck, data=bytes(8), is_extended_id=False))
+        got = []
+        while (frame := monitor.recv(0.1)) is not None:
+            got.append(frame.arbitration_id)
+    wanted = {base | t for base, spec in schema.by_base.items() if spec.kind is TruckState for t in (0, 1, 15)}
+    assert sorted(got) == sorted(wanted) and len(wanted) == 6

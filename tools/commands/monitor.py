@@ -85,8 +85,12 @@ def _open_link(args: argparse.Namespace, trucks: list[int]) -> Any:
 
     if args.link == "can":
         from onboard.links.can_link import CanLink
+        from onboard.links.can_schema import load_schema
+        from onboard.messages import TruckState
 
-        return CanLink.open(args.can_interface, args.can_channel or "coophaul", truck=None, role=Role.MONITOR)
+        # the trucks' states only: the bus's commands, odometry and fixes (6 of 7 frames) are not decoded
+        return CanLink.open(args.can_interface, args.can_channel or "coophaul", truck=None, role=Role.MONITOR,
+                            can_filters=load_schema().filters_for(TruckState))
     from onboard.links.mavlink_keys import load_key
     from onboard.links.mavlink_link import MavlinkLink, MavlinkPorts
 
