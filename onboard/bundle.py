@@ -16,6 +16,7 @@ On a truck, under its ``root``::
     root/bundles/<id>/            verified copies; ``id`` = first 16 hex of sha256(manifest.json)
     root/current  -> bundles/<id>  the active bundle: a symlink, switched with os.replace
     root/previous -> bundles/<id>  the one before it, kept for :func:`rollback`
+    root/truck_id                  the truck it was installed for (the runtime refuses another ``--truck``)
     root/signing.pub               the key the runtime verifies ``current`` with (written by an install
                                    with ``provision_pub`` when missing; a different one is never replaced
                                    unless asked)
@@ -73,6 +74,7 @@ _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
 _HEX64 = re.compile(r"[0-9a-f]{64}")
 _KEY_ID = re.compile(r"[0-9a-f]{16}")
 PUB_NAME = "signing.pub"  # ROOT/signing.pub: the runtime's default trust anchor (runtime_config.DEFAULT_PUB)
+TRUCK_NAME = "truck_id"  # ROOT/truck_id: the truck the root was installed for; the runtime refuses another --truck
 
 PublicKeyLike = Ed25519PublicKey | bytes | str | os.PathLike
 
@@ -477,26 +479,38 @@ def _pub_needs_writing(root: Path, key: Ed25519PublicKey, replace: bool) -> bool
                       f"{key_id(key)}); {how}")
 
 
-def _write_pub(root: Path, key: Ed25519PublicKey) -> None:
-    """Write ``root/signing.pub`` atomically (a temporary file renamed over it), mode 0644."""
-    pem = key.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
-    tmp = root / f".{PUB_NAME}.tmp-{os.getpid()}"
+def _write_atomic(root: Path, name: str, data: bytes, what: str) -> None:
+    """Write ``root/name`` atomically (a temporary file renamed over it), mode 0644."""
+    tmp = root / f".{name}.tmp-{os.getpid()}"
     try:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
         fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
         with os.fdopen(fd, "wb") as f:
             os.fchmod(f.fileno(), 0o644)
-            f.write(pem)
+            f.write(data)
             f.flush()
             os.fsync(f.fileno())
-        os.replace(tmp, root / PUB_NAME)
+        os.replace(tmp, root / name)
         _fsync_dir(root)
     except OSError as exc:
         with contextlib.suppress(OSError):
             tmp.unlink()
-        raise BundleError(f"{root / PUB_NAME}: cannot write the public key "
-                          f"({exc.strerror or type(exc).__name__})") from None
+        raise BundleError(f"{root / name}: cannot write {what} ({exc.strerror or type(exc).__name__})") from None
+
+
+def _write_pub(root: Path, key: Ed25519PublicKey) -> None:
+    """Write ``root/signing.pub`` atomically, mode 0644."""
+    pem = key.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
+    _write_atomic(root, PUB_NAME, pem, "the public key")
+
+
+def flashed_truck(root: str | os.PathLike) -> int | None:
+    """The truck ``root`` was last installed for (``root/truck_id``), or None for a root from before it was kept."""
+    try:
+        return int(Path(root, TRUCK_NAME).read_text().strip())
+    except (OSError, ValueError):
+        return None
 
 
 def current_bundle(root: str | os.PathLike) -> Path | None:
@@ -542,6 +556,7 @@ def install_bundle(
         if old == info.bundle_id and _verifies(dest, key, truck, site_sha256, layout_version):
             if write_pub:
                 _write_pub(root, key)
+            _write_atomic(root, TRUCK_NAME, f"{truck}\n".encode(), "the truck id")
             return InstallResult(info.bundle_id, dest, _link_id(root, "previous"), unchanged=True,
                                  pub_written=write_pub)
         if not _verifies(dest, key, truck, site_sha256, layout_version):
@@ -553,6 +568,7 @@ def install_bundle(
         _prune(root)
         if write_pub:
             _write_pub(root, key)
+        _write_atomic(root, TRUCK_NAME, f"{truck}\n".encode(), "the truck id")
     return InstallResult(info.bundle_id, dest, old, unchanged=False, pub_written=write_pub)
 
 

@@ -538,11 +538,15 @@ class TruckRuntime:
 
 def load_actor(root: Path, pub: Path, truck: int, site: Site) -> tuple[Any, str]:
     """Verify ``root/current`` for this truck and site, and load its actor; returns (actor, bundle id)."""
-    from onboard.bundle import BundleError
+    from onboard.bundle import TRUCK_NAME, BundleError, flashed_truck
 
     current = root / "current"
     if not current.exists():
         raise BundleError(f"{root}: no bundle installed ({current} missing; install one with `coophaul flash`)")
+    flashed = flashed_truck(root)
+    if flashed is not None and flashed != truck:
+        raise BundleError(f"{root}: installed for truck {flashed} ({root / TRUCK_NAME}), not truck {truck}: its id "
+                          f"on the bus would be another truck's; flash it for truck {truck} or pass --truck {flashed}")
     if not pub.exists():
         raise BundleError(f"{pub}: no public key to verify the bundle with (`coophaul flash` puts its --pub there; "
                           "or pass --pub)")

@@ -111,6 +111,18 @@ def test_a_root_without_its_public_key_says_where_the_key_goes(tmp_path: Path,
     assert "signing.pub: no public key to verify the bundle with" in lines[0] and "--pub" in lines[0]
 
 
+def test_a_root_installed_for_one_truck_is_refused_as_another(tmp_path: Path,
+                                                              greedy_bundle: tuple[Path, Path, Path]) -> None:
+    bundle, _, pub = greedy_bundle
+    root = install_bundle(bundle, tmp_path / "root", 0, pub, SITE.sha256).path.parents[1]
+    assert (root / "truck_id").read_text() == "0\n"
+    code, lines = _run(root, 1, pub)  # the bundle holds truck 1's actor too: only the root says it is truck 0's
+    assert code == 2 and len(lines) == 1, lines
+    assert "installed for truck 0" in lines[0] and "not truck 1" in lines[0] and "--truck 0" in lines[0]
+    install_bundle(bundle, root, 1, pub, SITE.sha256)  # flashed again, for truck 1: its id follows
+    assert (root / "truck_id").read_text() == "1\n"
+
+
 @pytest.mark.parametrize(("extra", "needle"), [
     (["--max-seconds", "-1"], "--max-seconds: must be a finite number > 0, got -1.0"),
     (["--max-seconds", "0"], "--max-seconds: must be a finite number > 0, got 0.0"),
