@@ -107,7 +107,11 @@ def cmd_optimal(args: argparse.Namespace) -> int:
     if args.max_states < 1:
         raise CoophaulError(f"--max-states: must be >= 1, got {args.max_states}")
     load_site(args.site)  # validate first: a clear error before any search
-    result = solve(TaskConfig(site=args.site), max_states=args.max_states)
+    from rich.console import Console
+
+    with Console(stderr=True).status(f"searching the exact optimum of {args.site} (breadth-first, up to "
+                                     f"{args.max_states:,} states)..."):
+        result = solve(TaskConfig(site=args.site), max_states=args.max_states)
     if args.json:
         print(json.dumps(result.as_json()))
     elif result.exact:
