@@ -4,12 +4,13 @@
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.coophaul-installed
-# what a truck gets: the runtime alone (its extra, no torch), reinstalled when the runtime's files change
+# what a truck gets: the runtime alone (its extra, no torch), reinstalled when a packaged file changes
 ONBOARD_VENV ?= .venv-onboard
 ONBOARD_STAMP := $(ONBOARD_VENV)/.coophaul-installed
-ONBOARD_FILES := pyproject.toml $(shell find onboard -type f \( -name '*.py' -o -name '*.yaml' -o -name '*.dbc' \))
+ONBOARD_FILES := pyproject.toml $(shell find onboard tools trainer firmware_sim -type f \( -name '*.py' -o -name '*.yaml' \
+	-o -name '*.dbc' -o -name '*.xml' \))
 OUT ?= out
-export ROS_AUTOMATIC_DISCOVERY_RANGE ?= LOCALHOST
+# ROS 2 stays on 127.0.0.1: the CLI and the tests select tools/monitor/fastdds_loopback.xml (tools/monitor/ros_env.py)
 
 .PHONY: demo test setup lint bench
 

@@ -464,8 +464,8 @@ def _pub_needs_writing(root: Path, key: Ed25519PublicKey, replace: bool) -> bool
     path = root / PUB_NAME
     if not os.path.lexists(path):
         return True
-    if path.is_dir():
-        raise BundleError(f"{path}: is a directory, not the truck's public key; remove it first")
+    if not path.is_file():  # a directory, a FIFO (reading it would block), a dangling link
+        raise BundleError(f"{path}: not a regular file, not the truck's public key; remove it first")
     if replace:
         return True
     how = "pass --replace-pub to replace it deliberately, or remove the file"
@@ -549,6 +549,8 @@ def install_bundle(
         if (root / name).exists() and not (root / name).is_symlink():
             raise BundleError(f"{root / name}: exists and is not a symlink (this root is not managed by coophaul)")
     with _locked(root):
+        # again under the lock: a second install with another key may have provisioned it meanwhile
+        write_pub = provision_pub and _pub_needs_writing(root, key, replace_pub)
         for debris in bundles.glob(".staging-*"):  # left by an install that was killed
             shutil.rmtree(debris, ignore_errors=True)
         old = _link_id(root, "current")

@@ -79,6 +79,7 @@ class EStop:
 Message = TruckState | FirmwareStatus | PositionFix | DriveCommand | ArmCommand | EStop
 
 OPERATOR_ESTOP_SOURCE = 15  # the e-stop source of a ground station (the DBC's operator console; CAN carries 0..15)
+MONITOR_ESTOP_SOURCE = 14  # the ROS 2 monitor's own (coophaul monitor --estop): its release clears only its stop
 
 # Nominal rates in Hz: the single source for send periods and staleness.
 RATES: dict[type, float] = {

@@ -4,7 +4,9 @@ from __future__ import annotations
 
 import os
 
-os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+from tools.monitor import ros_env
+
+ros_env.apply(os.environ)  # ROS 2 sockets on 127.0.0.1 only, for the tests and every process they start
 os.environ.setdefault("MAVLINK20", "1")
 
 try:

@@ -15,6 +15,7 @@ import sys
 from pathlib import Path
 
 from onboard.errors import CoophaulError
+from tools.monitor import ros_env
 
 
 def check_dir_path(path: str | os.PathLike, option: str) -> None:
@@ -69,12 +70,14 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             importlib.import_module(f"tools.commands.{name}").register(sub)
         except ModuleNotFoundError as exc:
+            if exc.name is None or exc.name.split(".")[0] in OUR_PACKAGES:
+                raise  # a bug of ours, not a missing extra
             _unavailable(sub, name, exc.name)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
+    ros_env.apply(os.environ)  # ROS 2 (the monitor) on 127.0.0.1 only, unless the environment chose otherwise
     parser = build_parser()
     args, unknown = parser.parse_known_args(argv)
     if unknown and not getattr(args, "unavailable", False):

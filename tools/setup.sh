@@ -10,8 +10,12 @@ cd "$(dirname "$0")/.."
 if [ "${1:-}" = "--onboard" ]; then
   venv="${2:-.venv-onboard}"
   [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
-  rm -rf build  # setuptools' scratch: a file deleted from the tree would otherwise still be installed
-  "$venv/bin/python" -m pip install --quiet ".[onboard]"  # a local directory is reinstalled every time
+  # built from a copy of the packaged files, so that setuptools' build/ scratch (here, in the copy) never ships a
+  # file since deleted from the tree, and a build/ of the user's own is left alone
+  src="$(mktemp -d)"
+  trap 'rm -rf "$src"' EXIT
+  cp -r pyproject.toml README.md onboard tools trainer firmware_sim "$src"/
+  "$venv/bin/python" -m pip install --quiet "$src[onboard]"  # a local directory is reinstalled every time
   echo "coophaul: onboard-only environment ready in $venv"
   exit 0
 fi

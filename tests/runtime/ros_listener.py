@@ -1,7 +1,7 @@
 """A ROS 2 node of its own process that listens to the monitor's topics until SIGTERM, then prints one JSON line.
 
-``python tests/runtime/ros_listener.py TRUCKS`` — run by the monitor tests as the user's RViz or Foxglove would be:
-another process, found by ROS 2 discovery on this host.
+``python tests/runtime/ros_listener.py TRUCKS READY_FILE`` (READY_FILE is written once it listens) — run by the
+monitor tests as the user's RViz or Foxglove would be: another process, found by ROS 2 discovery on this host.
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import json
 import math
 import signal
 import sys
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -21,7 +22,7 @@ from std_msgs.msg import String
 from visualization_msgs.msg import MarkerArray
 
 
-def main(trucks: int) -> None:
+def main(trucks: int, ready: str) -> None:
     stop = [False]
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__(0, True))
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
@@ -60,7 +61,7 @@ def main(trucks: int) -> None:
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     node.create_subscription(MarkerArray, "/site/markers", on_markers,
                              QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))
-    print("listening", file=sys.stderr, flush=True)
+    Path(ready).write_text("listening\n")  # the test starts the fleet once this exists
     while not stop[0]:
         rclpy.spin_once(node, timeout_sec=0.05)
     out["levels"] = {k: sorted(v) for k, v in out["levels"].items()}
@@ -70,4 +71,4 @@ def main(trucks: int) -> None:
 
 
 if __name__ == "__main__":
-    main(int(sys.argv[1]))
+    main(int(sys.argv[1]), sys.argv[2])

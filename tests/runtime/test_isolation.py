@@ -137,6 +137,12 @@ def test_the_runtime_runs_in_an_onboard_only_install(root: Path, tmp_path: Path,
                            cwd="/")
     assert train.returncode == 2 and "pip install 'coophaul[train]'" in train.stderr
     assert len(train.stderr.strip().splitlines()) == 1, train.stderr
+    # and a truck flashes itself there (no rich: plain progress lines)
+    bundle, _, pub = greedy_bundle
+    flashed = subprocess.run([coophaul, "flash", str(bundle), "--target", str(tmp_path / "root2"), "--truck", "0",
+                              "--pub", str(pub), "--site", "default"], capture_output=True, text=True, env=env, cwd="/")
+    assert flashed.returncode == 0, flashed.stderr
+    assert (tmp_path / "root2" / "current").is_symlink() and (tmp_path / "root2" / "signing.pub").is_file()
 
 
 def test_python_m_onboard_runtime_help_explains_itself() -> None:

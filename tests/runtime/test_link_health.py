@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import select
 import subprocess
 import sys
 import time
@@ -70,17 +71,23 @@ def test_a_runtime_hearing_its_peer_signed_with_another_fleet_key_says_so(root: 
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen([sys.executable, "-m", "onboard.runtime", "--root", str(r), "--truck", "0", "--pub",
                              str(pub), "--link", "mavlink", "--key", str(ours), "--port-offset", str(offset),
-                             "--max-seconds", "4"], stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+                             "--max-seconds", "30"], stderr=subprocess.PIPE, text=True, env=env, cwd=REPO)
+    lines: list[str] = []
     try:
-        time.sleep(1.5)  # the runtime is up and listening
+        assert proc.stderr is not None
+        deadline = time.monotonic() + 20.0
         with MavlinkLink.peer(1, [0], other, ports=MavlinkPorts().shifted(offset)) as peer:
-            for _ in range(20):
+            # the peer's states, until the runtime has said why it refuses them (however long its start takes)
+            while not any("bad_signature" in ln for ln in lines) and time.monotonic() < deadline:
                 peer.send(TruckState(1, 3.0, 0.5, 0.0, 0.0, 0, False, False, 0, 0))
-                time.sleep(0.05)
-        _, err = proc.communicate(timeout=30)
+                if select.select([proc.stderr], [], [], 0.05)[0]:
+                    lines.append(proc.stderr.readline())
+        proc.terminate()
+        _, rest = proc.communicate(timeout=30)
+        lines += rest.splitlines()
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, err
-    (line,) = [ln for ln in err.splitlines() if "bad_signature" in ln]
+    assert proc.returncode == 0, lines
+    (line,) = [ln for ln in lines if "bad_signature" in ln]
     assert line.startswith("onboard truck 0: link peers: ") and "a fleet key other than this truck's" in line

@@ -9,10 +9,12 @@ this process: a truck that falls silent turns STALE.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -56,15 +58,18 @@ def _recorded(path: Path) -> dict[str, list[Any]]:
 @pytest.mark.parametrize("link", ["can", "mavlink"])
 def test_the_monitor_shows_the_fleet_to_another_ros_node_and_records_it(greedy_bundle: tuple[Path, Path, Path],
                                                                          link: str, tmp_path: Path,
-                                                                         monkeypatch: pytest.MonkeyPatch) -> None:
+                                                                         ros_domain: int) -> None:
     bundle, _, pub = greedy_bundle
-    # a ROS graph of its own: another monitor on this host (a user's, another test run's) publishes the same topics
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
     site = load_site("default")
-    listener = subprocess.Popen([sys.executable, str(LISTENER), str(site.n_trucks)], stdout=subprocess.PIPE,
-                                stderr=subprocess.PIPE, text=True, cwd=REPO, env=dict(os.environ))
+    ready = tmp_path / "listening"
+    with (tmp_path / "listener.err").open("w") as err_file:
+        listener = subprocess.Popen([sys.executable, str(LISTENER), str(site.n_trucks), str(ready)],
+                                    stdout=subprocess.PIPE, stderr=err_file, text=True, cwd=REPO, env=dict(os.environ))
     try:
-        assert listener.stderr is not None and "listening" in listener.stderr.readline()
+        deadline = time.monotonic() + 30.0
+        while not ready.exists() and listener.poll() is None and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert ready.exists(), (tmp_path / "listener.err").read_text()
         mcap = tmp_path / "fleet.mcap"
         config = SilConfig(bundle, link=link, pub=pub, timeout_s=150.0, speedup=6.0, workdir=tmp_path / "sil",
                            ros_monitor=True, ros_record=mcap)
@@ -74,7 +79,8 @@ def test_the_monitor_shows_the_fleet_to_another_ros_node_and_records_it(greedy_b
         time.sleep(1.0)  # the last messages in flight
     finally:
         listener.send_signal(signal.SIGTERM)
-        out, err = listener.communicate(timeout=30)
+        out, _ = listener.communicate(timeout=30)
+    err = (tmp_path / "listener.err").read_text()
     heard = json.loads(out.strip().splitlines()[-1])
     _say(f"{link}: finished {result['finished']}, monitor {result['ros_monitor']}, listener "
          f"{ {k: heard[k] for k in ('diagnostics', 'markers', 'levels')} }")
@@ -111,11 +117,10 @@ def _world(sil: Sil) -> list[dict[str, Any]]:
 
 
 def test_an_estop_published_on_fleet_estop_stops_every_truck_and_its_release_lets_them_go(
-        greedy_bundle: tuple[Path, Path, Path], tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+        greedy_bundle: tuple[Path, Path, Path], tmp_path: Path, ros_domain: int) -> None:
     from std_msgs.msg import Bool
 
     bundle, _, pub = greedy_bundle
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(1 + (os.getpid() + 50) % 100))
     config = SilConfig(bundle, link="can", pub=pub, timeout_s=120.0, speedup=6.0, workdir=tmp_path / "sil",
                        ros_monitor=True, ros_estop=True)
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
@@ -221,6 +226,8 @@ def test_each_schema_lists_every_type_it_uses_once_and_a_recorded_message_reads_
     (["monitor", "--can-interface", "virtual", "--trucks", "3"], "--trucks: must be in 1..2"),
     (["monitor", "--can-interface", "virtual", "--fleet-hz", "0"], "--fleet-hz: must be in 0.1..50"),
     (["monitor", "--can-interface", "virtual", "--max-seconds", "nan"], "--max-seconds: must be a finite number"),
+    (["monitor", "--can-interface", "virtual", "--record", "/proc/x.mcap"], "--record: cannot write '/proc/x.mcap'"),
+    (["monitor", "--can-interface", "virtual", "--estop-source", "16"], "--estop-source: must be in 0..15"),
     (["sim", "--bundle", "{bundle}", "--record", "x.mcap"], "--record: needs --ros"),
     (["sim", "--bundle", "{bundle}", "--lockstep", "1", "--pub", "{pub}", "--ros"], "--ros: not with --lockstep"),
 ])
@@ -233,11 +240,39 @@ def test_bad_monitor_options_are_refused_in_one_line(argv: list[str], says: str,
     assert len(proc.stderr.strip().splitlines()) == 1 and list(tmp_path.iterdir()) == []
 
 
-def test_the_monitor_runs_for_its_max_seconds_on_a_bus_with_nobody_and_says_so(tmp_path: Path) -> None:
-    proc = run_python(["-m", "tools", "monitor", "--can-interface", "virtual", "--max-seconds", "1.5", "--json",
-                       "--record", str(tmp_path / "empty.mcap")])
-    assert proc.returncode == 0, proc.stderr
-    summary = json.loads(proc.stdout)
+def _bound(pid: int) -> list[tuple[str, str]]:
+    """(protocol, local address) of every IPv4/IPv6 socket process ``pid`` holds."""
+    inodes = set()
+    for fd in Path(f"/proc/{pid}/fd").iterdir():
+        with contextlib.suppress(OSError):
+            target = os.readlink(fd)
+            if target.startswith("socket:["):
+                inodes.add(target[8:-1])
+    out = []
+    for proto in ("udp", "tcp", "udp6", "tcp6"):
+        for line in Path(f"/proc/{pid}/net/{proto}").read_text().splitlines()[1:]:
+            fields = line.split()
+            if fields[9] in inodes:
+                hexaddr = fields[1].split(":")[0]
+                addr = (socket.inet_ntop(socket.AF_INET, bytes.fromhex(hexaddr)[::-1]) if len(hexaddr) == 8
+                        else hexaddr)
+                out.append((proto, addr))
+    return out
+
+
+def test_the_monitor_runs_for_its_max_seconds_on_a_bus_with_nobody_and_binds_only_loopback(tmp_path: Path) -> None:
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    monitor = subprocess.Popen([sys.executable, "-m", "tools", "monitor", "--can-interface", "virtual",
+                                "--max-seconds", "4", "--json", "--record", str(tmp_path / "empty.mcap")],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
+    time.sleep(3.0)  # rclpy up, its participant's sockets open
+    bound = _bound(monitor.pid)
+    out, err = monitor.communicate(timeout=30)
+    assert monitor.returncode == 0, err
+    # DDS's sockets all on 127.0.0.1: rmw_fastrtps's own LOCALHOST mode also binds 0.0.0.0 and the host's address
+    assert bound and all(addr == "127.0.0.1" for _, addr in bound), bound
+    assert "127.0.0.1 only" in err
+    summary = json.loads(out)
     assert summary["trucks_heard"] == [] and summary["published"]["/diagnostics"] >= 2
     rec = _recorded(tmp_path / "empty.mcap")
     assert all(s.message == "never heard" for s in rec["/diagnostics"][-1].status)

@@ -19,6 +19,7 @@ import secrets
 import shlex
 import shutil
 import subprocess
+import sys
 import tempfile
 import time
 from collections.abc import Callable, Iterator
@@ -131,18 +132,31 @@ def _check_target(args: argparse.Namespace) -> SshTarget | None:
     return None
 
 
-def cmd_flash(args: argparse.Namespace) -> int:
-    from rich.console import Console
+@contextlib.contextmanager
+def _status(text: str) -> Iterator[Callable[[str], None]]:
+    """A spinner on stderr (rich) where it is installed; on a truck's onboard-only install, plain lines."""
+    try:
+        from rich.console import Console
+    except ModuleNotFoundError:
+        def say(msg: str) -> None:
+            print(msg, file=sys.stderr, flush=True)
 
+        say(text)
+        yield say
+        return
+    with Console(stderr=True).status(text) as status:
+        yield status.update
+
+
+def cmd_flash(args: argparse.Namespace) -> int:
     ssh_target = _check_target(args)
     site = load_site(args.site)
     pub = load_public_key(args.pub)
-    console = Console(stderr=True)
-    with console.status("verifying the bundle...") as status:
+    with _status("verifying the bundle...") as update:
         # refuse here, before anything is sent
         info = verify_bundle(args.bundle, pub, args.truck, site.sha256, actor_io=actor_io(site))
         if ssh_target is not None:
-            result = flash_ssh(args, ssh_target, site.sha256, status.update)
+            result = flash_ssh(args, ssh_target, site.sha256, update)
         else:
             result = install_bundle(args.bundle, args.target, args.truck, pub, site.sha256, provision_pub=True,
                                     replace_pub=args.replace_pub).as_json()

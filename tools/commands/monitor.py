@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -13,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from onboard.errors import CoophaulError
+from onboard.messages import MONITOR_ESTOP_SOURCE
 from onboard.runtime_config import LINK_NAMES, check_out_file, check_port_offset
 
 ROS_MISSING = ("the ROS 2 monitor needs rclpy and the message packages: pip install -e '.[ros]' "
@@ -27,9 +29,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "it to ROS 2: /truck_<id>/odom (nav_msgs/Odometry), /truck_<id>/pose (geometry_msgs/PoseStamped), "
         "/truck_<id>/action (std_msgs/String, when it changes), /site/markers (visualization_msgs/MarkerArray) "
         "and /diagnostics (diagnostic_msgs/DiagnosticArray), frames map and truck_<id>/base_link. It sends "
-        "nothing to the trucks, unless --estop lets /fleet/estop stop them. ROS discovery stays on this host "
-        "(ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST) "
-        "unless the environment says otherwise. Runs until SIGINT/SIGTERM or --max-seconds; prints a summary.",
+        "nothing to the trucks, unless --estop lets /fleet/estop stop them. ROS 2 stays on 127.0.0.1 (a Fast DDS "
+        "profile, tools/monitor/fastdds_loopback.xml; nodes started with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST "
+        "find it) unless the environment chose a discovery range or profile itself. Runs until SIGINT/SIGTERM "
+        "or --max-seconds; prints a summary.",
     )
     p.add_argument("--link", choices=LINK_NAMES, default="can",
                    help="can: one more node on the trucks' CAN bus; mavlink: the ground-station port "
@@ -51,6 +54,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--estop", action="store_true",
                    help="also listen on /fleet/estop (std_msgs/Bool): true engages the e-stop on every truck, false "
                    "releases this monitor's e-stop (the only message it then sends the trucks)")
+    p.add_argument("--estop-source", type=int, default=MONITOR_ESTOP_SOURCE, metavar="ID",
+                   help=f"the e-stop source id this monitor latches and releases (0..15, default "
+                   f"{MONITOR_ESTOP_SOURCE}; 15 is the operator console's): a release clears only its own")
     p.add_argument("--json", action="store_true", help="print the summary as one JSON line")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop when the starting process exits (used by coophaul sim --ros)")
@@ -67,6 +73,8 @@ def _check(args: argparse.Namespace) -> tuple[Any, list[int]]:
         raise CoophaulError(f"--fleet-hz: must be in 0.1..50, got {args.fleet_hz}")
     if args.link == "can" and args.can_interface != "virtual" and not args.can_channel:
         raise CoophaulError(f"--can-channel: required with --can-interface {args.can_interface}")
+    if not 0 <= args.estop_source <= 15:
+        raise CoophaulError(f"--estop-source: must be in 0..15 (a CAN e-stop carries 4 bits), got {args.estop_source}")
     if args.link == "mavlink":
         if args.key is None:
             raise CoophaulError("--key: required with --link mavlink (the fleet's signing key)")
@@ -88,7 +96,7 @@ def _open_link(args: argparse.Namespace, trucks: list[int]) -> Any:
         from onboard.links.can_schema import load_schema
         from onboard.messages import TruckState
 
-        # the trucks' states only: the bus's commands, odometry and fixes (6 of 7 frames) are not decoded
+        # the trucks' states only: the bus's commands, odometry and fixes (about 4 in 5 frames) are not decoded
         return CanLink.open(args.can_interface, args.can_channel or "coophaul", truck=None, role=Role.MONITOR,
                             can_filters=load_schema().filters_for(TruckState))
     from onboard.links.mavlink_keys import load_key
@@ -99,7 +107,6 @@ def _open_link(args: argparse.Namespace, trucks: list[int]) -> Any:
 
 def cmd_monitor(args: argparse.Namespace) -> int:
     site, trucks = _check(args)
-    os.environ.setdefault("ROS_AUTOMATIC_DISCOVERY_RANGE", "LOCALHOST")
     try:
         import rclpy
         from rclpy.signals import SignalHandlerOptions
@@ -111,33 +118,35 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
-    link = _open_link(args, trucks)
-    rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
-    recorder = McapRecorder(args.record) if args.record is not None else None
-    node = rclpy.create_node("coophaul_monitor")
-    last, parent = [0.0], os.getppid()
-
-    def progress(m: FleetMonitor) -> None:
-        if args.exit_with_parent and os.getppid() != parent:
-            stop.set()
-        now = m.clock()
-        if now - last[0] >= 5.0:
-            last[0] = now
-            print(f"monitor: heard trucks {sorted(m.states)} of {trucks}, {sum(m.published.values())} messages "
-                  "published", file=sys.stderr, flush=True)
-
-    print(f"monitor: {args.link} link open, publishing to ROS 2 (node coophaul_monitor, discovery "
-          f"{os.environ['ROS_AUTOMATIC_DISCOVERY_RANGE']})" + (f", recording {args.record}" if recorder else ""),
-          file=sys.stderr, flush=True)
-    monitor = FleetMonitor(node, link, site, trucks, recorder=recorder, fleet_hz=args.fleet_hz, estop=args.estop)
-    try:
-        monitor.run(stop, args.max_seconds, progress)
-    finally:
+    with contextlib.ExitStack() as held:  # whatever was opened is closed, in reverse, however it ends
+        link = _open_link(args, trucks)
+        held.callback(link.close)
+        rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
+        held.callback(rclpy.try_shutdown)
+        node = rclpy.create_node("coophaul_monitor")
+        held.callback(node.destroy_node)
+        recorder = McapRecorder(args.record) if args.record is not None else None
         if recorder is not None:
-            recorder.close()
-        link.close()
-        node.destroy_node()
-        rclpy.try_shutdown()
+            held.callback(recorder.close)
+        last, parent = [0.0], os.getppid()
+
+        def progress(m: FleetMonitor) -> None:
+            if args.exit_with_parent and os.getppid() != parent:
+                stop.set()
+            now = m.clock()
+            if now - last[0] >= 5.0:
+                last[0] = now
+                print(f"monitor: heard trucks {sorted(m.states)} of {trucks}, {sum(m.published.values())} messages "
+                      "published", file=sys.stderr, flush=True)
+
+        profile = os.environ.get("FASTRTPS_DEFAULT_PROFILES_FILE")
+        where = ("127.0.0.1 only (Fast DDS profile " + profile + ")" if profile else
+                 "discovery " + os.environ.get("ROS_AUTOMATIC_DISCOVERY_RANGE", "SYSTEM_DEFAULT"))
+        print(f"monitor: {args.link} link open, publishing to ROS 2 (node coophaul_monitor, {where})"
+              + (f", recording {args.record}" if recorder else ""), file=sys.stderr, flush=True)
+        monitor = FleetMonitor(node, link, site, trucks, recorder=recorder, fleet_hz=args.fleet_hz,
+                               estop=args.estop, estop_source=args.estop_source)
+        monitor.run(stop, args.max_seconds, progress)
     summary = monitor.summary()
     if args.json:
         print(json.dumps(summary))
@@ -145,4 +154,6 @@ def cmd_monitor(args: argparse.Namespace) -> int:
         print(f"monitor: heard trucks {summary['trucks_heard']}; published "
               + ", ".join(f"{topic} {count}" for topic, count in summary["published"].items())
               + (f"; recorded {recorder.messages} messages in {recorder.path}" if recorder else ""))
+    if monitor.link_error is not None:  # the bus or socket went away under it: not a normal end
+        raise CoophaulError(f"the {args.link} link failed: {monitor.link_error}")
     return 0

@@ -2,8 +2,8 @@
 
 ``coophaul monitor --link can|mavlink`` listens as the ground station (CAN: one more node on the bus;
 MAVLink: the ground-station port 127.0.0.1:14550, signed) to every truck's broadcast
-:class:`~onboard.messages.TruckState` — nothing is sent to the trucks — and publishes, with the topics and frames
-of DESIGN.md:
+:class:`~onboard.messages.TruckState` — nothing is sent to the trucks, but for the e-stop ``--estop`` allows
+(:mod:`tools.monitor.node`) — and publishes, with the topics and frames of DESIGN.md:
 
 * ``/truck_<id>/odom`` (nav_msgs/Odometry) and ``/truck_<id>/pose`` (geometry_msgs/PoseStamped) in frame
   ``map``, child frame ``truck_<id>/base_link``, for every state heard;

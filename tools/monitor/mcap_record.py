@@ -18,6 +18,8 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 from rclpy.serialization import serialize_message
 
+from onboard.errors import CoophaulError
+
 PRIMITIVES = frozenset({"bool", "byte", "char", "float32", "float64", "int8", "uint8", "int16", "uint16", "int32",
                         "uint32", "int64", "uint64", "string", "wstring"})
 SEPARATOR = "=" * 80
@@ -82,7 +84,10 @@ class McapRecorder:
 
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
-        self._file: IO[bytes] = self.path.open("wb")
+        try:
+            self._file: IO[bytes] = self.path.open("wb")
+        except OSError as exc:
+            raise CoophaulError(f"--record: cannot write {str(self.path)!r} ({exc.strerror})") from None
         self._writer = Writer(self._file, compression=CompressionType.ZSTD)
         self._writer.start(profile="ros2", library="coophaul monitor")
         self._schemas: dict[str, int] = {}
@@ -96,8 +101,12 @@ class McapRecorder:
             name = type_name(msg)
             sid = self._schemas.get(name)
             if sid is None:
+                try:
+                    schema = msg_definition(name)
+                except OSError as exc:  # a message package installed without its .msg files
+                    raise CoophaulError(f"--record: no schema for {name}: {exc}") from None
                 sid = self._schemas[name] = self._writer.register_schema(
-                    name=name, encoding="ros2msg", data=msg_definition(name).encode())
+                    name=name, encoding="ros2msg", data=schema.encode())
             cid = self._channels[topic] = self._writer.register_channel(topic=topic, message_encoding="cdr",
                                                                           schema_id=sid)
         return cid

@@ -5,9 +5,10 @@ Per state: ``/truck_<id>/odom`` and ``/truck_<id>/pose``; ``/truck_<id>/action``
 message for late subscribers (transient local), so RViz or Foxglove opened later still draws the site.
 
 With ``estop`` the node also listens on ``/fleet/estop`` (std_msgs/Bool): true engages the e-stop on every
-truck (:class:`~onboard.messages.EStop` from the operator's source), false releases it — only this source's
-latch, a truck's own or another station's e-stop stays. An engaged e-stop is sent again at ``fleet_hz`` while
-it lasts (a lost frame, a truck restarted meanwhile), a release three times; ``/diagnostics`` carries its state.
+truck (:class:`~onboard.messages.EStop` from the monitor's own source, ``estop_source``), false releases it —
+only that source's latch: a truck's own, the operator console's (15) or another station's e-stop stays. An
+engaged e-stop is sent again at ``fleet_hz`` while it lasts (a lost frame, a truck restarted meanwhile), a
+release three times; ``/diagnostics`` carries its state.
 """
 
 from __future__ import annotations
@@ -25,7 +26,7 @@ from std_msgs.msg import String
 
 from onboard.errors import CoophaulError
 from onboard.links.base import Link
-from onboard.messages import OPERATOR_ESTOP_SOURCE, EStop, TruckState, stale_after_s
+from onboard.messages import MONITOR_ESTOP_SOURCE, EStop, TruckState, stale_after_s
 from onboard.site import Site
 
 from . import ros_convert as rc
@@ -42,7 +43,7 @@ class FleetMonitor:
 
     def __init__(self, node: Node, link: Link, site: Site, trucks: Sequence[int], *,
                  recorder: McapRecorder | None = None, fleet_hz: float = 2.0, estop: bool = False,
-                 clock: Callable[[], float] = time.time) -> None:
+                 estop_source: int = MONITOR_ESTOP_SOURCE, clock: Callable[[], float] = time.time) -> None:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseStamped
         from nav_msgs.msg import Odometry
@@ -67,7 +68,8 @@ class FleetMonitor:
                 topic = rc.truck_topic(truck, leaf)
                 self._pubs[topic] = node.create_publisher(msg_type, topic, 10)
         self.ignored = 0  # states of trucks not on this site
-        self.estop_enabled = estop
+        self.link_error: str | None = None  # why the link ended the run, if it did
+        self.estop_enabled, self.estop_source = estop, estop_source
         self.estop: bool | None = None  # what the operator last asked for on ESTOP_TOPIC (None: nothing yet)
         self.estops_sent = 0
         self._repeats = 0  # sends still due for the current e-stop state
@@ -85,7 +87,7 @@ class FleetMonitor:
         if self.estop is None or (not self.estop and self._repeats <= 0):
             return
         try:
-            self.link.send(EStop(source=OPERATOR_ESTOP_SOURCE, engaged=self.estop))
+            self.link.send(EStop(source=self.estop_source, engaged=self.estop))
             self.estops_sent += 1
         except CoophaulError as exc:
             self.node.get_logger().warning(f"e-stop not sent: {exc}")
@@ -136,7 +138,8 @@ class FleetMonitor:
                 rclpy.spin_once(self.node, timeout_sec=0.0)  # the operator's /fleet/estop
             try:
                 msg = self.link.recv(max(0.0, min(0.05, next_fleet - time.monotonic())))
-            except CoophaulError:
+            except CoophaulError as exc:
+                self.link_error = str(exc)
                 return
             if isinstance(msg, TruckState):
                 self.on_state(msg, self.clock())
