@@ -466,15 +466,17 @@ def _pub_needs_writing(root: Path, key: Ed25519PublicKey, replace: bool) -> bool
         return True
     if not path.is_file():  # a directory, a FIFO (reading it would block), a dangling link
         raise BundleError(f"{path}: not a regular file, not the truck's public key; remove it first")
-    if replace:
-        return True
     how = "pass --replace-pub to replace it deliberately, or remove the file"
     try:
         held = load_public_key(path)
     except BundleError:
+        if replace:
+            return True
         raise BundleError(f"{path}: not a readable Ed25519 public key; {how}") from None
     if held.public_bytes_raw() == key.public_bytes_raw():
-        return False
+        return False  # already this key: nothing to write, with or without replace
+    if replace:
+        return True
     raise BundleError(f"{path}: this truck trusts another signing key (key id {key_id(held)}, not "
                       f"{key_id(key)}); {how}")
 

@@ -335,6 +335,8 @@ def test_install_provisions_signing_pub_and_never_swaps_another_key(bundle: Path
     assert replaced.returncode == 0, replaced.stderr
     assert json.loads(replaced.stdout)["pub_written"] is True and pub.read_bytes() == keys[1].read_bytes()
     assert current_bundle(root).name == bid(other_bundle)
+    same = onboard_bundle("install", other_bundle, *base, "--provision-pub", "--replace-pub")
+    assert same.returncode == 0 and json.loads(same.stdout)["pub_written"] is False  # already that key
     one_line_error(onboard_bundle("install", bundle, *base, "--replace-pub"), "only with --provision-pub")
 
 
