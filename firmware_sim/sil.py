@@ -108,6 +108,15 @@ class SilConfig:
     """With ``ros_monitor``: it also takes e-stops from ``/fleet/estop`` (``coophaul monitor --estop``)."""
 
 
+def _reap(proc: subprocess.Popen[bytes]) -> None:
+    """Wait for ``proc`` to end after its SIGTERM; SIGKILL it if that takes longer than ``STOP_TIMEOUT_S``."""
+    try:
+        proc.wait(STOP_TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.wait(5)
+
+
 def _absolute_paths(config: SilConfig) -> SilConfig:
     """``config`` with its paths made absolute: a site file given by a relative path included."""
     site = str(Path(config.site).absolute()) if Path(config.site).is_file() else config.site
@@ -276,10 +285,10 @@ class Sil:
             self.monitor = self._open_monitor(monitor_channel)
             self._thread(self._run_monitor, "sil-monitor")
         if cfg.ros_monitor:
-            record = [] if cfg.ros_record is None else ["--record", str(cfg.ros_record)]
-            record += ["--estop"] if cfg.ros_estop else []
+            extra = [] if cfg.ros_record is None else ["--record", str(cfg.ros_record)]
+            extra += ["--estop"] if cfg.ros_estop else []
             self.ros_monitor = self._spawn([sys.executable, "-m", "tools", "monitor", "--site", cfg.site, "--trucks",
-                                            str(n), "--exit-with-parent", "--json", *ros_link, *record], "ros_monitor",
+                                            str(n), "--exit-with-parent", "--json", *ros_link, *extra], "ros_monitor",
                                            pipe_stdout=True)
         if cfg.stall_ms > 0.0:
             self._thread(self._run_stalls, "sil-stalls")
@@ -486,18 +495,10 @@ class Sil:
             if p.poll() is None:
                 p.send_signal(signal.SIGTERM)
         for p in procs:
-            try:
-                p.wait(STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                p.kill()
-                p.wait(5)
+            _reap(p)
         if self.world is not None and self.world.poll() is None:
             self.world.send_signal(signal.SIGTERM)
-            try:
-                self.world.wait(STOP_TIMEOUT_S)
-            except subprocess.TimeoutExpired:
-                self.world.kill()
-                self.world.wait(5)
+            _reap(self.world)
         for t in self._threads:
             if t.name == "sil-world":
                 t.join(2.0)
@@ -510,11 +511,7 @@ class Sil:
             if p is not None and p.poll() is None:
                 with contextlib.suppress(OSError):
                     p.terminate()
-                try:
-                    p.wait(STOP_TIMEOUT_S)
-                except subprocess.TimeoutExpired:
-                    p.kill()
-                    p.wait(5)
+                _reap(p)
         for t in self._threads:
             t.join(2.0)
         if self.monitor is not None:

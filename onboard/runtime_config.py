@@ -125,6 +125,22 @@ def check_port_offset(offset: int, option: str = "--port-offset") -> int:
     return offset
 
 
+def check_max_seconds(value: float | None) -> float | None:
+    """``--max-seconds``: None (run until signalled) or a finite number > 0, else a one-line error."""
+    if value is not None and not (math.isfinite(value) and value > 0):
+        raise CoophaulError(f"--max-seconds: must be a finite number > 0, got {value}")
+    return value
+
+
+def check_link_options(args: argparse.Namespace) -> None:
+    """The link options of :func:`add_arguments` (and the monitor's): a channel where the CAN interface needs
+    one, a MAVLink port offset that keeps every port valid."""
+    if args.link == "can" and args.can_interface != "virtual" and not args.can_channel:
+        raise CoophaulError(f"--can-channel: required with --can-interface {args.can_interface}")
+    if args.link == "mavlink":
+        check_port_offset(args.port_offset)
+
+
 def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
     if args.truck < 0:
         raise CoophaulError(f"--truck: must be >= 0, got {args.truck}")
@@ -134,12 +150,8 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
         raise CoophaulError(f"--spin-ms: must be in 0..{1e3 / args.control_hz:g} (one control period), "
                             f"got {args.spin_ms}")
     check_speedup(args.speedup)
-    if args.link == "can" and args.can_interface != "virtual" and not args.can_channel:
-        raise CoophaulError(f"--can-channel: required with --can-interface {args.can_interface}")
-    if args.max_seconds is not None and not (math.isfinite(args.max_seconds) and args.max_seconds > 0):
-        raise CoophaulError(f"--max-seconds: must be a finite number > 0, got {args.max_seconds}")
-    if args.link == "mavlink":
-        check_port_offset(args.port_offset)
+    check_link_options(args)
+    check_max_seconds(args.max_seconds)
     if args.summary is not None:
         check_out_file(args.summary, "--summary")
     return RuntimeConfig(

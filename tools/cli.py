@@ -54,6 +54,11 @@ def _missing(module: str | None, command: str) -> CoophaulError:
 OUR_PACKAGES = ("onboard", "trainer", "firmware_sim", "tools", "tests")
 
 
+def _ours(exc: ModuleNotFoundError) -> bool:
+    """A module of this project missing is a bug of ours, not an extra this install lacks."""
+    return exc.name is None or exc.name.split(".")[0] in OUR_PACKAGES
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="coophaul",
@@ -70,8 +75,8 @@ def build_parser() -> argparse.ArgumentParser:
         try:
             importlib.import_module(f"tools.commands.{name}").register(sub)
         except ModuleNotFoundError as exc:
-            if exc.name is None or exc.name.split(".")[0] in OUR_PACKAGES:
-                raise  # a bug of ours, not a missing extra
+            if _ours(exc):
+                raise
             _unavailable(sub, name, exc.name)
     return parser
 
@@ -85,8 +90,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         try:
             return int(args.func(args) or 0)
-        except ModuleNotFoundError as exc:  # a package of an extra this install lacks (not one of ours)
-            if exc.name is None or exc.name.split(".")[0] in OUR_PACKAGES:
+        except ModuleNotFoundError as exc:  # a package of an extra this install lacks
+            if _ours(exc):
                 raise
             raise _missing(exc.name, args.command) from None
     except CoophaulError as exc:
