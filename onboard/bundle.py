@@ -20,6 +20,7 @@ On a truck, under its ``root``::
     root/signing.pub               the key the runtime verifies ``current`` with (written by an install
                                    with ``provision_pub`` when missing; a different one is never replaced
                                    unless asked)
+    root/fleet.key                 the fleet's MAVLink signing key, mode 0600 (written by an install given one)
 
 An install copies into a staging directory, verifies the copy (what is installed is what
 was verified), renames it into ``bundles/`` and only then switches ``current``. Killed at
@@ -75,6 +76,7 @@ _HEX64 = re.compile(r"[0-9a-f]{64}")
 _KEY_ID = re.compile(r"[0-9a-f]{16}")
 PUB_NAME = "signing.pub"  # ROOT/signing.pub: the runtime's default trust anchor (runtime_config.DEFAULT_PUB)
 TRUCK_NAME = "truck_id"  # ROOT/truck_id: the truck the root was installed for; the runtime refuses another --truck
+FLEET_KEY_NAME = "fleet.key"  # ROOT/fleet.key: the fleet's MAVLink signing key (runtime_config.DEFAULT_FLEET_KEY)
 
 PublicKeyLike = Ed25519PublicKey | bytes | str | os.PathLike
 
@@ -124,10 +126,12 @@ class InstallResult:
     previous: str | None  # id of the bundle that was current before, if any
     unchanged: bool  # the bundle was already current
     pub_written: bool = False  # root/signing.pub was written (provisioned or deliberately replaced)
+    fleet_key_written: bool = False  # root/fleet.key was written (it held no key, or another one)
 
     def as_json(self) -> dict[str, Any]:
         return {"bundle_id": self.bundle_id, "path": str(self.path), "previous": self.previous,
-                "unchanged": self.unchanged, "pub_written": self.pub_written}
+                "unchanged": self.unchanged, "pub_written": self.pub_written,
+                "fleet_key_written": self.fleet_key_written}
 
 
 # --------------------------------------------------------------------------- keys and writing
@@ -481,15 +485,15 @@ def _pub_needs_writing(root: Path, key: Ed25519PublicKey, replace: bool) -> bool
                       f"{key_id(key)}); {how}")
 
 
-def _write_atomic(root: Path, name: str, data: bytes, what: str) -> None:
-    """Write ``root/name`` atomically (a temporary file renamed over it), mode 0644."""
+def _write_atomic(root: Path, name: str, data: bytes, what: str, mode: int = 0o644) -> None:
+    """Write ``root/name`` atomically (a temporary file renamed over it), with ``mode`` from the start."""
     tmp = root / f".{name}.tmp-{os.getpid()}"
     try:
         with contextlib.suppress(FileNotFoundError):
             tmp.unlink()
-        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o644)
+        fd = os.open(tmp, os.O_WRONLY | os.O_CREAT | os.O_EXCL, mode)
         with os.fdopen(fd, "wb") as f:
-            os.fchmod(f.fileno(), 0o644)
+            os.fchmod(f.fileno(), mode)
             f.write(data)
             f.flush()
             os.fsync(f.fileno())
@@ -505,6 +509,42 @@ def _write_pub(root: Path, key: Ed25519PublicKey) -> None:
     """Write ``root/signing.pub`` atomically, mode 0644."""
     pem = key.public_bytes(serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo)
     _write_atomic(root, PUB_NAME, pem, "the public key")
+
+
+def check_fleet_key(key: bytes | str | os.PathLike) -> bytes:
+    """The fleet's MAVLink signing key from its 32 bytes or a key file (32 raw bytes or 64 hex digits)."""
+    from onboard.links.mavlink_keys import check_key, load_key
+
+    try:
+        return check_key(key, "fleet key") if isinstance(key, bytes | bytearray) else load_key(key)
+    except CoophaulError as exc:
+        raise BundleError(str(exc)) from None
+
+
+def _fleet_key_needs_writing(root: Path, key: bytes) -> bool:
+    """Whether ``root/fleet.key`` must be written to hold ``key``: missing, unreadable or another key (the
+    operator rotating the fleet's key flashes every truck with the new one)."""
+    path = root / FLEET_KEY_NAME
+    if not os.path.lexists(path):
+        return True
+    if not path.is_file():
+        raise BundleError(f"{path}: not a regular file, not the fleet's MAVLink key; remove it first")
+    try:
+        return check_fleet_key(path) != key
+    except BundleError:
+        return True
+
+
+def _provision(root: Path, truck: int, pub: Ed25519PublicKey | None, fleet_key: bytes | None) -> bool:
+    """After an install (under its lock): write ``signing.pub`` (when given), ``fleet.key`` where it holds
+    another key (when given, mode 0600) and ``truck_id``; returns whether ``fleet.key`` was written."""
+    if pub is not None:
+        _write_pub(root, pub)
+    fleet_written = fleet_key is not None and _fleet_key_needs_writing(root, fleet_key)
+    if fleet_written:
+        _write_atomic(root, FLEET_KEY_NAME, f"{fleet_key.hex()}\n".encode(), "the fleet key", mode=0o600)
+    _write_atomic(root, TRUCK_NAME, f"{truck}\n".encode(), "the truck id")
+    return fleet_written
 
 
 def flashed_truck(root: str | os.PathLike) -> int | None:
@@ -530,15 +570,19 @@ def install_bundle(
     layout_version: int = LAYOUT_VERSION,
     provision_pub: bool = False,
     replace_pub: bool = False,
+    fleet_key: bytes | str | os.PathLike | None = None,
 ) -> InstallResult:
     """Verify ``src``, copy it under ``root/bundles/``, verify the copy, then switch ``root/current`` to it.
 
     Keeps the bundle that was current as ``root/previous`` (for :func:`rollback`) and deletes older ones.
     With ``provision_pub``, also makes ``public_key`` the root's ``signing.pub`` (what the runtime verifies
     with) where it has none; one holding another key is refused before anything changes, unless ``replace_pub``.
+    With ``fleet_key`` (32 bytes, or a key file), also makes it the root's ``fleet.key`` (mode 0600), the
+    MAVLink signing key the runtime uses over ``--link mavlink``.
     """
     src, root = Path(src), Path(root)
     key = load_public_key(public_key)
+    fleet = None if fleet_key is None else check_fleet_key(fleet_key)
     info = verify_bundle(src, key, truck, site_sha256, layout_version)
     _check_root(root, must_exist=False)
     write_pub = provision_pub and _pub_needs_writing(root, key, replace_pub)
@@ -558,11 +602,9 @@ def install_bundle(
         old = _link_id(root, "current")
         dest = bundles / info.bundle_id
         if old == info.bundle_id and _verifies(dest, key, truck, site_sha256, layout_version):
-            if write_pub:
-                _write_pub(root, key)
-            _write_atomic(root, TRUCK_NAME, f"{truck}\n".encode(), "the truck id")
+            fleet_written = _provision(root, truck, key if write_pub else None, fleet)
             return InstallResult(info.bundle_id, dest, _link_id(root, "previous"), unchanged=True,
-                                 pub_written=write_pub)
+                                 pub_written=write_pub, fleet_key_written=fleet_written)
         if not _verifies(dest, key, truck, site_sha256, layout_version):
             _stage(src, bundles, dest, [*info.manifest["files"], MANIFEST, SIGNATURE],
                    lambda p: verify_bundle(p, key, truck, site_sha256, layout_version))
@@ -570,10 +612,9 @@ def install_bundle(
             _point(root, "previous", f"bundles/{old}")
         _point(root, "current", f"bundles/{info.bundle_id}")  # the commit point
         _prune(root)
-        if write_pub:
-            _write_pub(root, key)
-        _write_atomic(root, TRUCK_NAME, f"{truck}\n".encode(), "the truck id")
-    return InstallResult(info.bundle_id, dest, old, unchanged=False, pub_written=write_pub)
+        fleet_written = _provision(root, truck, key if write_pub else None, fleet)
+    return InstallResult(info.bundle_id, dest, old, unchanged=False, pub_written=write_pub,
+                         fleet_key_written=fleet_written)
 
 
 def _stage(src: Path, bundles: Path, dest: Path, names: list[str], check: Callable[[Path], Any]) -> None:
@@ -806,6 +847,9 @@ def _parser() -> argparse.ArgumentParser:
             a.add_argument("--replace-pub", action="store_true",
                            help=f"with --provision-pub: replace a ROOT/{PUB_NAME} that holds another key (the "
                            "previous bundle, signed with it, stops verifying)")
+            a.add_argument("--fleet-key", type=Path, metavar="KEYFILE",
+                           help=f"also make this MAVLink signing key ROOT/{FLEET_KEY_NAME} (mode 0600), the key the "
+                           "runtime signs with over --link mavlink")
         a.add_argument("--json", action="store_true", help="print the result as one JSON line")
     r = sub.add_parser("rollback", help="make the previous bundle current again (a second rollback undoes it)")
     r.add_argument("--root", type=Path, required=True, help="the truck's bundle root (holds current)")
@@ -827,12 +871,15 @@ def main(argv: list[str] | None = None) -> int:
             if args.replace_pub and not args.provision_pub:
                 raise BundleError("--replace-pub: only with --provision-pub")
             res = install_bundle(args.bundle, args.root, args.truck, args.pub, args.site_sha256, args.layout_version,
-                                 provision_pub=args.provision_pub, replace_pub=args.replace_pub)
+                                 provision_pub=args.provision_pub, replace_pub=args.replace_pub,
+                                 fleet_key=args.fleet_key)
             result = res.as_json()
             text = (f"bundle {res.bundle_id} already current at {args.root}" if res.unchanged else
                     f"installed bundle {res.bundle_id} at {args.root}/current (previous: {res.previous or 'none'})")
             if res.pub_written:
                 text += f"; wrote {args.root / PUB_NAME}"
+            if res.fleet_key_written:
+                text += f"; wrote {args.root / FLEET_KEY_NAME}"
     except CoophaulError as exc:
         print(f"onboard.bundle {args.action}: error: {exc}", file=sys.stderr)
         return 2

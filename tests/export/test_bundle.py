@@ -340,6 +340,27 @@ def test_install_provisions_signing_pub_and_never_swaps_another_key(bundle: Path
     one_line_error(onboard_bundle("install", bundle, *base, "--replace-pub"), "only with --provision-pub")
 
 
+def test_install_with_a_fleet_key_writes_it_0600_and_refuses_a_bad_one(bundle: Path, keys: tuple[Path, Path],
+                                                                      tmp_path: Path) -> None:
+    """`python -m onboard.bundle install --fleet-key` (what an ssh flash with --fleet-key runs)."""
+    root, key_file = tmp_path / "truck", tmp_path / "fleet.key"
+    key_file.write_text(("ab" * 32) + "\n")
+    base = ["--root", root, "--truck", "0", "--pub", keys[1], "--site-sha256", SITE.sha256, "--json"]
+    (tmp_path / "short.key").write_bytes(b"\x01" * 31)
+    one_line_error(onboard_bundle("install", bundle, *base, "--fleet-key", tmp_path / "short.key"),
+                   "onboard.bundle install: error:", "short.key", "32 raw bytes or 64 hex digits")
+    assert not root.exists()
+    first = onboard_bundle("install", bundle, *base, "--fleet-key", key_file)
+    assert first.returncode == 0, first.stderr
+    assert json.loads(first.stdout)["fleet_key_written"] is True
+    held = root / ob.FLEET_KEY_NAME
+    assert held.read_text() == "ab" * 32 + "\n" and held.stat().st_mode & 0o777 == 0o600
+    (root / ob.FLEET_KEY_NAME).unlink()
+    (root / ob.FLEET_KEY_NAME).mkdir()  # not a file: refused, the bundle stays as it was
+    one_line_error(onboard_bundle("install", bundle, *base, "--fleet-key", key_file), "not a regular file")
+    assert current_bundle(root).name == bid(bundle)
+
+
 def test_install_without_provision_pub_writes_no_key(bundle: Path, keys: tuple[Path, Path], tmp_path: Path) -> None:
     install(bundle, tmp_path / "truck", keys)
     assert not (tmp_path / "truck" / ob.PUB_NAME).exists()

@@ -177,6 +177,38 @@ def test_keys_fleet_writes_a_0600_mavlink_key_and_refuses_to_overwrite(tmp_path:
     assert load_key(key_file) != before and stat.S_IMODE(key_file.stat().st_mode) == 0o600
 
 
+def test_flash_installs_the_fleet_key_the_mavlink_runtime_reads(bundle: Path, other_bundle: Path,
+                                                               keys: tuple[Path, Path], tmp_path: Path) -> None:
+    """`flash --fleet-key`: ROOT/fleet.key (0600), the runtime's default --key; kept when the same, replaced by
+    another (a rotation); a bad key file refused before anything is written."""
+    assert coophaul("keys", "fleet", "--out", tmp_path / "k").returncode == 0
+    key_file, root = tmp_path / "k" / "fleet.key", tmp_path / "t0"
+    base = ["--target", root, "--truck", "0", "--pub", keys[1], "--site", "default"]
+    proc = coophaul("flash", bundle, *base, "--fleet-key", key_file)
+    assert proc.returncode == 0, proc.stderr
+    assert f"wrote {root}/fleet.key (the fleet's MAVLink signing key)" in proc.stdout
+    config = RuntimeConfig(root=root, truck=0)
+    assert config.key_path == root / "fleet.key" and stat.S_IMODE(config.key_path.stat().st_mode) == 0o600
+    assert load_key(config.key_path) == load_key(key_file)
+    assert not [p for p in root.iterdir() if ".tmp-" in p.name]
+    again = coophaul("flash", bundle, *base, "--fleet-key", key_file, "--json")
+    assert again.returncode == 0 and json.loads(again.stdout)["fleet_key_written"] is False
+    assert "kept" in coophaul("flash", bundle, *base, "--fleet-key", key_file).stdout
+
+    assert coophaul("keys", "fleet", "--out", tmp_path / "k", "--force").returncode == 0  # the fleet's key rotated
+    rotated = coophaul("flash", other_bundle, *base, "--fleet-key", key_file, "--json")
+    assert rotated.returncode == 0, rotated.stderr
+    assert json.loads(rotated.stdout)["fleet_key_written"] is True and load_key(config.key_path) == load_key(key_file)
+    assert coophaul("flash", bundle, *base, "--json").returncode == 0  # without --fleet-key: left as it is
+    assert load_key(config.key_path) == load_key(key_file)
+
+    (tmp_path / "bad.key").write_text("not a key\n")
+    for bad, needle in ((tmp_path / "bad.key", "64 hex digits"), (tmp_path / "missing.key", "cannot read")):
+        one_line_error(coophaul("flash", bundle, "--target", tmp_path / "t1", "--truck", "1", "--pub", keys[1],
+                                "--site", "default", "--fleet-key", bad), "coophaul flash: error:", str(bad), needle)
+        assert not (tmp_path / "t1").exists()  # refused before anything was written
+
+
 @pytest.mark.parametrize(("out", "needle"), [
     ("FILE", "--out: not a directory"),
     ("FILE/sub", "--out: cannot create directory"),

@@ -23,6 +23,7 @@ from pathlib import Path
 import pytest
 
 from onboard.bundle import current_bundle, verify_bundle
+from onboard.links.mavlink_keys import generate_key, load_key, save_key
 from onboard.runtime import load_actor
 from tests.export.conftest import SITE
 from tools.commands.keys import new_keypair
@@ -102,9 +103,13 @@ def test_flash_over_ssh_installs_on_the_remote(sshd: Server, bundle: Path, other
     target = f"ssh://{sshd.user}@127.0.0.1:{sshd.port}{root}"
     common = ["--truck", "1", "--pub", keys[1], "--site", "default", "--remote-python", REMOTE_PYTHON,
               *sshd.client_opts, "--json"]
-    first = flash(bundle, target, *common)
+    fleet_key = tmp_path / "fleet.key"
+    save_key(fleet_key, generate_key())
+    first = flash(bundle, target, *common, "--fleet-key", fleet_key)
     assert first.returncode == 0, first.stderr
     assert json.loads(first.stdout)["previous"] is None and json.loads(first.stdout)["pub_written"] is True
+    assert json.loads(first.stdout)["fleet_key_written"] is True and load_key(root / "fleet.key") == load_key(fleet_key)
+    assert (root / "fleet.key").stat().st_mode & 0o777 == 0o600
     verify_bundle(current_bundle(root), keys[1], 1, SITE.sha256)
     assert load_actor(root, root / "signing.pub", 1, SITE)[1] == current_bundle(root).name  # the runtime's default
     second = flash(other_bundle, target, *common)

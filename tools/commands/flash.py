@@ -5,7 +5,8 @@ The bundle is verified here first (nothing is sent that the truck would refuse),
 ssh/scp (BatchMode: keys only, never a password prompt), where ``python -m onboard.bundle install``
 verifies it again after the transfer and switches ``current`` atomically. Either way ``ROOT/signing.pub``
 (the key the runtime verifies with) is provisioned from the verifying key where the root has none; one
-holding another key is refused, nothing installed, unless ``--replace-pub``.
+holding another key is refused, nothing installed, unless ``--replace-pub``. With ``--fleet-key`` the
+fleet's MAVLink signing key becomes ``ROOT/fleet.key`` (mode 0600) in the same install.
 """
 
 from __future__ import annotations
@@ -27,8 +28,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from urllib.parse import urlsplit
 
-from onboard.bundle import PUB_NAME, install_bundle, load_public_key, verify_bundle
+from onboard.bundle import FLEET_KEY_NAME, PUB_NAME, check_fleet_key, install_bundle, load_public_key, verify_bundle
 from onboard.errors import CoophaulError
+from onboard.links.mavlink_keys import save_key
 from onboard.observation import actor_io
 from onboard.site import load_site
 from tools.cli import check_dir_path
@@ -86,7 +88,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "For ssh://[user@]host[:port]/ROOT the bundle is copied with scp and installed by "
         "`python -m onboard.bundle install` on the truck, which verifies it again. ROOT/signing.pub, the key "
         "the runtime verifies with, is written from the verifying key where the root has none; a root that "
-        "trusts another key is refused (--replace-pub to replace it).",
+        "trusts another key is refused (--replace-pub to replace it). --fleet-key installs the fleet's MAVLink "
+        "signing key as ROOT/fleet.key (mode 0600) with it.",
     )
     p.add_argument("bundle", type=Path, metavar="BUNDLE", help="bundle directory from `coophaul export`")
     p.add_argument("--target", required=True, metavar="DIR|ssh://host/path", help="the truck's bundle root")
@@ -97,6 +100,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--replace-pub", action="store_true",
                    help=f"replace a ROOT/{PUB_NAME} that holds another key (the truck's trust anchor; its "
                    "previous bundle, signed with the old key, stops verifying)")
+    p.add_argument("--fleet-key", type=Path, metavar="KEYFILE",
+                   help=f"also install this MAVLink signing key (`coophaul keys fleet`) as ROOT/{FLEET_KEY_NAME}, "
+                   "mode 0600: the key the runtime signs with over --link mavlink (replaces another key there)")
     p.add_argument("--remote-python", metavar="CMD",
                    help="ssh only: the Python on the truck that has coophaul[onboard] (default python3)")
     p.add_argument("--remote-pub", metavar="PATH",
@@ -152,14 +158,15 @@ def cmd_flash(args: argparse.Namespace) -> int:
     ssh_target = _check_target(args)
     site = load_site(args.site)
     pub = load_public_key(args.pub)
+    fleet_key = None if args.fleet_key is None else check_fleet_key(args.fleet_key)
     with _status("verifying the bundle...") as update:
         # refuse here, before anything is sent
         info = verify_bundle(args.bundle, pub, args.truck, site.sha256, actor_io=actor_io(site))
         if ssh_target is not None:
-            result = flash_ssh(args, ssh_target, site.sha256, update)
+            result = flash_ssh(args, ssh_target, site.sha256, update, fleet_key)
         else:
             result = install_bundle(args.bundle, args.target, args.truck, pub, site.sha256, provision_pub=True,
-                                    replace_pub=args.replace_pub).as_json()
+                                    replace_pub=args.replace_pub, fleet_key=fleet_key).as_json()
     result = {"target": args.target, "truck": args.truck, **result}
     if args.json:
         print(json.dumps(result))
@@ -170,6 +177,9 @@ def cmd_flash(args: argparse.Namespace) -> int:
               f"(previous: {result.get('previous') or 'none'})")
     if result.get("pub_written") and not args.json:
         print(f"wrote {args.target.rstrip('/')}/{PUB_NAME} (the key the runtime verifies with)")
+    if fleet_key is not None and not args.json:
+        print(f"{'wrote' if result.get('fleet_key_written') else 'kept'} {args.target.rstrip('/')}/{FLEET_KEY_NAME} "
+              "(the fleet's MAVLink signing key)")
     return 0
 
 
@@ -244,8 +254,10 @@ def _ssh_master(opts: list[str], port: list[str], target: SshTarget) -> Iterator
                     master.wait()
 
 
-def flash_ssh(args: argparse.Namespace, target: SshTarget, site_sha256: str, say: Callable[[str], None]) -> dict:
-    """Copy the bundle to ROOT/incoming/<random>/ on the truck, install it from there, remove the copy.
+def flash_ssh(args: argparse.Namespace, target: SshTarget, site_sha256: str, say: Callable[[str], None],
+              fleet_key: bytes | None = None) -> dict:
+    """Copy the bundle to ROOT/incoming/<random>/ on the truck, install it from there, remove the copy
+    (and the fleet key's, which travels in the same directory, mode 0600).
 
     Three ssh sessions on one connection: mkdir, one recursive scp, install-and-clean-up.
     """
@@ -262,6 +274,10 @@ def flash_ssh(args: argparse.Namespace, target: SshTarget, site_sha256: str, say
         if remote_pub is None:  # verify on the truck with the key the operator named here
             shutil.copyfile(args.pub, parcel / "signing.pub")
             remote_pub = f"{incoming}/signing.pub"
+        fleet_arg = ""
+        if fleet_key is not None:  # scp creates it with this mode; the parcel's directory is ours alone meanwhile
+            save_key(parcel / FLEET_KEY_NAME, fleet_key)
+            fleet_arg = f"--fleet-key {q(incoming + '/' + FLEET_KEY_NAME)} "
         say(f"connecting to {target.dest}...")
         with _ssh_master(opts, port, target) as mux:
             ssh = ["ssh", *opts, *mux, *(["-p", *port] if port else []), "--", target.dest]
@@ -276,7 +292,7 @@ def flash_ssh(args: argparse.Namespace, target: SshTarget, site_sha256: str, say
                 python = " ".join(q(w) for w in shlex.split(args.remote_python or "python3"))
                 install = (f"{python} -m onboard.bundle install {q(incoming + '/bundle')} --root {q(root)} "
                            f"--truck {int(args.truck)} --pub {q(remote_pub)} --site-sha256 {q(site_sha256)} "
-                           f"--provision-pub {'--replace-pub ' if args.replace_pub else ''}--json")
+                           f"--provision-pub {'--replace-pub ' if args.replace_pub else ''}{fleet_arg}--json")
                 try:
                     out = _run([*ssh, f"{install}; rc=$?; rm -rf -- {q(incoming)}; exit $rc"],
                                f"install on {target.dest}")
