@@ -40,9 +40,10 @@ demo: $(STAMP)
 	@# the in-the-loop run ends with its own one-line verdict ("finished: 8/8 loads ..."); the quick one-seed swarm
 	@# does not always learn the task (evaluate says so above), and then cannot finish in the loop either: that
 	@# verdict ends the demo, not make
-	@# the ROS 2 monitor watches it (one more node on the bus) and records it: open $(OUT)/fleet.mcap in Foxglove
+	@# the ROS 2 monitor watches it (one more node on the bus) and records it: open $(OUT)/fleet.mcap in Foxglove;
+	@# where the set-up left ROS 2 out (a Python other than 3.11, tools/setup.sh says so) the run goes unwatched
 	-$(BIN)/coophaul sim --bundle $(OUT)/demo-bundle --pub $(OUT)/keys/signing.pub --trucks 2 --link can \
-		--ros --record $(OUT)/fleet.mcap
+		$$($(BIN)/python -c "import rclpy" 2>/dev/null && echo --ros --record $(OUT)/fleet.mcap)
 
 lint: $(STAMP)
 	$(BIN)/ruff check .

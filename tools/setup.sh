@@ -5,11 +5,20 @@
 #                                             (pip install ".[onboard]", not editable, no torch)
 # torch is pinned to 2.13.0 (the CPU build); installing it first keeps pip from
 # resolving a newer, multi-GB CUDA build for any package that asks for torch.
+# A new venv is made with $PYTHON if set, else python3.11 where there is one (the ROS 2 wheels are cp311
+# only), else python3; on another Python the ros extra (coophaul monitor) is left out, saying so.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+if [ -n "${PYTHON:-}" ]; then
+  py="$PYTHON"
+elif python3.11 -c "" >/dev/null 2>&1; then  # (a pyenv shim of a version not selected fails here)
+  py=python3.11
+else
+  py=python3
+fi
 if [ "${1:-}" = "--onboard" ]; then
   venv="${2:-.venv-onboard}"
-  [ -x "$venv/bin/python" ] || python3 -m venv "$venv"
+  [ -x "$venv/bin/python" ] || "$py" -m venv "$venv"
   # built from a copy of the packaged files, so that setuptools' build/ scratch (here, in the copy) never ships a
   # file since deleted from the tree, and a build/ of the user's own is left alone
   src="$(mktemp -d)"
@@ -21,10 +30,16 @@ if [ "${1:-}" = "--onboard" ]; then
 fi
 venv="${1:-.venv}"
 if [ ! -x "$venv/bin/python" ]; then
-  python3 -m venv "$venv"
+  "$py" -m venv "$venv"
+fi
+extras="dev,dask,ros"
+if ! "$venv/bin/python" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11))'; then
+  extras="dev,dask"
+  echo "coophaul: $("$venv/bin/python" -V): the ROS 2 wheels are for Python 3.11 only, so \`coophaul monitor\` and" \
+       "its tests are left out (PYTHON=python3.11 tools/setup.sh NEW_VENV includes them)" >&2
 fi
 "$venv/bin/python" -m pip install --quiet --upgrade pip
 # TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu takes the CPU build where the default index has only CUDA's
 "$venv/bin/python" -m pip install --quiet "torch==2.13.0" ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"}
-"$venv/bin/python" -m pip install --quiet -e ".[dev,dask,ros]"
+"$venv/bin/python" -m pip install --quiet -e ".[$extras]"
 echo "coophaul: environment ready in $venv"

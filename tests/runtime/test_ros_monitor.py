@@ -23,6 +23,10 @@ from pathlib import Path
 from typing import Any
 
 import pytest
+
+if sys.version_info[:2] != (3, 11):  # on 3.11 a missing rclpy is a failure: the set-up installs it there
+    pytest.skip("the ROS 2 wheels (ros-jazzy-*) are for CPython 3.11 only", allow_module_level=True)
+
 import rclpy
 from mcap.reader import make_reader
 from mcap_ros2.decoder import DecoderFactory
