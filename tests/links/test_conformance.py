@@ -9,6 +9,7 @@ builds its :class:`~tests.links.harness.Harness`. The openpilot safety-test patt
 from __future__ import annotations
 
 import itertools
+import os
 import random
 import time
 from collections.abc import Iterator
@@ -248,6 +249,20 @@ class TestCanSlcanHub(LinkConformance):
             return CanLink.open("slcan", next(ports), truck=truck, role=role, send_timeout_s=5.0)
 
         return CanHarness("can-slcan", open_link)
+
+
+SOCKETCAN_CHANNEL = os.environ.get("COOPHAUL_SOCKETCAN_CHANNEL", "")
+
+
+@pytest.mark.skipif(not SOCKETCAN_CHANNEL, reason="no kernel CAN interface named: set COOPHAUL_SOCKETCAN_CHANNEL=vcan0 "
+                    "(`ip link add vcan0 type vcan && ip link set vcan0 up`, or a real can0) to run the suite there")
+class TestCanSocketcan(LinkConformance):
+    """The same cases on a kernel CAN interface (socketcan), where the user has one: the kernel loops each frame
+    back to the other sockets on the interface, so a pair of links in this process talks as two trucks do."""
+
+    def make_harness(self, request: pytest.FixtureRequest) -> Harness:
+        return CanHarness("can-socketcan",
+                          lambda truck, role: CanLink.open("socketcan", SOCKETCAN_CHANNEL, truck=truck, role=role))
 
 
 class TestMavlinkUdp(SignedLinkConformance):
