@@ -33,10 +33,14 @@ from onboard.site import Site
 SPEEDUP_MIN, SPEEDUP_MAX = 0.1, 50.0  # the speed-ups a drive profile accepts
 
 
+class SpeedupError(CoophaulError, ValueError):
+    """A speed-up outside what a drive profile accepts."""
+
+
 def check_speedup(value: float, option: str = "--speedup") -> float:
     """``value`` if it is a speed-up a drive profile accepts, else a one-line error naming ``option``."""
     if not SPEEDUP_MIN <= value <= SPEEDUP_MAX:  # NaN fails too
-        raise CoophaulError(f"{option}: must be in {SPEEDUP_MIN:g}..{SPEEDUP_MAX:g}, got {value}")
+        raise SpeedupError(f"{option}: must be in {SPEEDUP_MIN:g}..{SPEEDUP_MAX:g}, got {value}")
     return value
 
 
@@ -51,8 +55,7 @@ class DriveProfile:
     """Offset to the right of the flow line in cells that hold more than one truck, in map units."""
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.speedup) and SPEEDUP_MIN <= self.speedup <= SPEEDUP_MAX):
-            raise ValueError(f"speedup: must be in {SPEEDUP_MIN:g}..{SPEEDUP_MAX:g}, got {self.speedup}")
+        check_speedup(self.speedup, "speedup")
 
     @cached_property
     def geometry(self) -> TruckGeometry:

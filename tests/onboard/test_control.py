@@ -21,6 +21,7 @@ from onboard.control import (
     simulate_step,
 )
 from onboard.drive_profile import DriveProfile
+from onboard.errors import CoophaulError
 from onboard.estimation import PoseFilter
 from onboard.mapmatch import MapMatcher
 from onboard.messages import DriveCommand, PositionFix
@@ -323,3 +324,13 @@ def test_a_truck_driven_off_its_move_chooses_the_gear_again_for_the_same_move() 
     assert not kept.reverse
     end, worst = drive_move(kept, BicycleState(x, y, h), geo)
     assert kept.arrived(end.x_m, end.y_m) and worst < 0.7  # never farther off than where it started
+
+
+@pytest.mark.parametrize("speedup", [0.0, -1.0, 51.0, math.nan, math.inf])
+def test_a_drive_profile_refuses_a_speedup_out_of_range_as_the_options_do(speedup: float) -> None:
+    """One range for the options (check_speedup) and the profile itself: a one-line CoophaulError that is a
+    ValueError too."""
+    with pytest.raises(CoophaulError, match=r"^speedup: must be in 0\.1\.\.50, got") as err:
+        DriveProfile(DEFAULT, speedup=speedup)
+    assert isinstance(err.value, ValueError)
+    assert DriveProfile(DEFAULT, speedup=50.0).speedup == 50.0
