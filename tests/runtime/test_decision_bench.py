@@ -29,6 +29,25 @@ def test_the_latency_bench_reports_back_to_back_and_paced_decisions(greedy_bundl
     assert r["trainer_side_modules_loaded"] == []
 
 
+# What one decision executes, in bytecodes (3,807 at 048a724 with this bundle; 3,736 with the demo swarm's): a
+# budget that fails on a decision path grown by a fifth, whatever the machine's load. Raise it knowingly.
+DECISION_BYTECODE_BUDGET = 4_500
+
+
+def test_a_decision_executes_no_more_bytecodes_than_its_budget(greedy_bundle: tuple[Path, Path, Path]) -> None:
+    bundle, _, _ = greedy_bundle
+    runs = [run_python(["-m", "tools.bench.decision_latency", "--model", str(bundle / "truck_0.onnx"),
+                        "--decisions", "10", "--bytecodes", "200"], timeout=120) for _ in range(2)]
+    assert all(r.returncode == 0 for r in runs), runs[0].stderr
+    counts = [json.loads(r.stdout)["bytecodes"] for r in runs]
+    assert counts[0]["per_decision"] == counts[1]["per_decision"]  # load-independent: the same count twice
+    b = counts[0]
+    assert b["n"] == 200 and 1_000 <= b["per_decision"] <= DECISION_BYTECODE_BUDGET, b
+    names = [f["function"] for f in b["by_function"]]
+    assert any(n.startswith("onboard/mapmatch.py") for n in names) and not any("bench/" in n for n in names)
+    assert sum(f["per_decision"] for f in b["by_function"]) <= b["per_decision"]
+
+
 def test_the_latency_bench_refuses_a_missing_model_in_one_line(tmp_path: Path) -> None:
     done = run_python(["-m", "tools.bench.decision_latency", "--model", str(tmp_path / "none.onnx")], timeout=60)
     assert done.returncode == 2

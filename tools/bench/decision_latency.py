@@ -10,11 +10,17 @@ predict + gated update), then one :meth:`~onboard.runtime.TruckRuntime.tick` tha
 decision (map-matching, peer estimates, the observation built in place, the ONNX actor on one
 thread, the capacity hold, pure pursuit, the safety check). Each decision is taken at a new cell
 of a random walk over the map, with the peer somewhere else, so the observations vary.
+
+``--bytecodes N`` also counts the bytecodes the interpreter executes in N such decisions (after as many
+untimed ones), by function: a figure that, unlike microseconds, does not move with the machine's load, for
+comparing one commit's decision path with another's on a noisy host (`tests/runtime/test_decision_bench.py`
+holds it to a budget).
 """
 
 from __future__ import annotations
 
 import argparse
+import collections
 import json
 import sys
 import time
@@ -147,6 +153,44 @@ def decision_latency(site: Site, model: Path, decisions: int = 10_000, seed: int
             "parts_p50_us": {k: round(float(np.median(v)), 1) for k, v in parts.items()}}
 
 
+def decision_bytecodes(site: Site, model: Path, decisions: int = 300, seed: int = 0, top: int = 12) -> dict[str, Any]:
+    """Bytecodes executed per decision (the timed decision's code path: fix update + deciding tick), counted
+    with ``sys.settrace`` opcode events over ``decisions`` decisions after as many untimed ones; with the
+    ``top`` functions that execute most of them."""
+    h = _Harness(site, model, 2 * decisions, seed)
+    for i in range(decisions):
+        h.decide(h.prepare(i)[0])
+    counts: collections.Counter[tuple[str, int, str]] = collections.Counter()
+
+    def count(frame: Any, event: str, _arg: Any) -> Any:
+        if event == "opcode":
+            co = frame.f_code
+            counts[(co.co_filename, co.co_firstlineno, co.co_name)] += 1
+        return count
+
+    def enter(frame: Any, _event: str, _arg: Any) -> Any:
+        frame.f_trace_opcodes, frame.f_trace_lines = True, False
+        return count
+
+    for i in range(decisions, 2 * decisions):
+        fix = h.prepare(i)[0]
+        sys.settrace(enter)
+        try:
+            h.core.on_message(fix, h.t)
+            h.core.tick(h.t)
+        finally:
+            sys.settrace(None)
+    total = sum(counts.values())
+    def where(f: str) -> str:  # package/module.py, or "<string>" for code generated at run time (dataclass inits)
+        return f"{Path(f).parent.name}/{Path(f).name}" if Path(f).parent.name else f
+
+    by_function = [{"function": f"{where(f)}:{line} {name}", "per_decision": round(n / decisions, 1)}
+                   for (f, line, name), n in counts.most_common(top)]
+    return {"per_decision": round(total / decisions, 1), "n": decisions, "by_function": by_function,
+            "python": sys.version.split()[0],
+            "what": "bytecodes the interpreter executes per decision (sys.settrace opcode events): load-independent"}
+
+
 def _spin(seconds: float) -> None:
     end = time.perf_counter() + seconds
     while time.perf_counter() < end:
@@ -204,14 +248,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="also time N decisions paced like the runtime's loop (default 0: none)")
     p.add_argument("--idle-ticks", type=int, default=4, metavar="K",
                    help="control periods between paced decisions (default 4)")
+    p.add_argument("--bytecodes", type=int, default=0, metavar="N",
+                   help="also count the bytecodes executed per decision over N decisions (default 0: none)")
     args = p.parse_args(argv)
-    if args.decisions < 1 or args.paced < 0 or args.idle_ticks < 0:
-        p.error("--decisions must be at least 1, --paced and --idle-ticks at least 0")
+    if args.decisions < 1 or args.paced < 0 or args.idle_ticks < 0 or args.bytecodes < 0:
+        p.error("--decisions must be at least 1, --paced, --idle-ticks and --bytecodes at least 0")
     try:
         site = load_site(args.site)
         result = decision_latency(site, args.model, args.decisions, args.seed)
         if args.paced > 0:
             result["paced"] = paced_latency(site, args.model, args.paced, args.idle_ticks, args.seed)
+        if args.bytecodes > 0:
+            result["bytecodes"] = decision_bytecodes(site, args.model, args.bytecodes, args.seed)
     except CoophaulError as exc:
         print(f"decision_latency: error: {exc}", file=sys.stderr)
         return 2

@@ -12,6 +12,9 @@
   path are gone: a 20 ms busy spin leaves it as cold as a 20 ms sleep); the reference loop timed
   after the same idle shows the machine's share. The runtimes of the jitter SIL report their own
   ``decide`` time in the loop too (``in_loop_decide_us``: the policy step only, without the fix).
+  And the bytecodes the interpreter executes per decision (``bytecodes``, with the functions that
+  execute most): unlike the microseconds it does not move with the machine's load, so two commits'
+  decision paths compare on it even on this host.
 * **Loop jitter and memory** — from real runtime processes: a SIL (world + one runtime process
   per truck) left running for ``jitter_seconds`` after start-up; each runtime records how late
   every 50 Hz tick woke against its monotonic schedule, and its resident set size.
@@ -70,11 +73,11 @@ def random_bundle(work: Path, site_name: str = "default", hidden: int = 64, seed
 
 
 def decision_latency(site: str, model: Path, decisions: int = 10_000, seed: int = 0,
-                     paced: int = 0) -> dict[str, Any]:
+                     paced: int = 0, bytecodes: int = 300) -> dict[str, Any]:
     """Time ``decisions`` decisions back to back (and ``paced`` more, paced like the runtime's loop) in a
     fresh interpreter that loads only the onboard runtime (:mod:`tools.bench.decision_latency`); returns its JSON."""
     cmd = [sys.executable, "-m", "tools.bench.decision_latency", "--model", str(model), "--site", site,
-           "--decisions", str(decisions), "--seed", str(seed), "--paced", str(paced)]
+           "--decisions", str(decisions), "--seed", str(seed), "--paced", str(paced), "--bytecodes", str(bytecodes)]
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, check=False)
     if done.returncode != 0:
         last = (done.stderr.strip().splitlines() or ["no output"])[-1]

@@ -25,9 +25,10 @@ def register(sub: argparse._SubParsersAction) -> None:
         "at a time. train: seconds per training iteration for 1 and 64 batched swarms, and one swarm trained to "
         "the default budget. onboard: the truck runtime's decision latency (fix update + observation + ONNX actor + "
         "safety check, p50/p99 over --decisions decisions back to back and --paced decisions paced like the runtime's "
-        "loop), its 50 Hz loop jitter and resident memory measured in "
-        "real runtime processes of a SIL left running --jitter-seconds, and with --fuzz the link decoders and the "
-        "bundle loader under fuzzing. sim: one SIL test task per link (wall time, decision steps, vetoes).",
+        "loop, and the bytecodes a decision executes: a load-independent figure), its 50 Hz loop jitter and resident "
+        "memory measured in real runtime processes of a SIL left running --jitter-seconds, and with --fuzz the "
+        "link decoders and the bundle loader under fuzzing. sim: one SIL test task per link (wall time, decision "
+        "steps, vetoes).",
     )
     p.add_argument("suite", nargs="?", default="env", help=f"which benchmark ({', '.join(SUITES)}; default env)")
     p.add_argument("--site", default="default", help="site to benchmark on")
