@@ -535,6 +535,15 @@ def _fleet_key_needs_writing(root: Path, key: bytes) -> bool:
         return True
 
 
+def _check_truck(root: Path, truck: int, reassign: bool) -> None:
+    """Refuse to install truck ``truck``'s identity over a root recorded as another truck's, unless ``reassign``:
+    a bundle holds every truck's actor, so a wrong ``--truck`` would verify and quietly make this truck another."""
+    flashed = flashed_truck(root)
+    if flashed is not None and flashed != truck and not reassign:
+        raise BundleError(f"{root}: installed for truck {flashed} ({root / TRUCK_NAME}), not truck {truck}; flash "
+                          f"truck {truck} into its own root, or pass --reassign to make this root truck {truck}'s")
+
+
 def _provision(root: Path, truck: int, pub: Ed25519PublicKey | None, fleet_key: bytes | None) -> bool:
     """After an install (under its lock): write ``signing.pub`` (when given), ``fleet.key`` where it holds
     another key (when given, mode 0600) and ``truck_id``; returns whether ``fleet.key`` was written."""
@@ -571,6 +580,7 @@ def install_bundle(
     provision_pub: bool = False,
     replace_pub: bool = False,
     fleet_key: bytes | str | os.PathLike | None = None,
+    reassign: bool = False,
 ) -> InstallResult:
     """Verify ``src``, copy it under ``root/bundles/``, verify the copy, then switch ``root/current`` to it.
 
@@ -578,13 +588,15 @@ def install_bundle(
     With ``provision_pub``, also makes ``public_key`` the root's ``signing.pub`` (what the runtime verifies
     with) where it has none; one holding another key is refused before anything changes, unless ``replace_pub``.
     With ``fleet_key`` (32 bytes, or a key file), also makes it the root's ``fleet.key`` (mode 0600), the
-    MAVLink signing key the runtime uses over ``--link mavlink``.
+    MAVLink signing key the runtime uses over ``--link mavlink``. A root installed for another truck
+    (``truck_id``) is refused before anything changes, unless ``reassign``.
     """
     src, root = Path(src), Path(root)
     key = load_public_key(public_key)
     fleet = None if fleet_key is None else check_fleet_key(fleet_key)
     info = verify_bundle(src, key, truck, site_sha256, layout_version)
     _check_root(root, must_exist=False)
+    _check_truck(root, truck, reassign)
     write_pub = provision_pub and _pub_needs_writing(root, key, replace_pub)
     bundles = root / "bundles"
     try:
@@ -595,7 +607,8 @@ def install_bundle(
         if (root / name).exists() and not (root / name).is_symlink():
             raise BundleError(f"{root / name}: exists and is not a symlink (this root is not managed by coophaul)")
     with _locked(root):
-        # again under the lock: a second install with another key may have provisioned it meanwhile
+        # again under the lock: a second install with another key or truck may have provisioned it meanwhile
+        _check_truck(root, truck, reassign)
         write_pub = provision_pub and _pub_needs_writing(root, key, replace_pub)
         for debris in bundles.glob(".staging-*"):  # left by an install that was killed
             shutil.rmtree(debris, ignore_errors=True)
@@ -658,7 +671,8 @@ def _prune(root: Path) -> None:
 def rollback(root: str | os.PathLike) -> str:
     """Make ``previous`` current again (and the current one previous); returns the now-current id.
 
-    A second rollback therefore undoes the first.
+    A second rollback therefore undoes the first. The bundle rolled back to is verified first as the runtime
+    will start it (:func:`_check_rollback`); one that would not start is refused, ``current`` left as it is.
     """
     root = Path(root)
     _check_root(root, must_exist=True)
@@ -666,10 +680,32 @@ def rollback(root: str | os.PathLike) -> str:
         cur, prev = _link_id(root, "current"), _link_id(root, "previous")
         if prev is None or not (root / "bundles" / prev).is_dir():
             raise BundleError(f"{root}: no previous bundle to roll back to")
+        _check_rollback(root, prev, cur)
         if cur is not None:
             _point(root, "previous", f"bundles/{cur}")
         _point(root, "current", f"bundles/{prev}")
     return prev
+
+
+def _check_rollback(root: Path, prev: str, cur: str | None) -> None:
+    """Verify ``bundles/<prev>`` with ``ROOT/signing.pub`` (the runtime's default key), for the truck of
+    ``ROOT/truck_id`` and the site and observation layout of the current bundle; with no ``signing.pub``
+    there (the runtime is given its key elsewhere), its files against its manifest only."""
+    path = root / "bundles" / prev
+    why = f"{root}: cannot roll back to bundle {prev}"
+    kept = f"; current ({cur}) left as it is" if cur else ""
+    try:
+        if not (root / PUB_NAME).is_file():
+            verify_files(path, read_manifest(path))
+            return
+        m = read_manifest(path)
+        site_sha256 = read_manifest(root / "bundles" / cur)["site_sha256"] if cur else m["site_sha256"]
+        truck = flashed_truck(root)
+        verify_bundle(path, root / PUB_NAME, int(next(iter(m["models"]))) if truck is None else truck, site_sha256)
+    except BundleError as exc:
+        hint = (f" (it was signed with another key than {PUB_NAME}'s, e.g. before a --replace-pub: flash a "
+                "bundle signed with this key instead)") if "signature does not verify" in str(exc) else ""
+        raise BundleError(f"{why}, it would not start: {exc}{hint}{kept}") from None
 
 
 # --------------------------------------------------------------------------- fuzzing
@@ -847,6 +883,9 @@ def _parser() -> argparse.ArgumentParser:
             a.add_argument("--replace-pub", action="store_true",
                            help=f"with --provision-pub: replace a ROOT/{PUB_NAME} that holds another key (the "
                            "previous bundle, signed with it, stops verifying)")
+            a.add_argument("--reassign", action="store_true",
+                           help=f"install for --truck on a root whose {TRUCK_NAME} names another truck (the root "
+                           "becomes that truck's); without it such a root is refused")
             a.add_argument("--fleet-key", type=Path, metavar="KEYFILE",
                            help=f"also make this MAVLink signing key ROOT/{FLEET_KEY_NAME} (mode 0600), the key the "
                            "runtime signs with over --link mavlink")
@@ -872,7 +911,7 @@ def main(argv: list[str] | None = None) -> int:
                 raise BundleError("--replace-pub: only with --provision-pub")
             res = install_bundle(args.bundle, args.root, args.truck, args.pub, args.site_sha256, args.layout_version,
                                  provision_pub=args.provision_pub, replace_pub=args.replace_pub,
-                                 fleet_key=args.fleet_key)
+                                 fleet_key=args.fleet_key, reassign=args.reassign)
             result = res.as_json()
             text = (f"bundle {res.bundle_id} already current at {args.root}" if res.unchanged else
                     f"installed bundle {res.bundle_id} at {args.root}/current (previous: {res.previous or 'none'})")

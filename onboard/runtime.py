@@ -546,7 +546,8 @@ def load_actor(root: Path, pub: Path, truck: int, site: Site) -> tuple[Any, str]
     flashed = flashed_truck(root)
     if flashed is not None and flashed != truck:
         raise BundleError(f"{root}: installed for truck {flashed} ({root / TRUCK_NAME}), not truck {truck}: its id "
-                          f"on the bus would be another truck's; flash it for truck {truck} or pass --truck {flashed}")
+                          f"on the bus would be another truck's; pass --truck {flashed}, or make it truck {truck}'s "
+                          "with `coophaul flash --reassign`")
     if not pub.exists():
         raise BundleError(f"{pub}: no public key to verify the bundle with (`coophaul flash` puts its --pub there; "
                           "or pass --pub)")

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import stat
 import subprocess
 import sys
@@ -11,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from onboard.bundle import current_bundle, load_public_key, verify_bundle
+from onboard.bundle import current_bundle, load_public_key, verify_bundle, write_manifest
 from onboard.links.mavlink_keys import load_key
 from onboard.runtime import load_actor
 from onboard.runtime_config import RuntimeConfig
@@ -175,6 +176,52 @@ def test_keys_fleet_writes_a_0600_mavlink_key_and_refuses_to_overwrite(tmp_path:
     forced = coophaul("keys", "fleet", "--out", tmp_path / "k", "--force", "--json")
     assert forced.returncode == 0 and json.loads(forced.stdout) == {"fleet_key": str(key_file)}
     assert load_key(key_file) != before and stat.S_IMODE(key_file.stat().st_mode) == 0o600
+
+
+def test_flash_refuses_a_root_installed_for_another_truck_unless_reassigned(bundle: Path, other_bundle: Path,
+                                                                          keys: tuple[Path, Path],
+                                                                          tmp_path: Path) -> None:
+    """A bundle holds every truck's actor, so a wrong --truck verifies: ROOT/truck_id is what refuses it."""
+    root = tmp_path / "t0"
+    base = ["--target", root, "--pub", keys[1], "--site", "default"]
+    assert coophaul("flash", bundle, *base, "--truck", "0").returncode == 0
+    before = sorted((str(p.relative_to(root)), p.is_symlink() and os.readlink(p)) for p in root.rglob("*"))
+    for src in (bundle, other_bundle):  # the same bundle again, or a new one: the same refusal
+        one_line_error(coophaul("flash", src, *base, "--truck", "1"), "coophaul flash: error:",
+                       "installed for truck 0", "not truck 1", "--reassign")
+        assert sorted((str(p.relative_to(root)), p.is_symlink() and os.readlink(p)) for p in root.rglob("*")) == before
+    assert (root / "truck_id").read_text() == "0\n"
+    moved = coophaul("flash", other_bundle, *base, "--truck", "1", "--reassign", "--json")
+    assert moved.returncode == 0, moved.stderr
+    assert (root / "truck_id").read_text() == "1\n" and load_actor(root, root / "signing.pub", 1, SITE)[1] == \
+        json.loads(moved.stdout)["bundle_id"]
+
+
+def test_rollback_refuses_a_bundle_the_runtime_would_not_start(bundle: Path, other_bundle: Path,
+                                                               keys: tuple[Path, Path], tmp_path: Path) -> None:
+    """After --replace-pub the previous bundle is signed with the old key: rolling back to it would leave a truck
+    that refuses to start, so the rollback is refused and current kept; a good previous one rolls back."""
+    root = tmp_path / "t0"
+    base = ["--target", root, "--truck", "0", "--site", "default"]
+    assert coophaul("flash", bundle, *base, "--pub", keys[1]).returncode == 0
+    assert coophaul("flash", other_bundle, *base, "--pub", keys[1]).returncode == 0
+    ok = subprocess.run([sys.executable, "-m", "onboard.bundle", "rollback", "--root", str(root)], cwd=REPO,
+                        capture_output=True, text=True, timeout=60)
+    assert ok.returncode == 0 and current_bundle(root).name == load_actor(root, root / "signing.pub", 0, SITE)[1]
+
+    new_priv, new_pub, _ = new_keypair(tmp_path / "new")
+    resigned = tmp_path / "resigned"
+    shutil.copytree(other_bundle, resigned)
+    manifest = json.loads((resigned / "manifest.json").read_text())
+    write_manifest(resigned, {k: v for k, v in manifest.items() if k not in ("files", "key_id")},
+                   load_signing_key(new_priv))
+    assert coophaul("flash", resigned, *base, "--pub", new_pub, "--replace-pub").returncode == 0
+    current = current_bundle(root)
+    refused = subprocess.run([sys.executable, "-m", "onboard.bundle", "rollback", "--root", str(root)], cwd=REPO,
+                             capture_output=True, text=True, timeout=60)
+    one_line_error(refused, "onboard.bundle rollback: error:", "cannot roll back to bundle", "would not start",
+                   "signature does not verify", "--replace-pub", "left as it is")
+    assert current_bundle(root) == current and load_actor(root, root / "signing.pub", 0, SITE)[1] == current.name
 
 
 def test_flash_installs_the_fleet_key_the_mavlink_runtime_reads(bundle: Path, other_bundle: Path,

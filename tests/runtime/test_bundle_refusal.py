@@ -16,7 +16,7 @@ from typing import Any
 import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from onboard.bundle import MANIFEST, SIGNATURE, install_bundle, read_manifest, write_manifest
+from onboard.bundle import MANIFEST, SIGNATURE, BundleError, install_bundle, read_manifest, write_manifest
 from onboard.site import load_site
 from tools.commands.keys import load_signing_key, new_keypair
 
@@ -119,7 +119,10 @@ def test_a_root_installed_for_one_truck_is_refused_as_another(tmp_path: Path,
     code, lines = _run(root, 1, pub)  # the bundle holds truck 1's actor too: only the root says it is truck 0's
     assert code == 2 and len(lines) == 1, lines
     assert "installed for truck 0" in lines[0] and "not truck 1" in lines[0] and "--truck 0" in lines[0]
-    install_bundle(bundle, root, 1, pub, SITE.sha256)  # flashed again, for truck 1: its id follows
+    with pytest.raises(BundleError, match=r"installed for truck 0.*--reassign"):  # nor flashed as another by mistake
+        install_bundle(bundle, root, 1, pub, SITE.sha256)
+    assert (root / "truck_id").read_text() == "0\n"
+    install_bundle(bundle, root, 1, pub, SITE.sha256, reassign=True)  # made truck 1's on purpose: its id follows
     assert (root / "truck_id").read_text() == "1\n"
 
 

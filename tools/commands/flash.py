@@ -100,6 +100,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--replace-pub", action="store_true",
                    help=f"replace a ROOT/{PUB_NAME} that holds another key (the truck's trust anchor; its "
                    "previous bundle, signed with the old key, stops verifying)")
+    p.add_argument("--reassign", action="store_true",
+                   help="flash --truck onto a root installed for another truck (ROOT/truck_id): the root becomes "
+                   "this truck's; without it such a root is refused, nothing changed")
     p.add_argument("--fleet-key", type=Path, metavar="KEYFILE",
                    help=f"also install this MAVLink signing key (`coophaul keys fleet`) as ROOT/{FLEET_KEY_NAME}, "
                    "mode 0600: the key the runtime signs with over --link mavlink (replaces another key there)")
@@ -166,7 +169,8 @@ def cmd_flash(args: argparse.Namespace) -> int:
             result = flash_ssh(args, ssh_target, site.sha256, update, fleet_key)
         else:
             result = install_bundle(args.bundle, args.target, args.truck, pub, site.sha256, provision_pub=True,
-                                    replace_pub=args.replace_pub, fleet_key=fleet_key).as_json()
+                                    replace_pub=args.replace_pub, fleet_key=fleet_key,
+                                    reassign=args.reassign).as_json()
     result = {"target": args.target, "truck": args.truck, **result}
     if args.json:
         print(json.dumps(result))
@@ -292,7 +296,8 @@ def flash_ssh(args: argparse.Namespace, target: SshTarget, site_sha256: str, say
                 python = " ".join(q(w) for w in shlex.split(args.remote_python or "python3"))
                 install = (f"{python} -m onboard.bundle install {q(incoming + '/bundle')} --root {q(root)} "
                            f"--truck {int(args.truck)} --pub {q(remote_pub)} --site-sha256 {q(site_sha256)} "
-                           f"--provision-pub {'--replace-pub ' if args.replace_pub else ''}{fleet_arg}--json")
+                           f"--provision-pub {'--replace-pub ' if args.replace_pub else ''}"
+                           f"{'--reassign ' if args.reassign else ''}{fleet_arg}--json")
                 try:
                     out = _run([*ssh, f"{install}; rc=$?; rm -rf -- {q(incoming)}; exit $rc"],
                                f"install on {target.dest}")
