@@ -285,7 +285,8 @@ class Sil:
             self.monitor = self._open_monitor(monitor_channel)
             self._thread(self._run_monitor, "sil-monitor")
         if cfg.ros_monitor:
-            extra = [] if cfg.ros_record is None else ["--record", str(cfg.ros_record)]
+            # checked where the user named it (coophaul sim): here the monitor replaces it
+            extra = [] if cfg.ros_record is None else ["--record", str(cfg.ros_record), "--overwrite"]
             extra += ["--estop"] if cfg.ros_estop else []
             self.ros_monitor = self._spawn([sys.executable, "-m", "tools", "monitor", "--site", cfg.site, "--trucks",
                                             str(n), "--exit-with-parent", "--json", *ros_link, *extra], "ros_monitor",

@@ -134,10 +134,17 @@ def check_max_seconds(value: float | None) -> float | None:
 
 def check_link_options(args: argparse.Namespace) -> None:
     """The link options of :func:`add_arguments` (and the monitor's): a channel where the CAN interface needs
-    one, a MAVLink port offset that keeps every port valid."""
-    if args.link == "can" and args.can_interface != "virtual" and not args.can_channel:
-        raise CoophaulError(f"--can-channel: required with --can-interface {args.can_interface}")
+    one, a MAVLink port offset that keeps every port valid, and no option of the other link (it would be
+    ignored)."""
+    if args.link == "can":
+        if args.can_interface != "virtual" and not args.can_channel:
+            raise CoophaulError(f"--can-channel: required with --can-interface {args.can_interface}")
+        for given, name in ((args.key is not None, "--key"), (args.port_offset != 0, "--port-offset")):
+            if given:
+                raise CoophaulError(f"{name}: only with --link mavlink, not can (it would be ignored)")
     if args.link == "mavlink":
+        if args.can_channel is not None:
+            raise CoophaulError("--can-channel: only with --link can, not mavlink (it would be ignored)")
         check_port_offset(args.port_offset)
 
 

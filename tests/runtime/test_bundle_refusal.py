@@ -134,6 +134,9 @@ def test_a_root_installed_for_one_truck_is_refused_as_another(tmp_path: Path,
     (["--link", "mavlink", "--port-offset", "60000"], "--port-offset: must be in -14549..50582"),
     (["--summary", "MISSING/s.json"], "--summary: no such directory"),
     (["--summary", "ROOT"], "--summary: is a directory"),
+    (["--key", "/x/fleet.key"], "--key: only with --link mavlink, not can"),
+    (["--port-offset", "7"], "--port-offset: only with --link mavlink, not can"),
+    (["--link", "mavlink", "--can-channel", "P2"], "--can-channel: only with --link can, not mavlink"),
 ])
 def test_bad_runtime_options_are_refused_before_starting(tmp_path: Path, extra: list[str], needle: str) -> None:
     extra = [a.replace("MISSING", str(tmp_path / "missing")).replace("ROOT", str(tmp_path)) for a in extra]

@@ -225,13 +225,23 @@ def test_each_schema_lists_every_type_it_uses_once_and_a_recorded_message_reads_
 @pytest.mark.parametrize(("argv", "says"), [
     (["monitor", "--link", "mavlink"], "--key: required with --link mavlink"),
     (["monitor", "--can-interface", "slcan"], "--can-channel: required"),
-    (["monitor", "--link", "can", "--can-interface", "virtual", "--record", "/nonexistent/x.mcap"],
-     "--record: no such directory"),
+    (["monitor", "--link", "can", "--can-interface", "virtual", "--record", "/etc/hostname/x.mcap"],
+     "--record: '/etc/hostname' is not a directory"),
+    (["monitor", "--can-interface", "virtual", "--record", "fleet.txt"], "--record: a recording is an MCAP file"),
+    (["monitor", "--can-interface", "virtual", "--estop-source", "3"], "--estop-source: only with --estop"),
+    (["monitor", "--can-interface", "virtual", "--key", "/x/fleet.key"], "--key: only with --link mavlink"),
+    (["monitor", "--can-interface", "virtual", "--port-offset", "7"], "--port-offset: only with --link mavlink"),
+    (["monitor", "--link", "mavlink", "--key", "/x/fleet.key", "--can-channel", "P"],
+     "--can-channel: only with --link can"),
+    (["sim", "--bundle", "{bundle}", "--link", "can", "--port-offset", "5"], "--port-offset: only with --link mavlink"),
+    (["sim", "--bundle", "{bundle}", "--lockstep", "1", "--pub", "{pub}", "--link", "mavlink"],
+     "--link mavlink: not with --lockstep"),
+    (["sim", "--bundle", "{bundle}", "--overwrite"], "--overwrite: only with --record"),
     (["monitor", "--can-interface", "virtual", "--trucks", "3"], "--trucks: must be in 1..2"),
     (["monitor", "--can-interface", "virtual", "--fleet-hz", "0"], "--fleet-hz: must be in 0.1..50"),
     (["monitor", "--can-interface", "virtual", "--max-seconds", "nan"], "--max-seconds: must be a finite number"),
     (["monitor", "--can-interface", "virtual", "--record", "/proc/x.mcap"], "--record: cannot write '/proc/x.mcap'"),
-    (["monitor", "--can-interface", "virtual", "--estop-source", "16"], "--estop-source: must be in 0..15"),
+    (["monitor", "--can-interface", "virtual", "--estop", "--estop-source", "16"], "--estop-source: must be in 0..15"),
     (["sim", "--bundle", "{bundle}", "--record", "x.mcap"], "--record: needs --ros"),
     (["sim", "--bundle", "{bundle}", "--lockstep", "1", "--pub", "{pub}", "--ros"], "--ros: not with --lockstep"),
 ])
@@ -242,6 +252,23 @@ def test_bad_monitor_options_are_refused_in_one_line(argv: list[str], says: str,
     proc = run_python(["-m", "tools", *argv], cwd=tmp_path)
     assert proc.returncode == 2 and says in proc.stderr, proc.stderr
     assert len(proc.stderr.strip().splitlines()) == 1 and list(tmp_path.iterdir()) == []
+
+
+def test_a_recording_is_never_replaced_unasked_and_its_directory_is_made(tmp_path: Path, ros_domain: int) -> None:
+    """`--record` into a directory that does not exist yet makes it; an existing recording is refused, left as it
+    is, unless --overwrite."""
+    record = tmp_path / "runs" / "today" / "fleet.mcap"
+    argv = ["-m", "tools", "monitor", "--can-interface", "virtual", "--max-seconds", "1", "--record", str(record)]
+    first = run_python(argv, timeout=90)
+    assert first.returncode == 0, first.stderr
+    recorded = record.read_bytes()
+    assert recorded.startswith(b"\x89MCAP")
+    again = run_python(argv, timeout=90)
+    assert again.returncode == 2 and len(again.stderr.strip().splitlines()) == 1, again.stderr
+    assert "exists (pass --overwrite to replace that recording)" in again.stderr and record.read_bytes() == recorded
+    replaced = run_python([*argv, "--overwrite"], timeout=90)
+    assert replaced.returncode == 0, replaced.stderr
+    assert record.read_bytes().startswith(b"\x89MCAP") and record.read_bytes() != recorded  # a new recording
 
 
 def _bound(pid: int) -> list[tuple[str, str]]:

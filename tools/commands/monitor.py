@@ -15,7 +15,7 @@ from typing import Any
 
 from onboard.errors import CoophaulError
 from onboard.messages import MONITOR_ESTOP_SOURCE
-from onboard.runtime_config import LINK_NAMES, check_link_options, check_max_seconds, check_out_file
+from onboard.runtime_config import LINK_NAMES, check_link_options, check_max_seconds
 
 ROS_MISSING = ("the ROS 2 monitor needs rclpy and the message packages: pip install -e '.[ros]' "
                "(ROS 2 Jazzy wheels, Python 3.11)")
@@ -47,7 +47,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="the fleet's MAVLink signing key (required with --link mavlink)")
     p.add_argument("--port-offset", type=int, default=0, metavar="N", help="shift every MAVLink port by N")
     p.add_argument("--record", type=Path, metavar="FILE.mcap",
-                   help="also write every published message into this MCAP file (Foxglove, mcap tools)")
+                   help="also write every published message into this MCAP file (Foxglove, mcap tools); a missing "
+                   "directory is made, an existing file refused unless --overwrite")
+    p.add_argument("--overwrite", action="store_true", help="with --record: replace an existing recording")
     p.add_argument("--fleet-hz", type=float, default=2.0, metavar="HZ",
                    help="rate of /site/markers and /diagnostics (default 2)")
     p.add_argument("--max-seconds", type=float, metavar="S", help="stop after S seconds (default: until signalled)")
@@ -63,6 +65,29 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_monitor)
 
 
+def check_record(path: Path | None, overwrite: bool, option: str = "--record") -> Path | None:
+    """``path`` if a recording may be written there: an ``.mcap`` name, not a directory, an existing file only
+    with ``overwrite``, under a directory that exists or can be made (the recorder makes it); else a one-line
+    error. None passes (no recording)."""
+    if path is None:
+        return None
+    if path.suffix != ".mcap":
+        raise CoophaulError(f"{option}: a recording is an MCAP file, give a name ending in .mcap, got {str(path)!r}")
+    if path.is_dir():
+        raise CoophaulError(f"{option}: is a directory, got {str(path)!r}")
+    if os.path.lexists(path):
+        if not path.is_file():
+            raise CoophaulError(f"{option}: {str(path)!r} exists and is not a regular file")
+        if not overwrite:
+            raise CoophaulError(f"{option}: {str(path)!r} exists (pass --overwrite to replace that recording)")
+    for parent in path.absolute().parents:
+        if parent.exists():
+            if not parent.is_dir():
+                raise CoophaulError(f"{option}: {str(parent)!r} is not a directory, got {str(path)!r}")
+            break
+    return path
+
+
 def _check(args: argparse.Namespace) -> tuple[Any, list[int]]:
     """Every option, before anything is opened; returns the site and the trucks."""
     from onboard.site import load_site
@@ -70,13 +95,14 @@ def _check(args: argparse.Namespace) -> tuple[Any, list[int]]:
     check_max_seconds(args.max_seconds)
     if not (math.isfinite(args.fleet_hz) and 0.1 <= args.fleet_hz <= 50.0):
         raise CoophaulError(f"--fleet-hz: must be in 0.1..50, got {args.fleet_hz}")
+    if args.estop_source != MONITOR_ESTOP_SOURCE and not args.estop:
+        raise CoophaulError("--estop-source: only with --estop (without it the monitor sends nothing)")
     if not 0 <= args.estop_source <= 15:
         raise CoophaulError(f"--estop-source: must be in 0..15 (a CAN e-stop carries 4 bits), got {args.estop_source}")
     if args.link == "mavlink" and args.key is None:
         raise CoophaulError("--key: required with --link mavlink (the fleet's signing key)")
     check_link_options(args)
-    if args.record is not None:
-        check_out_file(args.record, "--record")
+    check_record(args.record, args.overwrite)
     site = load_site(args.site)
     n = site.n_trucks if args.trucks is None else args.trucks
     if not 1 <= n <= site.n_trucks:

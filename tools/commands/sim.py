@@ -29,7 +29,7 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     p.add_argument("--bundle", type=Path, required=True, metavar="B", help="bundle directory from `coophaul export`")
     p.add_argument("--trucks", type=int, metavar="N", help="number of trucks (must be the site's; default: the site's)")
-    p.add_argument("--link", choices=("can", "mavlink"), default="can", help="the wire (default can)")
+    p.add_argument("--link", choices=("can", "mavlink"), help="the wire (default can)")
     p.add_argument("--site", default="default", help="site name or YAML path (default: default)")
     p.add_argument("--timeout", type=float, metavar="S",
                    help=f"give up after S seconds (simulated ones with --lockstep; default: {TIMEOUT_STEPS} decision "
@@ -53,7 +53,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--ros", action="store_true",
                    help="also run the ROS 2 monitor (coophaul monitor) on a link of its own: watch the fleet in "
                    "RViz or Foxglove while it runs (needs the ros extra)")
-    p.add_argument("--record", type=Path, metavar="FILE.mcap", help="with --ros: the MCAP file it records into")
+    p.add_argument("--record", type=Path, metavar="FILE.mcap",
+                   help="with --ros: the MCAP file it records into (a missing directory is made)")
+    p.add_argument("--overwrite", action="store_true", help="with --record: replace an existing recording")
     p.add_argument("--lockstep", type=int, metavar="SEEDS",
                    help="instead of processes and links, run the fleet in one process on a simulated clock "
                    "(firmware_sim.lockstep: deterministic, ~100x real time) for SEEDS sensor-noise seeds from "
@@ -79,21 +81,27 @@ def checked_options(args: argparse.Namespace, site: Site) -> float:
                             f"{args.stall_ms:g} ms (the shortest gap is half of it)")
     if args.lockstep is not None:
         for given, name in ((args.keep is not None, "--keep"), (args.port_offset is not None, "--port-offset"),
+                            (args.link is not None, f"--link {args.link}"),
                             (args.ros, "--ros"), (args.record is not None, "--record"),
                             (args.stall_target != "runtimes", f"--stall-target {args.stall_target}")):
             if given:
                 raise CoophaulError(f"{name}: not with --lockstep (one process: no links, no files to keep, "
                                     "only the runtimes stall)")
+    args.link = args.link or "can"
     if args.record is not None:
         if not args.ros:
             raise CoophaulError("--record: needs --ros (the ROS 2 monitor records the MCAP file)")
-        from onboard.runtime_config import check_out_file
+        from tools.commands.monitor import check_record
 
-        check_out_file(args.record, "--record")
+        check_record(args.record, args.overwrite)
+    elif args.overwrite:
+        raise CoophaulError("--overwrite: only with --record")
     if args.ros and importlib.util.find_spec("rclpy") is None:
         from tools.commands.monitor import ROS_MISSING
 
         raise CoophaulError(f"--ros: {ROS_MISSING}")
+    if args.port_offset is not None and args.link != "mavlink":
+        raise CoophaulError(f"--port-offset: only with --link mavlink, not {args.link} (it would be ignored)")
     if args.port_offset is not None and args.link == "mavlink":
         from onboard.runtime_config import check_port_offset
 

@@ -85,6 +85,7 @@ class McapRecorder:
     def __init__(self, path: str | Path) -> None:
         self.path = Path(path)
         try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file: IO[bytes] = self.path.open("wb")
         except OSError as exc:
             raise CoophaulError(f"--record: cannot write {str(self.path)!r} ({exc.strerror})") from None
