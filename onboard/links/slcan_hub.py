@@ -206,37 +206,81 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
         description="A software CAN bus: N slcan pseudo-terminals relaying frames to each other. "
         "Prints one JSON line with the port paths, then runs until SIGINT/SIGTERM.",
     )
-    ap.add_argument("--ports", type=int, default=2, help="number of slcan ports (clients) to create")
-    ap.add_argument("--link-dir", type=Path, help="also create symlinks DIR/can0, DIR/can1, ... to the ports")
+    ap.add_argument("--ports", type=int, default=2, help="number of slcan ports (clients) to create (1..64)")
+    ap.add_argument("--link-dir", type=Path, help="also create symlinks DIR/can0, DIR/can1, ... to the ports "
+                    "(a previous hub's links there are replaced, any other file refused)")
     ap.add_argument("--max-backlog", type=int, default=1 << 16, help="bytes queued per port before frames drop")
     ap.add_argument("--exit-with-parent", action="store_true", help="exit when the starting process exits")
     return ap.parse_args(argv)
 
 
+MAX_PORTS = 64  # nodes on one software bus (each a pty pair): a fleet and its tools, with room to spare
+MIN_BACKLOG = 64  # bytes: more than one slcan frame (at most 27 bytes with its terminator)
+
+
+class HubError(Exception):
+    """A bad option or a hub that cannot be set up; the message is one line."""
+
+
+def _check(args: argparse.Namespace) -> None:
+    """Every option, before a pty or a link is made."""
+    if not 1 <= args.ports <= MAX_PORTS:
+        raise HubError(f"--ports: must be in 1..{MAX_PORTS}, got {args.ports}")
+    if args.max_backlog < MIN_BACKLOG:
+        raise HubError(f"--max-backlog: must be at least {MIN_BACKLOG} bytes (one frame), got {args.max_backlog}")
+    d = args.link_dir
+    if d is None:
+        return
+    if os.path.lexists(d) and not d.is_dir():
+        raise HubError(f"--link-dir: not a directory, got {str(d)!r}")
+    for i in range(args.ports):  # a previous hub's links are replaced; anything else there is not ours
+        link = d / f"can{i}"
+        if os.path.lexists(link) and not link.is_symlink():
+            raise HubError(f"--link-dir: {str(link)!r} exists and is not a link (not a hub's): remove it, or choose "
+                           "another --link-dir")
+
+
+def _make_links(d: Path, paths: list[str]) -> list[str]:
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+        made = []
+        for i, path in enumerate(paths):
+            link = d / f"can{i}"
+            if link.is_symlink():
+                link.unlink()
+            link.symlink_to(path)
+            made.append(str(link))
+        return made
+    except OSError as exc:
+        raise HubError(f"--link-dir: cannot make the port links in {str(d)!r} ({exc.strerror or exc})") from None
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     args = _parse(argv)
-    if args.ports < 1:
-        print("error: --ports must be >= 1", file=sys.stderr)
-        return 2
-    hub = SlcanHub(args.ports, max_backlog=args.max_backlog)
     links: list[str] = []
+    hub: SlcanHub | None = None
     try:
+        _check(args)
+        try:
+            hub = SlcanHub(args.ports, max_backlog=args.max_backlog)
+        except OSError as exc:
+            raise HubError(f"cannot open {args.ports} pseudo-terminals ({exc.strerror or exc})") from None
         if args.link_dir is not None:
-            args.link_dir.mkdir(parents=True, exist_ok=True)
-            for i, path in enumerate(hub.paths):
-                link = args.link_dir / f"can{i}"
-                if link.is_symlink() or link.exists():
-                    link.unlink()
-                link.symlink_to(path)
-                links.append(str(link))
+            links = _make_links(args.link_dir, hub.paths)
         signal.signal(signal.SIGTERM, lambda *_: hub.stop())
         signal.signal(signal.SIGINT, lambda *_: hub.stop())
         print(json.dumps({"ports": hub.paths, "links": links, "pid": os.getpid()}), flush=True)
         hub.serve(exit_with_parent=args.exit_with_parent)
+    except HubError as exc:
+        print(f"slcan_hub: error: {exc}", file=sys.stderr)
+        return 2
     finally:
-        for link in links:
-            Path(link).unlink(missing_ok=True)
-        hub.close()
+        for link, path in zip(links, hub.paths if hub is not None else [], strict=False):
+            with contextlib.suppress(OSError):
+                if os.readlink(link) == path:  # still ours: not replaced by another hub meanwhile
+                    os.unlink(link)
+        if hub is not None:
+            hub.close()
     return 0
 
 

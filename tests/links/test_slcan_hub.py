@@ -173,3 +173,42 @@ def test_cli_prints_ports_makes_links_and_stops_on_sigterm(tmp_path: Path) -> No
 def test_cli_rejects_zero_ports() -> None:
     r = subprocess.run([sys.executable, "-m", "onboard.links.slcan_hub", "--ports", "0"], cwd=REPO, capture_output=True)
     assert r.returncode == 2 and b"--ports" in r.stderr
+
+
+@pytest.mark.parametrize(("args", "needle"), [
+    (["--ports", "100000"], "--ports: must be in 1..64, got 100000"),
+    (["--max-backlog", "0"], "--max-backlog: must be at least 64 bytes"),
+    (["--link-dir", "FILE"], "--link-dir: not a directory"),
+    (["--link-dir", "DIR"], "exists and is not a link (not a hub's)"),
+])
+def test_cli_refuses_bad_options_in_one_line_and_leaves_a_users_files(tmp_path: Path, args: list[str],
+                                                                     needle: str) -> None:
+    """A file of the user's named can0 in --link-dir is never replaced (nor, at exit, removed)."""
+    (tmp_path / "FILE").write_text("x")
+    (tmp_path / "DIR").mkdir()
+    (tmp_path / "DIR" / "can0").write_text("my notes\n")
+    args = [a.replace("FILE", str(tmp_path / "FILE")).replace("DIR", str(tmp_path / "DIR")) for a in args]
+    r = subprocess.run([sys.executable, "-m", "onboard.links.slcan_hub", *args], cwd=REPO, capture_output=True,
+                       text=True, timeout=30)
+    lines = r.stderr.strip().splitlines()
+    assert r.returncode == 2 and len(lines) == 1 and lines[0].startswith("slcan_hub: error: ") and needle in lines[0]
+    assert (tmp_path / "DIR" / "can0").read_text() == "my notes\n" and (tmp_path / "FILE").read_text() == "x"
+    assert sorted(p.name for p in tmp_path.rglob("*")) == ["DIR", "FILE", "can0"]
+
+
+def test_cli_replaces_a_previous_hubs_links(tmp_path: Path) -> None:
+    """Links left by a hub that was killed are replaced, and removed at exit."""
+    (tmp_path / "can0").symlink_to("/dev/pts/nonexistent")
+    proc = subprocess.Popen([sys.executable, "-m", "onboard.links.slcan_hub", "--ports", "1", "--link-dir",
+                             str(tmp_path)], stdout=subprocess.PIPE, cwd=REPO, text=True)
+    try:
+        assert proc.stdout is not None
+        info = json.loads(proc.stdout.readline())
+        assert os.readlink(tmp_path / "can0") == info["ports"][0]
+        proc.send_signal(signal.SIGTERM)
+        assert proc.wait(5) == 0
+        assert not os.path.lexists(tmp_path / "can0")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
