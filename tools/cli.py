@@ -11,6 +11,7 @@ import argparse
 import importlib
 import importlib.util
 import os
+import signal
 import sys
 from pathlib import Path
 
@@ -32,6 +33,17 @@ def check_dir_path(path: str | os.PathLike, option: str) -> None:
 COMMANDS = ("train", "evaluate", "reproduce", "export", "keys", "site", "sim", "onboard", "flash", "monitor", "bench")
 # the extra that brings a command's packages (the rest need the train extra's)
 EXTRAS = {"monitor": "ros", "keys": "onboard", "onboard": "onboard", "flash": "onboard"}
+
+
+def _interrupt(_signum: int, _frame: object) -> None:
+    raise KeyboardInterrupt
+
+
+def stop_on_signals() -> None:
+    """Make SIGTERM and SIGHUP unwind like Ctrl-C, through every clean-up on the way (the processes a command
+    started, its temporary directories); :func:`main` then exits 130."""
+    for sig in (signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, _interrupt)
 
 
 def _unavailable(sub: argparse._SubParsersAction, name: str, missing: str | None) -> None:

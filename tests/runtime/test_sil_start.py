@@ -52,3 +52,51 @@ def test_the_verdict_says_in_one_line_whether_it_finished_and_how_close_the_truc
     # the world reports distances floored to the mm: one under the 0.6 m limit never reads as 0.600
     assert "closest approach 0.599 m, 1 separation violations" in line
     assert verdict({**result, "finished": False, "loads_delivered": 7}).startswith("NOT finished: 7/8")
+
+
+def _processes_under(path: Path) -> list[int]:
+    """Pids whose command line names ``path`` (the SIL's processes run from roots under it)."""
+    found = []
+    for proc in Path("/proc").iterdir():
+        if proc.name.isdigit():
+            try:
+                if str(path) in (proc / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                    found.append(int(proc.name))
+            except OSError:
+                continue
+    return found
+
+
+@pytest.mark.parametrize("command", ["sim", "bench"])
+def test_a_sigterm_stops_every_process_and_leaves_no_temporary_directory(command: str, tmp_path: Path,
+                                                                         greedy_bundle: tuple[Path, Path, Path]
+                                                                         ) -> None:
+    import os
+    import signal
+    import subprocess
+    import sys
+
+    from .conftest import REPO
+
+    bundle, _, pub = greedy_bundle
+    scratch = tmp_path / "tmp"
+    scratch.mkdir()
+    argv = (["sim", "--bundle", str(bundle), "--pub", str(pub), "--json"] if command == "sim" else
+            ["bench", "sim", "--bundle", str(bundle), "--pub", str(pub), "--link", "can", "--json"])
+    env = {**os.environ, "PYTHONPATH": str(REPO), "TMPDIR": str(scratch)}
+    proc = subprocess.Popen([sys.executable, "-m", "tools", *argv], cwd=REPO, env=env, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60.0
+        while len(_processes_under(scratch)) < 2 and time.monotonic() < deadline:  # both runtimes are up
+            assert proc.poll() is None, proc.communicate()[1]
+            time.sleep(0.2)
+        assert len(_processes_under(scratch)) >= 2 and list(scratch.glob("coophaul-sil-*"))
+        proc.send_signal(signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130 and "interrupted" in err, err
+    assert list(scratch.iterdir()) == [] and _processes_under(scratch) == []

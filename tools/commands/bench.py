@@ -9,6 +9,7 @@ from pathlib import Path
 
 from onboard.drive_profile import check_speedup
 from onboard.errors import CoophaulError
+from tools.cli import stop_on_signals
 
 SUITES = ("env", "train", "onboard", "sim")
 
@@ -72,6 +73,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.paced < 0:
         raise CoophaulError(f"--paced: must be >= 0, got {args.paced}")
     check_speedup(args.speedup)
+    stop_on_signals()  # a SIGTERM unwinds through the SILs' and the temporary directories' clean-up
     from rich.console import Console
 
     console = Console(stderr=True)

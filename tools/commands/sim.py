@@ -5,10 +5,11 @@ from __future__ import annotations
 import argparse
 import importlib.util
 import json
-import signal
 import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
+
+from tools.cli import stop_on_signals
 
 if TYPE_CHECKING:
     from onboard.site import Site
@@ -114,10 +115,6 @@ def checked_options(args: argparse.Namespace, site: Site) -> float:
     return float(args.timeout)
 
 
-def _interrupt(signum: int, _frame: object) -> None:
-    raise KeyboardInterrupt  # unwinds through the SIL's clean-up, which stops every process it started
-
-
 def cmd_lockstep(args: argparse.Namespace) -> int:
     from firmware_sim.firmware import FirmwareConfig
     from firmware_sim.lockstep import LockstepResult, bundle_actors, run_seeds
@@ -151,8 +148,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
     from firmware_sim.sil import SilConfig, run_sil
     from onboard.site import load_site
 
-    for sig in (signal.SIGTERM, signal.SIGHUP):
-        signal.signal(sig, _interrupt)
+    stop_on_signals()  # unwinds through the SIL's clean-up, which stops every process it started
 
     timeout_s = checked_options(args, load_site(args.site))
     config = SilConfig(bundle=args.bundle, site=args.site, link=args.link, trucks=args.trucks, pub=args.pub,
