@@ -291,8 +291,15 @@ def _bound(pid: int) -> list[tuple[str, str]]:
     return out
 
 
-def test_the_monitor_runs_for_its_max_seconds_on_a_bus_with_nobody_and_binds_only_loopback(tmp_path: Path) -> None:
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
+@pytest.mark.parametrize("user_env", [{}, {"ROS_AUTOMATIC_DISCOVERY_RANGE": "LOCALHOST"},
+                                      {"ROS_LOCALHOST_ONLY": "1"}], ids=["unset", "LOCALHOST", "LOCALHOST_ONLY"])
+def test_the_monitor_runs_for_its_max_seconds_on_a_bus_with_nobody_and_binds_only_loopback(
+        tmp_path: Path, user_env: dict[str, str]) -> None:
+    """From a user's shell: nothing set, or the discovery range the project's machines ask for (LOCALHOST, which on
+    its own leaves a socket on 0.0.0.0 and one on the host's address), or its deprecated form."""
+    env = {k: v for k, v in os.environ.items() if k not in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_LOCALHOST_ONLY",
+                                                            "FASTRTPS_DEFAULT_PROFILES_FILE")}
+    env |= {"PYTHONPATH": str(REPO), **user_env}
     monitor = subprocess.Popen([sys.executable, "-m", "tools", "monitor", "--can-interface", "virtual",
                                 "--max-seconds", "4", "--json", "--record", str(tmp_path / "empty.mcap")],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
