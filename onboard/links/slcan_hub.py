@@ -92,7 +92,7 @@ class SlcanHub:
             tty.setraw(slave)
             os.set_blocking(master, False)
             self._ports.append(_Port(master, slave, os.ttyname(slave)))
-        self._running = False
+        self._stopping = False  # set by stop(), also before serve() starts (a signal right after start-up)
 
     @property
     def paths(self) -> list[str]:
@@ -101,10 +101,9 @@ class SlcanHub:
     def serve(self, *, exit_with_parent: bool = False) -> None:
         """Relay until :meth:`stop` (e.g. from a signal handler) or, optionally, the parent exits."""
         parent = os.getppid()
-        self._running = True
         poller = select.poll()
         by_fd = {p.master: p for p in self._ports}
-        while self._running:
+        while not self._stopping:
             for p in self._ports:
                 poller.register(p.master, select.POLLIN | (select.POLLOUT if p.outbuf else 0))
             try:
@@ -119,10 +118,9 @@ class SlcanHub:
                     self._flush(port)
             if exit_with_parent and os.getppid() != parent:
                 break
-        self._running = False
 
     def stop(self) -> None:
-        self._running = False
+        self._stopping = True
 
     def close(self) -> None:
         for p in self._ports:
