@@ -127,7 +127,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Bundle signing keys. `keys new` writes signing.key (private, mode 0600: keep it on the "
         "exporting machine) and signing.pub (`coophaul flash --pub` verifies bundles with it and puts it on "
         "the truck as ROOT/signing.pub). `keys fleet` writes fleet.key (mode 0600), the MAVLink 2 signing key "
-        "the fleet shares for --link mavlink: copy it to every truck's ROOT/fleet.key and to the monitor.",
+        "the fleet shares for --link mavlink: `coophaul flash --fleet-key` installs it as every truck's "
+        "ROOT/fleet.key; the monitor takes it as --key.",
     )
     actions = p.add_subparsers(dest="action", metavar="ACTION", required=True)
     n = actions.add_parser("new", help="generate signing.key and signing.pub in a directory")
@@ -157,6 +158,6 @@ def cmd_fleet(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps({"fleet_key": str(path)}))
     else:
-        print(f"wrote {path} (0600); copy it into every truck's root as ROOT/{FLEET} and give it to the monitor: "
-              f"coophaul monitor --link mavlink --key {path}")
+        print(f"wrote {path} (0600); install it on every truck as ROOT/{FLEET} with coophaul flash ... --fleet-key "
+              f"{path}, and give it to the monitor: coophaul monitor --link mavlink --key {path}")
     return 0
