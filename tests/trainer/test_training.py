@@ -167,3 +167,19 @@ def test_bad_train_and_reproduce_options_are_refused_before_any_output(tmp_path:
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
     assert lines[0].startswith(f"coophaul {args[0]}: error: ") and message in lines[0], lines[0]
     assert [p.name for p in tmp_path.iterdir()] == ["F"]  # no run directory created
+
+
+@pytest.mark.parametrize("extra", [[], ["--force"], ["--resume"]])
+def test_train_refuses_a_non_empty_out_that_is_not_a_run(tmp_path: Path, extra: list[str]) -> None:
+    root = tmp_path / "truck"  # a flashed truck's root: never a run, never deleted by --force
+    (root / "bundles" / "b1").mkdir(parents=True)
+    (root / "current").symlink_to("bundles/b1")
+    (root / "signing.pub").write_text("key")
+    (root / "metrics.csv").write_text("not ours")  # a file a run has too: still not a run without run.json
+    before = sorted(str(p.relative_to(root)) for p in root.rglob("*"))
+    proc = subprocess.run([*_train_cmd(root, 400), *extra], capture_output=True, text=True, timeout=120)
+    lines = proc.stderr.splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith("coophaul train: error: --out: ") and "not an empty directory" in lines[0], lines[0]
+    assert sorted(str(p.relative_to(root)) for p in root.rglob("*")) == before
+    assert (root / "metrics.csv").read_text() == "not ours"

@@ -42,11 +42,20 @@ def check_dask_address(address: str | None) -> None:
 RUN_FILES = ("run.json", "checkpoint.pt", "actors.pt", "actors_last.pt", "metrics.csv", "results.json", "groups")
 
 
+def is_run(out: Path) -> bool:
+    """``out`` holds a coophaul run: its run.json (written first), or a --dask group's."""
+    return (out / "run.json").is_file() or any((out / "groups").glob("*/run.json"))
+
+
 def check_out(out: Path, resume: bool, force: bool) -> list[str]:
-    """Refuse an ``--out`` that holds a run unless ``--resume`` continues it or ``--force`` replaces it; returns
-    the run files there (for --force to remove)."""
+    """Refuse an ``--out`` that holds a run unless ``--resume`` continues it or ``--force`` replaces it, and one
+    that holds anything else whatever the options (--force never deletes what is not a run); returns the run
+    files there (for --force to remove)."""
     if resume and force:
         raise CoophaulError("--force: replaces the run in --out, --resume continues it; pass one of them")
+    if out.is_dir() and any(out.iterdir()) and not is_run(out):
+        raise CoophaulError(f"--out: {str(out)!r} already exists and is not an empty directory, nor a coophaul run "
+                            "(no run.json); choose a new --out")
     held = [name for name in RUN_FILES if (out / name).exists()]
     if held and not (resume or force):
         raise CoophaulError(f"--out: {str(out)!r} already holds a run ({', '.join(held)}); pass --resume to "
@@ -68,7 +77,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Train N independent swarms (one per seed) in the same tensors. Writes RUN_DIR/run.json, "
         "metrics.csv (a row per swarm per test evaluation), checkpoint.pt (atomic; --resume continues it), "
         "actors.pt and results.json. A RUN_DIR that already holds a run is refused unless --resume continues it "
-        "or --force replaces it. Named configs: " + ", ".join(named_configs()) + ".",
+        "or --force replaces it; a non-empty directory that is not a run is always refused. Named configs: "
+        + ", ".join(named_configs()) + ".",
     )
     p.add_argument("--config", default="maximum-fee0", help="named config or YAML file (default: maximum-fee0)")
     p.add_argument("--seeds", type=int, default=1, help="number of swarms, seeds SEED_BASE.. (default 1)")
