@@ -183,3 +183,22 @@ def test_train_refuses_a_non_empty_out_that_is_not_a_run(tmp_path: Path, extra: 
     assert lines[0].startswith("coophaul train: error: --out: ") and "not an empty directory" in lines[0], lines[0]
     assert sorted(str(p.relative_to(root)) for p in root.rglob("*")) == before
     assert (root / "metrics.csv").read_text() == "not ours"
+
+
+def test_resume_does_not_mix_dask_and_in_process_runs(tmp_path: Path) -> None:
+    # a --dask run keeps its checkpoints in groups/<k>/ (here one group, trained in-process as a worker does)
+    dask_run = tmp_path / "dask-run"
+    group = subprocess.run(_train_cmd(dask_run / "groups" / "0", 400), capture_output=True, text=True, timeout=300)
+    assert group.returncode == 0, group.stderr
+    plain_run = tmp_path / "plain-run"
+    plain = subprocess.run(_train_cmd(plain_run, 400), capture_output=True, text=True, timeout=300)
+    assert plain.returncode == 0, plain.stderr
+    for run, extra, needles in ((dask_run, [], ["was trained with --dask", "pass --dask local"]),
+                                (plain_run, ["--dask", "local"], ["was trained without --dask", "without --dask"])):
+        before = {p: p.read_bytes() for p in run.rglob("*") if p.is_file()}
+        proc = subprocess.run([*_train_cmd(run, 400), "--resume", *extra], capture_output=True, text=True,
+                              timeout=120)
+        lines = proc.stderr.splitlines()
+        assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+        assert lines[0].startswith("coophaul train: error: --resume: ") and all(n in lines[0] for n in needles)
+        assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before  # nothing trained or written

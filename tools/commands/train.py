@@ -68,6 +68,17 @@ def has_checkpoint(out: Path) -> bool:
     return (out / "checkpoint.pt").is_file() or any((out / "groups").glob("*/checkpoint.pt"))
 
 
+def check_resume_backend(out: Path, dask: bool) -> None:
+    """Refuse a ``--resume`` that would mix the two ways of training in one run directory: a --dask run keeps its
+    checkpoints in ``groups/<k>/``, an in-process run in ``checkpoint.pt``; neither reads the other's."""
+    if not dask and (out / "groups").is_dir():
+        raise CoophaulError(f"--resume: {str(out)!r} was trained with --dask (its checkpoints are in groups/); pass "
+                            "--dask local or --dask tcp://HOST:PORT to continue it, or --force to replace it")
+    if dask and (out / "checkpoint.pt").is_file():
+        raise CoophaulError(f"--resume: {str(out)!r} was trained without --dask (checkpoint.pt); continue it "
+                            "without --dask, or pass --force to replace it")
+
+
 def register(sub: argparse._SubParsersAction) -> None:
     from trainer.config import named_configs
 
@@ -106,6 +117,8 @@ def cmd_train(args: argparse.Namespace) -> int:
     check_dir_path(args.out, "--out")
     check_dask_address(args.dask)
     held = check_out(args.out, args.resume, args.force)
+    if args.resume:
+        check_resume_backend(args.out, dask=args.dask is not None)
     cfg = load_config(args.config, **parse_overrides(args.set))
     seeds = list(range(args.seed_base, args.seed_base + args.seeds))
     if args.resume and not has_checkpoint(args.out):
