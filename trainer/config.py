@@ -8,9 +8,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from onboard.errors import CoophaulError
+from onboard.site import SHIPPED
 
 CONFIG_DIR = Path(__file__).parent / "configs"  # the named setups
 
@@ -36,7 +37,8 @@ class TrainConfig(BaseModel):
     """Temperature of the soft cross-entropy target (only for ``actor_loss: soft-cross-entropy``)."""
 
     site: str = "default"
-    """Site to train on: a shipped site name or a YAML path."""
+    """Site to train on: a shipped site name or a YAML path (kept absolute, so that the run's ``evaluate`` and
+    ``export`` find it from any directory; its sha256, in run.json, tells a changed file)."""
     start: Literal["fixed", "random", "mixed"] = "mixed"
     """Training episodes' start: ``mixed`` runs half the environments from random starts, which explores the
     whole site; tests always start fixed."""
@@ -97,6 +99,14 @@ class TrainConfig(BaseModel):
     networks, and immune to the slow-down that OpenMP threads suffer on a shared machine."""
     checkpoint_every: int = Field(8_000, ge=1)
     """Environment steps per swarm between checkpoints."""
+
+    @field_validator("site")
+    @classmethod
+    def _site_path_absolute(cls, site: str) -> str:
+        path = Path(site)
+        if site in SHIPPED or path.is_absolute() or not path.is_file():  # a missing file: load_site says so
+            return site
+        return str(path.resolve())
 
     @model_validator(mode="after")
     def _replay_can_sample(self) -> TrainConfig:

@@ -202,3 +202,21 @@ def test_resume_does_not_mix_dask_and_in_process_runs(tmp_path: Path) -> None:
         assert proc.returncode == 2 and len(lines) == 1, proc.stderr
         assert lines[0].startswith("coophaul train: error: --resume: ") and all(n in lines[0] for n in needles)
         assert {p: p.read_bytes() for p in run.rglob("*") if p.is_file()} == before  # nothing trained or written
+
+
+def test_a_site_given_as_a_relative_path_is_found_from_any_directory(tmp_path: Path) -> None:
+    (tmp_path / "sites").mkdir()
+    (tmp_path / "sites" / "tb.yaml").write_text(Path(TINY).read_text())
+    sets = [f"--set={k}={v}" for k, v in {**FAST, "env_steps": 400, "site": "sites/tb.yaml"}.items()]
+    env = {**os.environ, "PYTHONPATH": str(REPO)}
+    train = subprocess.run([sys.executable, "-m", "tools", "train", "--out", "run", "--quiet", *sets], cwd=tmp_path,
+                           capture_output=True, text=True, timeout=300, env=env)
+    assert train.returncode == 0, train.stderr
+    site = json.loads((tmp_path / "run" / "run.json").read_text())["config"]["site"]
+    assert site == str((tmp_path / "sites" / "tb.yaml").resolve())
+    elsewhere = tmp_path / "elsewhere"
+    elsewhere.mkdir()
+    proc = subprocess.run([sys.executable, "-m", "tools", "evaluate", str(tmp_path / "run"), "--json"],
+                          cwd=elsewhere, capture_output=True, text=True, timeout=300, env=env)
+    assert proc.returncode == 0, proc.stderr
+    assert load_config("maximum-fee0", site="default").site == "default"  # a shipped site stays a name
