@@ -15,7 +15,7 @@ from trainer.env.task import TaskConfig
 from trainer.export import load_run
 from trainer.maddpg import Learner
 from trainer.planning.optimal import solve
-from trainer.rollout import run_episodes
+from trainer.rollout import random_start_states, run_episodes
 from trainer.train import test_swarms
 
 
@@ -72,8 +72,9 @@ def evaluate_run(run_dir: Path, backend: str = "torch", bundle: Path | None = No
         steps = run_episodes(task, policy, batch=1)
         rnd = np.full(1, np.nan)
         if random_starts:
+            starts = random_start_states(task, random_starts)  # the starts test_swarms gives every swarm
             rnd = np.asarray([(run_episodes(task.with_overrides(start="random"), policy, batch=random_starts,
-                                            seed=12345) >= 0).mean()])
+                                            start=starts) >= 0).mean()])
         meta = {**meta, "seeds": [swarm["seed"]]}
     else:
         raise CoophaulError(f"--backend: must be torch or onnx, got {backend!r}")

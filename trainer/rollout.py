@@ -7,7 +7,26 @@ from collections.abc import Callable
 import numpy as np
 
 from trainer.env.task import TaskConfig
-from trainer.env.vector import VectorEnv
+from trainer.env.vector import EnvState, VectorEnv
+
+RANDOM_STARTS_SEED = 12345  # the seed of the test's random starts (validation in training, evaluate)
+
+
+def random_start_states(config: TaskConfig, n: int, seed: int = RANDOM_STARTS_SEED) -> EnvState:
+    """``n`` seeded random starts of ``config``'s site, none of them the test's fixed start.
+
+    They depend on ``n`` and ``seed`` only: every swarm of a run, whatever the run's number of swarms and
+    whichever backend acts, is tested on the same starts.
+    """
+    env = VectorEnv(config.with_overrides(start="random"), n, seed=seed)
+    env.reset(seed=seed)
+    fixed = VectorEnv(config.with_overrides(start="fixed"), 1).state
+    for _ in range(100):
+        same = ((env.state.cell == fixed.cell) & (env.state.loaded == fixed.loaded)).all(axis=0)
+        if not same.any():
+            break
+        env.reset_envs(np.flatnonzero(same))
+    return env.state
 
 
 def run_episodes(
@@ -15,13 +34,18 @@ def run_episodes(
     policy: Callable[[np.ndarray], np.ndarray],
     batch: int = 1,
     seed: int = 0,
+    start: EnvState | None = None,
 ) -> np.ndarray:
     """Steps each of ``batch`` episodes took to finish, ``-1`` where it hit the step limit.
 
-    ``policy`` maps observations ``(N, B, obs_dim)`` to actions ``(N, B)``.
+    ``policy`` maps observations ``(N, B, obs_dim)`` to actions ``(N, B)``. ``start``: the episodes' first
+    state (``batch`` environments), instead of ``config``'s starts drawn with ``seed``.
     """
     env = VectorEnv(config, batch, seed=seed)
     obs = env.reset(seed=seed)
+    if start is not None:
+        env.restore_state(start)
+        obs = env.observe()
     steps = np.full(batch, -1, dtype=np.int64)
     live = np.ones(batch, dtype=bool)
     while live.any():

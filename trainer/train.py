@@ -29,6 +29,7 @@ from trainer.env.task import TaskConfig
 from trainer.env.vector import VectorEnv
 from trainer.maddpg import Learner
 from trainer.replay import Replay
+from trainer.rollout import RANDOM_STARTS_SEED, random_start_states, run_episodes
 
 METRIC_FIELDS = [
     "env_steps", "swarm", "seed", "episodes", "learning_score", "test_finished", "test_steps", "test_score",
@@ -48,40 +49,28 @@ class TestResult:
                          -np.nan_to_num(self.random_steps, nan=1e9)], axis=1)
 
 
-def test_swarms(learner: Learner, cfg: TrainConfig, random_starts: int = 0, seed: int = 12345) -> TestResult:
-    """The test task for every swarm: greedy actions, 200-step limit, fixed start (+ random starts)."""
+def test_swarms(learner: Learner, cfg: TrainConfig, random_starts: int = 0,
+                seed: int = RANDOM_STARTS_SEED) -> TestResult:
+    """The test task for every swarm: greedy actions, 200-step limit, fixed start (+ random starts, the same
+    ``random_starts`` for every swarm: :func:`trainer.rollout.random_start_states`)."""
     s = learner.s
     task = TaskConfig(site=cfg.site, mode="test", fee=cfg.fee, step_cost=cfg.step_cost)
-    out = []
-    for start, per in (("fixed", 1), ("random", random_starts)):
-        if per == 0:
-            out += [np.full(s, np.nan), np.full(s, np.nan)]
-            continue
-        env = VectorEnv(task.with_overrides(start=start), s * per, seed=seed)
-        obs = env.reset(seed=seed)
-        if start == "random":  # validation never contains the test's own start
-            fixed = VectorEnv(task, 1).state
-            for _ in range(100):
-                same = ((env.state.cell == fixed.cell) & (env.state.loaded == fixed.loaded)).all(axis=0)
-                if not same.any():
-                    break
-                obs[:, same] = env.reset_envs(np.flatnonzero(same))
-        steps = np.full(s * per, -1)
-        live = np.ones(s * per, dtype=bool)
-        dummy = np.random.default_rng(0)
-        while live.any():
-            obs, _, term, trunc, info = env.step(learner.act(obs, 0.0, dummy, greedy=True))
-            steps[live & term] = info["steps"][live & term]
-            live &= ~(term | trunc)
-        if start == "fixed":
-            out.append(steps)
-        else:
-            per_swarm = steps.reshape(s, per).astype(np.float64)
-            done = per_swarm >= 0
-            out.append(done.mean(axis=1))
-            with np.errstate(invalid="ignore"):
-                out.append(np.where(done, per_swarm, 0).sum(axis=1) / done.sum(axis=1))
-    return TestResult(out[0].astype(np.int64), out[1], out[2])
+    dummy = np.random.default_rng(0)
+
+    def policy(obs: np.ndarray) -> np.ndarray:
+        return learner.act(obs, 0.0, dummy, greedy=True)
+
+    fixed = run_episodes(task, policy, batch=s, seed=seed)
+    if random_starts == 0:
+        return TestResult(fixed, np.full(s, np.nan), np.full(s, np.nan))
+    per = random_starts  # environment b = swarm * per + start: every swarm from the same starts
+    starts = random_start_states(task, per, seed).take(np.tile(np.arange(per), s))
+    steps = run_episodes(task.with_overrides(start="random"), policy, batch=s * per, start=starts)
+    per_swarm = steps.reshape(s, per).astype(np.float64)
+    done = per_swarm >= 0
+    with np.errstate(invalid="ignore"):
+        mean_steps = np.where(done, per_swarm, 0).sum(axis=1) / done.sum(axis=1)
+    return TestResult(fixed, done.mean(axis=1), mean_steps)
 
 
 @dataclass

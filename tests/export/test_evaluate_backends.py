@@ -10,6 +10,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import torch
 
 from onboard.policy import onnx_policy
 from tests.export.conftest import SEEDS, make_run
@@ -102,3 +103,36 @@ def test_evaluate_human_output_shows_the_random_starts(run_dir: Path) -> None:
     swarm_lines = proc.stdout.splitlines()[1:]
     assert len(swarm_lines) == len(SEEDS) and all("/4 random starts finished" in line for line in swarm_lines)
     assert "random starts" not in coophaul("evaluate", run_dir, "--random-starts", "0").stdout
+
+
+def test_random_starts_are_the_same_for_every_swarm_swarm_count_and_backend(tmp_path: Path) -> None:
+    from tests.trainer.test_training import FAST
+
+    cfg = load_config("maximum-fee0", env_steps=4_000, **FAST)  # tiny site: swarm 0 finishes some random starts
+    SwarmTrainer(cfg, [0, 1], tmp_path / "two", quiet=True).run()
+    meta = json.loads((tmp_path / "two" / "run.json").read_text())
+    blob = torch.load(tmp_path / "two" / "actors.pt", weights_only=True)
+    n = meta["trucks"]
+
+    def rerun(name: str, seeds: list[int], nets: list[int]) -> Path:  # the same actors, other swarms beside them
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "run.json").write_text(json.dumps({**meta, "seeds": seeds}))
+        actor = {k: v[nets] for k, v in blob["actor"].items()}
+        torch.save({"actor": actor, "header": {**blob["header"], "seeds": seeds}}, tmp_path / name / "actors.pt")
+        return tmp_path / name
+
+    one = rerun("one", [0], list(range(n)))  # swarm 0 alone
+    swapped = rerun("swapped", [1, 0], [*range(n, 2 * n), *range(n)])  # swarm 0 second
+    new_keypair(tmp_path / "keys")
+    write_bundle(tmp_path / "two", tmp_path / "bundle", load_signing_key(tmp_path / "keys" / "signing.key"), swarm=0)
+
+    def rates(run: Path, *extra: str | Path) -> list[float]:
+        proc = coophaul("evaluate", run, "--random-starts", "64", "--json", *extra)
+        assert proc.returncode == 0, proc.stderr
+        return [s["random_start_finish_rate"] for s in json.loads(proc.stdout)["swarms"]]
+
+    two = rates(tmp_path / "two")
+    assert 0 < two[0] < 1, two  # a result that can tell different starts apart
+    assert rates(one) == [two[0]]
+    assert rates(swapped) == [two[1], two[0]]
+    assert rates(tmp_path / "two", "--backend", "onnx", "--bundle", tmp_path / "bundle") == [two[0]]
