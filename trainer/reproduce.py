@@ -17,8 +17,10 @@ from typing import Any
 
 import numpy as np
 
+from onboard.errors import CoophaulError
 from onboard.site import load_site
 from trainer.baselines.dispatch import greedy_policy, random_policy
+from trainer.checkpoint import CheckpointError
 from trainer.config import load_config
 from trainer.env.task import TaskConfig
 from trainer.planning.optimal import solve
@@ -52,15 +54,54 @@ def _scores(results: dict) -> list[int | None]:
     return [s["test_score"] for s in results["swarms"]]
 
 
+# the study's comparisons (see claims) and the setups each needs
+COMPARISONS = (
+    ("expectation vs maximum belief at fee 0.6", ("expectation-fee0.6", "maximum-fee0.6")),
+    ("no fee vs fee 1 with the maximum belief", ("maximum-fee0", "maximum-fee1")),
+    ("the most cooperative setup", ("expectation-fee0.6", "maximum-fee0.6", "maximum-fee0", "maximum-fee1")),
+)
+AGAIN = "pass the --swarms and --set it was made with to reuse it, or choose a new --out"
+
+
+def check_reusable(setups: tuple[Setup, ...], swarms: int, out: Path, overrides: dict[str, Any]) -> None:
+    """Refuse, before anything is trained, an ``out`` whose setups were trained with other ``--swarms`` or
+    ``--set`` (reproduce resumes or reuses what is there, so it must be the same run)."""
+    for setup in setups:
+        run = out / setup.name
+        top = run / "run.json"
+        metas = [top] if top.is_file() else sorted(run.glob("groups/*/run.json"))  # a --dask run not merged yet
+        cfg = load_config(setup.name, **overrides)
+        digest = cfg.digest()
+        digests = {digest, cfg.model_copy(update={"threads": 1}).digest()}  # --dask trains with one thread
+        for path in metas:
+            try:
+                meta = json.loads(path.read_text())
+            except (ValueError, OSError):
+                raise CoophaulError(f"--out: {path}: not readable JSON; {AGAIN}") from None
+            if not isinstance(meta, dict):
+                raise CoophaulError(f"--out: {path}: not a run's run.json; {AGAIN}")
+            if path == top and meta.get("seeds") != list(range(swarms)):
+                raise CoophaulError(f"--out: {run} was trained with other --swarms (seeds {meta.get('seeds')}, this "
+                                    f"run {list(range(swarms))}); {AGAIN}")
+            if meta.get("config_digest") not in digests:
+                raise CoophaulError(f"--out: {run} was trained with another config (other --set: config digest "
+                                    f"{meta.get('config_digest')}, this run {digest}); {AGAIN}")
+
+
 def train_setup(setup: Setup, swarms: int, out: Path, overrides: dict[str, Any], quiet: bool,
                 runner: Callable[..., dict] | None = None) -> dict:
     cfg = load_config(setup.name, **overrides)
     seeds = list(range(swarms))
     started = time.perf_counter()
-    if runner is not None:
-        results = runner(cfg, seeds, out / setup.name)
-    else:
-        results = SwarmTrainer(cfg, seeds, out / setup.name, quiet=quiet).run(resume=True)
+    try:
+        if runner is not None:
+            results = runner(cfg, seeds, out / setup.name)
+        else:
+            results = SwarmTrainer(cfg, seeds, out / setup.name, quiet=quiet).run(resume=True)
+    except CheckpointError as exc:  # what check_reusable cannot see (a --dask group's seeds)
+        if "mismatch" not in str(exc):
+            raise
+        raise CheckpointError(f"{exc}; --out {out} holds {setup.name} trained otherwise: {AGAIN}") from None
     return {"results": results, "seconds": time.perf_counter() - started}
 
 
@@ -68,6 +109,7 @@ def reproduce(swarms: int, out: Path, overrides: dict[str, Any] | None = None, q
               setups: tuple[Setup, ...] = SETUPS + LEARNED_BASELINES,
               runner: Callable[..., dict] | None = None) -> dict:
     overrides = overrides or {}
+    check_reusable(setups, swarms, out, overrides)
     out.mkdir(parents=True, exist_ok=True)
     site = load_site("default")
     optimum = solve(TaskConfig()).optimal_steps
@@ -164,6 +206,13 @@ def write_markdown(report: dict, path: Path) -> None:
     for c in report["claims"]:
         mark = "agrees" if c["agrees"] else "does not agree"
         lines.append(f"- {c['claim']}: **{mark}** ({c['ours']}).")
+    skipped = [(what, [n for n in needs if n not in rows]) for what, needs in COMPARISONS]
+    skipped = [(what, missing) for what, missing in skipped if missing]
+    for what, missing in skipped:
+        lines.append(f"- Not compared: {what} (not run here: {', '.join(missing)}).")
+    if skipped:
+        lines += ["", "Setups already trained in this --out are reused: rerun with every setup wanted (no --only, "
+                  "or an --only for each) to add these comparisons."]
     lines += [
         "",
         "Figures: `transitions-<setup>.png` (learning-score and test-score transitions over episodes, like the "

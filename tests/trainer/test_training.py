@@ -220,3 +220,29 @@ def test_a_site_given_as_a_relative_path_is_found_from_any_directory(tmp_path: P
                           cwd=elsewhere, capture_output=True, text=True, timeout=300, env=env)
     assert proc.returncode == 0, proc.stderr
     assert load_config("maximum-fee0", site="default").site == "default"  # a shipped site stays a name
+
+
+def test_reproduce_only_one_setup_says_what_was_not_compared_and_refuses_other_swarms(tmp_path: Path) -> None:
+    sets = [f"--set={k}={v}" for k, v in {"env_steps": 400, "learning_starts": 256, "eval_every": 400,
+                                             "eval_random_starts": 2, "hidden": 16}.items()]
+
+    def reproduce(swarms: int, *extra: str) -> subprocess.CompletedProcess:
+        return subprocess.run([sys.executable, "-m", "tools", "reproduce", "--swarms", str(swarms), "--only", "iddpg",
+                               "--out", str(tmp_path / "rp"), "--quiet", *sets, *extra], capture_output=True,
+                              text=True, timeout=300)
+
+    first = reproduce(1)
+    assert first.returncode == 0, first.stderr
+    report = (tmp_path / "rp" / "REPORT.md").read_text()
+    section = report.split("## Where we agree with the study, and where not", 1)[1].split("Figures:", 1)[0]
+    assert "- Not compared: no fee vs fee 1 with the maximum belief (not run here: maximum-fee0, maximum-fee1)." \
+        in section, section
+    files = {p: p.read_bytes() for p in (tmp_path / "rp").rglob("*") if p.is_file()}
+    for swarms, extra, what in ((2, [], "other --swarms (seeds [0], this run [0, 1])"),
+                                (1, ["--set=fee=0.5"], "another config (other --set")):
+        proc = reproduce(swarms, *extra)
+        lines = proc.stderr.splitlines()
+        assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+        assert lines[0].startswith(f"coophaul reproduce: error: --out: {tmp_path / 'rp' / 'iddpg'} was trained with "
+                                   f"{what}") and lines[0].endswith("or choose a new --out"), lines[0]
+        assert {p: p.read_bytes() for p in (tmp_path / "rp").rglob("*") if p.is_file()} == files
