@@ -12,6 +12,8 @@ from __future__ import annotations
 
 import csv
 import json
+import logging
+import time
 from collections.abc import Callable
 from pathlib import Path
 from typing import Any
@@ -41,8 +43,7 @@ def _client(address: str) -> Any:  # a dask.distributed.Client
         client = Client(cluster)
         addresses = [client.scheduler.address, *client.scheduler_info()["workers"]]
         if not all(a.startswith("tcp://127.0.0.1:") for a in addresses):  # the loopback-only promise, checked
-            client.close()
-            cluster.close()
+            client.shutdown()
             raise CoophaulError(f"--dask local: a cluster address left loopback: {addresses}")
         return client
     if not address.startswith("tcp://"):
@@ -53,24 +54,59 @@ def _client(address: str) -> Any:  # a dask.distributed.Client
         raise CoophaulError(f"--dask {address}: cannot reach the scheduler ({exc})") from None
 
 
+def _close(client: Any) -> None:
+    """Close the client; a ``local`` cluster is shut down with it, a remote one is left running for its other
+    users. A local worker that has trained torch networks can take more than the nanny's 4 s to exit; it is then
+    killed, its work being done and gathered, so that warning is kept off a normal shutdown."""
+    if getattr(client, "cluster", None) is None:
+        client.close()
+        return
+    nanny = logging.getLogger("distributed.nanny")
+    level = nanny.level
+    nanny.setLevel(logging.ERROR)
+    try:
+        client.shutdown()
+    finally:
+        nanny.setLevel(level)
+
+
 def train_on_dask(cfg: TrainConfig, seeds: list[int], out: Path, address: str, groups: int = 2,
-                  resume: bool = False) -> dict:
-    groups = max(1, min(groups, len(seeds)))
+                  resume: bool = False, say: Callable[[str], None] | None = None) -> dict:
+    """Train ``seeds`` in ``groups`` groups on the cluster at ``address``; ``say`` gets a line of progress as the
+    cluster is up and as each group finishes (the workers' own displays are off: they are other processes)."""
+    if groups < 1:
+        raise CoophaulError(f"--workers: must be >= 1, got {groups}")
+    say = say or (lambda _line: None)
+    groups = min(groups, len(seeds))
     parts = [seeds[i::groups] for i in range(groups)]
     cfg_json = cfg.model_copy(update={"threads": 1}).model_dump_json()  # one thread per worker process
+    started = time.perf_counter()
+    where = "the local Dask cluster (127.0.0.1)" if address == "local" else f"the Dask cluster at {address}"
+    if address == "local":
+        say("starting a local Dask cluster (worker processes on 127.0.0.1)")
     client = _client(address)  # refuse an unreachable scheduler before anything is created
+    futures: dict[Any, int] = {}
     try:
+        from dask.distributed import as_completed
+
         out.mkdir(parents=True, exist_ok=True)
-        futures = [
-            client.submit(_train_group, cfg_json, part, str(out / "groups" / str(k)), resume, pure=False)
+        futures = {
+            client.submit(_train_group, cfg_json, part, str(out / "groups" / str(k)), resume, pure=False): k
             for k, part in enumerate(parts)
-        ]
-        results = client.gather(futures)
+        }
+        say(f"{len(parts)} group(s) of swarms sent to {where}; a line as each one finishes")
+        results: list[dict] = [{} for _ in parts]
+        for future in as_completed(futures):
+            k = futures[future]
+            results[k] = future.result()
+            done = sum(s["finished"] for s in results[k]["swarms"])
+            say(f"group {k + 1}/{len(parts)} (seeds {', '.join(map(str, parts[k]))}) done: {done}/{len(parts[k])} "
+                f"swarms finished the test task ({time.perf_counter() - started:.0f} s)")
     finally:
-        cluster = getattr(client, "cluster", None)
-        client.close()
-        if cluster is not None:
-            cluster.close()
+        for future in futures:  # released before the shutdown: it must not look like losing them
+            future.release()
+        futures.clear()
+        _close(client)
     return merge_groups(out, [out / "groups" / str(k) for k in range(groups)], results)
 
 
@@ -98,11 +134,14 @@ def merge_groups(out: Path, dirs: list[Path], results: list[dict]) -> dict:
     return merged
 
 
-def dask_runner(address: str) -> Callable[[TrainConfig, list[int], Path], dict]:
+Runner = Callable[[TrainConfig, list[int], Path], dict]
+
+
+def dask_runner(address: str, say: Callable[[str], None] | None = None) -> Runner:
     if address != "local":  # an unreachable scheduler is refused now, before any output is written
         _client(address).close()
 
     def run(cfg: TrainConfig, seeds: list[int], out: Path) -> dict:
-        return train_on_dask(cfg, seeds, out, address, resume=True)
+        return train_on_dask(cfg, seeds, out, address, resume=True, say=say)
 
     return run

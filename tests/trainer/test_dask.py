@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -23,3 +25,21 @@ def test_train_on_local_dask_cluster(tmp_path: Path) -> None:
     report = evaluate_run(tmp_path / "run", random_starts=0)
     assert len(report["swarms"]) == 3
     assert (tmp_path / "run" / "groups" / "1" / "checkpoint.pt").is_file()
+
+
+def test_train_dask_local_shows_progress_and_shuts_down_quietly(tmp_path: Path) -> None:
+    tiny = str(Path(__file__).with_name("tiny.yaml"))
+    fields = {"site": tiny, "env_steps": 400, "hidden": 16, "batch_size": 16, "learning_starts": 128,
+              "eval_every": 400, "eval_random_starts": 0}
+    sets = [f"--set={k}={v}" for k, v in fields.items()]
+    cmd = [sys.executable, "-m", "tools", "train", "--out", str(tmp_path / "run"), "--seeds", "2", "--dask", "local",
+           *sets]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    lines = proc.stderr.splitlines()
+    assert lines[0] == "coophaul train: starting a local Dask cluster (worker processes on 127.0.0.1)", lines
+    assert sorted(line.split(" done: ")[0] for line in lines if " done: " in line) == [
+        "coophaul train: group 1/2 (seeds 0)", "coophaul train: group 2/2 (seeds 1)"], lines
+    assert all(line.startswith("coophaul train: ") for line in lines), lines  # no distributed warnings
+    quiet = subprocess.run([*cmd, "--resume", "--quiet"], capture_output=True, text=True, timeout=300)
+    assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from tools.cli import check_dir_path
@@ -53,7 +54,10 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
     if args.dask:
         from trainer.distributed import dask_runner
 
-        runner = dask_runner(args.dask)
+        def say(line: str) -> None:
+            print(f"coophaul reproduce: {line}", file=sys.stderr, flush=True)
+
+        runner = dask_runner(args.dask, say=None if args.quiet else say)
     report = reproduce(args.swarms, args.out, overrides, quiet=args.quiet, setups=setups,
                        runner=runner)
     if args.json:

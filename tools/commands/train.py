@@ -100,7 +100,7 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help="continue from RUN_DIR/checkpoint.pt (from the beginning if there is none yet)")
     p.add_argument("--force", action="store_true", help="replace a run already in RUN_DIR (its files are removed)")
     p.add_argument("--dask", metavar="ADDRESS", help="run on a Dask cluster: tcp://HOST:8786 or 'local'")
-    p.add_argument("--workers", type=int, default=2, help="swarm groups to split the seeds into with --dask")
+    p.add_argument("--workers", type=int, help="swarm groups to split the seeds into, with --dask (default 2)")
     p.add_argument("--tensorboard", type=Path, metavar="DIR", help="also log scalars to TensorBoard in DIR")
     p.add_argument("--quiet", action="store_true", help="no live progress display")
     p.add_argument("--json", action="store_true", help="print the results as JSON")
@@ -114,6 +114,14 @@ def cmd_train(args: argparse.Namespace) -> int:
         raise CoophaulError(f"--seeds: must be >= 1, got {args.seeds}")
     if args.seed_base < 0:
         raise CoophaulError(f"--seed-base: must be >= 0, got {args.seed_base}")
+    if args.workers is not None and args.dask is None:
+        raise CoophaulError(f"--workers: only with --dask (without it the swarms train in this process), "
+                            f"got {args.workers}")
+    if args.workers is not None and args.workers < 1:
+        raise CoophaulError(f"--workers: must be >= 1, got {args.workers}")
+    if args.tensorboard is not None and args.dask is not None:
+        raise CoophaulError("--tensorboard: not with --dask (the swarms train in the workers' processes); train "
+                            "without --dask to log to TensorBoard")
     check_dir_path(args.out, "--out")
     check_dask_address(args.dask)
     held = check_out(args.out, args.resume, args.force)
@@ -133,7 +141,11 @@ def cmd_train(args: argparse.Namespace) -> int:
     if args.dask:
         from trainer.distributed import train_on_dask
 
-        results = train_on_dask(cfg, seeds, args.out, args.dask, groups=args.workers, resume=args.resume)
+        def say(line: str) -> None:
+            print(f"coophaul train: {line}", file=sys.stderr, flush=True)
+
+        results = train_on_dask(cfg, seeds, args.out, args.dask, groups=args.workers or 2, resume=args.resume,
+                                say=None if args.quiet else say)
     else:
         from trainer.train import SwarmTrainer
 
