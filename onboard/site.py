@@ -258,7 +258,11 @@ def load_site(site: str | Path = "default") -> Site:
     """Load and validate a site map; raises :class:`SiteError` naming the bad field."""
     path = resolve_site_path(site)
     try:
-        data = yaml.safe_load(path.read_text())
+        data = yaml.safe_load(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError:
+        raise SiteError(f"{path}: not a site file (not UTF-8 text; a site map is a YAML file)") from None
+    except OSError as exc:
+        raise SiteError(f"{path}: cannot read ({exc.strerror or type(exc).__name__})") from None
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f" line {mark.line + 1}" if mark is not None else ""

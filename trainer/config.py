@@ -150,7 +150,11 @@ def load_config(name_or_path: str | Path, **overrides: Any) -> TrainConfig:
         if not path.is_file():
             raise CoophaulError(f"{text}: no such config file or named config (named: {', '.join(named_configs())})")
     try:
-        data = yaml.safe_load(path.read_text()) or {}
+        data = yaml.safe_load(path.read_text(encoding="utf-8")) or {}
+    except UnicodeDecodeError:
+        raise CoophaulError(f"{path}: not a config file (not UTF-8 text; a config is a YAML file)") from None
+    except OSError as exc:
+        raise CoophaulError(f"{path}: cannot read ({exc.strerror or type(exc).__name__})") from None
     except yaml.YAMLError:
         raise CoophaulError(f"{path}: not valid YAML") from None
     if not isinstance(data, dict):

@@ -167,3 +167,37 @@ def test_cli_site_show_prints_the_path_it_wrote(tmp_path: Path) -> None:
     proc = _site_cli("show", "default", "--out", "noext", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "wrote noext.png" and [p.name for p in tmp_path.iterdir()] == ["noext.png"]
+
+
+BINARY = {"map.png": b"\x89PNG\r\n\x1a\n\x00\x00\x00\rIHDR\xff\xfe", "bom.yaml": b"\xff\xfe"}
+
+
+@pytest.mark.parametrize("name", sorted(BINARY))
+@pytest.mark.parametrize("args", [
+    ["site", "validate", "{f}"],
+    ["site", "show", "{f}", "--out", "out.png"],
+    ["train", "--config", "{f}", "--out", "trx", "--quiet"],
+    ["train", "--set", "site={f}", "--out", "trx", "--quiet"],
+    ["onboard", "--root", "t0", "--truck", "0", "--site", "{f}", "--can-interface", "virtual"],
+    ["flash", "bundle", "--target", "t1", "--truck", "0", "--pub", "bundle", "--site", "{f}"],
+], ids=lambda a: " ".join(a[:2]) if isinstance(a, list) else a)
+def test_cli_binary_site_or_config_is_one_line(tmp_path: Path, args: list[str], name: str) -> None:
+    (tmp_path / name).write_bytes(BINARY[name])
+    (tmp_path / "bundle").mkdir()
+    argv = [a.replace("{f}", name) for a in args]
+    proc = subprocess.run([sys.executable, "-m", "tools", *argv], capture_output=True, text=True, timeout=120,
+                          cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)})
+    lines = proc.stderr.splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert lines[0].startswith(f"coophaul {args[0]}: error: {name}: not a ") and "not UTF-8 text" in lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([name, "bundle"])  # nothing written
+
+
+def test_load_site_of_an_unreadable_file_is_one_line(tmp_path: Path) -> None:
+    site = tmp_path / "site.yaml"
+    site.write_text(yaml.safe_dump(default_data()))
+    site.chmod(0)
+    if os.access(site, os.R_OK):
+        pytest.skip("running as root: every file is readable")
+    with pytest.raises(SiteError, match=r"site\.yaml: cannot read \(Permission denied\)"):
+        load_site(site)
