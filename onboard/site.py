@@ -38,6 +38,7 @@ TASK_DEFAULTS: dict[str, int] = {
     "learn_step_limit": 10000,
 }
 SHIPPED = ("default", "three-trucks", "two-bottlenecks")
+SITE_FIELDS = ("name", "scale_m", "nodes", "edges", "task", "trucks")  # a site file's top-level fields
 
 
 @dataclass(frozen=True)
@@ -289,6 +290,9 @@ def parse_site(data: Any, source: str = "<memory>") -> Site:
     """Validate plain data (as loaded from YAML) into a :class:`Site`."""
     if not isinstance(data, dict):
         raise SiteError("site: must be a mapping")
+    unknown = set(map(str, data)) - set(SITE_FIELDS)
+    if unknown:
+        raise SiteError(f"{sorted(unknown)[0]}: unknown field (a site has {', '.join(SITE_FIELDS)})")
     name = _require(data, "name", "")
     if not isinstance(name, str) or not name:
         raise SiteError("name: must be a non-empty string")
@@ -383,6 +387,9 @@ def _parse_trucks(raw: Any, ids: set[str]) -> tuple[str, ...]:
         where = f"trucks[{i}]"
         if not isinstance(spec, dict):
             raise SiteError(f"{where}: must be a mapping with id and start")
+        unknown = set(map(str, spec)) - {"id", "start"}
+        if unknown:
+            raise SiteError(f"{where}.{sorted(unknown)[0]}: unknown field")
         tid = _int(_require(spec, "id", f"{where}."), f"{where}.id", 0)
         if tid in starts:
             raise SiteError(f"{where}.id: duplicate truck id {tid}")

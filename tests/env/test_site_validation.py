@@ -67,6 +67,10 @@ CASES = [
     ("task/haul", 1, "task.haul: unknown field"),
     ("scale_m", -1, "scale_m: must be a positive number"),
     ("name", DELETE, "name: missing"),
+    ("tasks", {"target_loads": 2}, "tasks: unknown field (a site has name, scale_m, nodes, edges, task, trucks)"),
+    ("scale", 2.0, "scale: unknown field"),
+    ("bogus", 3, "bogus: unknown field"),
+    ("trucks/1/strat", "Q", "trucks[1].strat: unknown field"),
 ]
 
 
@@ -131,6 +135,25 @@ def test_cli_validate_bad_file_one_line(tmp_path) -> None:
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "edges[2].to: unknown node 'X'" in lines[0]
     assert "Traceback" not in proc.stderr
+
+
+@pytest.mark.parametrize(("line", "message"), [
+    ("tasks: {target_loads: 2}", "tasks: unknown field (a site has name, scale_m, nodes, edges, task, trucks)"),
+    ("scale: 2.0", "scale: unknown field"),
+    ("bogus: 3", "bogus: unknown field"),
+])
+def test_cli_validate_top_level_typo_one_line(tmp_path: Path, line: str, message: str) -> None:
+    site = tmp_path / "typo.yaml"
+    site.write_text(shipped_site_path("default").read_text() + line + "\n")
+    proc = _site_cli("validate", str(site), cwd=tmp_path)
+    assert proc.returncode == 2 and proc.stdout == "", proc.stdout
+    lines = proc.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"coophaul site: error: {site}: {message}"), proc.stderr
+
+
+def test_shipped_site_hashes_are_unchanged() -> None:
+    assert {name: load_site(name).sha256[:16] for name in SHIPPED} == {
+        "default": "7e8e89258bb76e16", "three-trucks": "4daa031791e2cad5", "two-bottlenecks": "43eb04e77b41ed96"}
 
 
 def test_cli_validate_not_yaml(tmp_path) -> None:
