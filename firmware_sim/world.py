@@ -69,6 +69,7 @@ class World:
             raise ValueError(f"trucks: site {site.name!r} has {site.n_trucks} trucks, asked for {self.n_trucks}")
         self.geometry = profile.geometry
         self.min_separation_m = SafetyConfig().min_separation_m if min_separation_m is None else min_separation_m
+        profile.check_starts(self.n_trucks, self.min_separation_m)
         self.trucks = [TruckTruth(i, BicycleState(*profile.start_pose(i))) for i in range(self.n_trucks)]
         g = site.graph
         s = site.scale_m

@@ -27,7 +27,8 @@ from dataclasses import dataclass, replace
 from functools import cached_property
 
 from onboard.control import FollowerConfig, PathFollower, TruckGeometry
-from onboard.errors import CoophaulError
+from onboard.errors import CoophaulError, SiteError
+from onboard.safety import SafetyConfig
 from onboard.site import Site
 
 SPEEDUP_MIN, SPEEDUP_MAX = 0.1, 50.0  # the speed-ups a drive profile accepts
@@ -101,6 +102,22 @@ class DriveProfile:
         nxt = int(g.neighbors[node, 0])
         nx, ny = g.cell_xy[nxt] * self.site.scale_m
         return float(x), float(y), math.atan2(float(ny - y), float(nx - x))
+
+    def check_starts(self, n_trucks: int | None = None, min_separation_m: float | None = None) -> None:
+        """Refuse start poses the physical world cannot place: two of the first ``n_trucks`` trucks (default: all
+        the site's) closer than ``min_separation_m`` (default: the safety layer's). The environment lets several
+        trucks start on one start node; real trucks placed on one point would collide at once."""
+        n = self.site.n_trucks if n_trucks is None else n_trucks
+        limit = SafetyConfig().min_separation_m if min_separation_m is None else min_separation_m
+        poses = [self.start_pose(i)[:2] for i in range(n)]
+        for j in range(n):
+            for i in range(j):
+                d = math.dist(poses[i], poses[j])
+                if d < limit:
+                    a, b = self.site.starts[i], self.site.starts[j]
+                    raise SiteError(f"{self.site.source}: trucks[{j}].start: {b!r} is {d:.3f} m from truck {i}'s "
+                                    f"start {a!r}; real trucks need {limit:g} m between them (the environment "
+                                    "lets trucks share a start, the physical world cannot place them)")
 
     def make_follower(self, truck: int) -> KeepRightFollower:
         return KeepRightFollower(self.site, truck, self.geometry, self.follower, self.keep_right_m)

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 from collections import deque
 from dataclasses import dataclass, field
 from functools import cached_property
@@ -297,8 +298,8 @@ def parse_site(data: Any, source: str = "<memory>") -> Site:
     if not isinstance(name, str) or not name:
         raise SiteError("name: must be a non-empty string")
     scale = data.get("scale_m", 1.0)
-    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or scale <= 0:
-        raise SiteError(f"scale_m: must be a positive number, got {scale!r}")
+    if isinstance(scale, bool) or not isinstance(scale, (int, float)) or not 0 < scale < math.inf:  # NaN fails too
+        raise SiteError(f"scale_m: must be a positive finite number, got {scale!r}")
     nodes = _parse_nodes(_require(data, "nodes", ""))
     ids = {n.id for n in nodes}
     edges = _parse_edges(_require(data, "edges", ""), ids)
@@ -328,6 +329,8 @@ def _parse_nodes(raw: Any) -> tuple[Node, ...]:
             or not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in xy)
         ):
             raise SiteError(f"{where}.xy: must be two numbers [x, y], got {xy!r}")
+        if not all(math.isfinite(v) for v in xy):
+            raise SiteError(f"{where}.xy: must be finite numbers, got {xy!r}")
         role = _require(spec, "role", f"{where}.")
         if role not in ROLES:
             raise SiteError(f"{where}.role: must be one of {'|'.join(ROLES)}, got {role!r}")

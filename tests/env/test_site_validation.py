@@ -65,12 +65,17 @@ CASES = [
     ("task/target_loads", 0, "task.target_loads"),
     ("task/load_steps", "two", "task.load_steps"),
     ("task/haul", 1, "task.haul: unknown field"),
-    ("scale_m", -1, "scale_m: must be a positive number"),
+    ("scale_m", -1, "scale_m: must be a positive finite number, got -1"),
     ("name", DELETE, "name: missing"),
     ("tasks", {"target_loads": 2}, "tasks: unknown field (a site has name, scale_m, nodes, edges, task, trucks)"),
     ("scale", 2.0, "scale: unknown field"),
     ("bogus", 3, "bogus: unknown field"),
     ("trucks/1/strat", "Q", "trucks[1].strat: unknown field"),
+    ("nodes/J3/xy", [float("nan"), -4], "nodes.J3.xy: must be finite numbers, got [nan, -4]"),
+    ("nodes/J3/xy", [float("inf"), 0], "nodes.J3.xy: must be finite numbers, got [inf, 0]"),
+    ("nodes/P/xy", [0, float("-inf")], "nodes.P.xy: must be finite numbers"),
+    ("scale_m", float("nan"), "scale_m: must be a positive finite number, got nan"),
+    ("scale_m", float("inf"), "scale_m: must be a positive finite number, got inf"),
 ]
 
 
@@ -224,3 +229,35 @@ def test_load_site_of_an_unreadable_file_is_one_line(tmp_path: Path) -> None:
         pytest.skip("running as root: every file is readable")
     with pytest.raises(SiteError, match=r"site\.yaml: cannot read \(Permission denied\)"):
         load_site(site)
+
+
+def test_cli_validate_and_show_refuse_a_nan_coordinate(tmp_path: Path) -> None:
+    site = tmp_path / "nan.yaml"
+    site.write_text(shipped_site_path("default").read_text().replace("xy: [4.5, -4]", "xy: [.nan, -4]"))
+    for args in (["validate", str(site)], ["show", str(site), "--out", "map.png"]):
+        proc = _site_cli(*args, cwd=tmp_path)
+        assert proc.returncode == 2 and proc.stderr.splitlines() == [
+            f"coophaul site: error: {site}: nodes.J3.xy: must be finite numbers, got [nan, -4]"], proc.stderr
+    assert [p.name for p in tmp_path.iterdir()] == ["nan.yaml"]  # no picture drawn
+
+
+def test_shared_start_is_a_site_for_the_environment_not_for_the_world(tmp_path: Path) -> None:
+    """The environment lets trucks share a start node (starts hold any number); the physical world would put
+    them on one point, a collision at t=0, so the world refuses it in one line before it starts."""
+    data = mutate("trucks/1/start", "P")
+    site = parse_site(data)  # valid for training
+    assert site.starts == ("P", "P")
+    path = tmp_path / "shared.yaml"
+    path.write_text(yaml.safe_dump(data))
+    world = subprocess.run([sys.executable, "-m", "firmware_sim", "--site", str(path), "--can-interface", "virtual",
+                            "--max-seconds", "0.2"], capture_output=True, text=True, timeout=60, cwd=tmp_path,
+                           env={**os.environ, "PYTHONPATH": str(REPO)})
+    message = f"{path}: trucks[1].start: 'P' is 0.000 m from truck 0's start 'P'; real trucks need 0.6 m"
+    assert world.returncode == 2 and world.stdout == "", world.stdout
+    assert len(world.stderr.splitlines()) == 1 and world.stderr.startswith(f"firmware_sim: error: {message}")
+    sim = subprocess.run([sys.executable, "-m", "tools", "sim", "--bundle", "nob", "--site", str(path)],
+                         capture_output=True, text=True, timeout=60, cwd=tmp_path,
+                         env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert sim.returncode == 2 and len(sim.stderr.splitlines()) == 1, sim.stderr
+    assert sim.stderr.startswith(f"coophaul sim: error: {message}")
+    assert [p.name for p in tmp_path.iterdir()] == ["shared.yaml"]

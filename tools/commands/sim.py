@@ -108,6 +108,7 @@ def checked_options(args: argparse.Namespace, site: Site) -> float:
 
         check_port_offset(args.port_offset)
     check_speedup(args.speedup)
+    DriveProfile(site, speedup=args.speedup).check_starts()  # the world could not place the trucks
     if args.timeout is None:
         return TIMEOUT_STEPS * DriveProfile(site, speedup=args.speedup).step_s
     if not args.timeout > 0.0:
