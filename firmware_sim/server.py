@@ -11,7 +11,8 @@ It prints JSON lines on stdout: ``{"event": "ready", ...}`` once its links are o
 ``"status"`` line every ``--status-every`` seconds (ground truth per truck, loads delivered,
 collisions, closest approach) and a ``"final"`` line (with events and link statistics) when it
 stops on SIGINT/SIGTERM, after ``--max-seconds``, or — with ``--until-done`` — once the
-target loads are delivered.
+target loads are delivered (its ``"stopped"`` field says which). The exit code is 1 only where a run asked
+to go until done stopped at ``--max-seconds`` first (see :data:`EXIT_CODES`).
 """
 
 from __future__ import annotations
@@ -19,6 +20,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import math
 import os
 import signal
 import sys
@@ -34,10 +36,20 @@ from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
 from onboard.links.base import Link, Role
 from onboard.messages import FirmwareStatus, PositionFix, period_s
+from onboard.runtime_config import check_max_seconds
 from onboard.site import load_site
 
 RECV_BUDGET = 200
 MAX_CATCH_UP_S = 0.5  # the longest gap one iteration simulates (a longer stall of the world loses time)
+# the loop sends at most one FirmwareStatus per truck a tick: slower than its rate, the reports fall behind
+PHYSICS_HZ_MIN, PHYSICS_HZ_MAX = 1.0 / period_s(FirmwareStatus), 1000.0
+STATUS_EVERY_MIN_S = 0.1  # the shortest gap between status lines
+EXIT_CODES = (
+    "Exit codes: 0, stopped on SIGINT/SIGTERM, when the starting process exited (--exit-with-parent), at "
+    "--max-seconds without --until-done, or with --until-done once the target loads are delivered; 1, with "
+    "--until-done, stopped at --max-seconds before the target loads were delivered (the final line says "
+    '"finished": false); 2, a bad option or site (one line on stderr, nothing served).'
+)
 
 
 def open_firmware_links(link: str, n: int, *, can_interface: str = "slcan", can_channels: Sequence[str] = (),
@@ -48,7 +60,7 @@ def open_firmware_links(link: str, n: int, *, can_interface: str = "slcan", can_
         if link == "can":
             from onboard.links.can_link import CanLink
 
-            if can_interface != "virtual" and len(can_channels) != n:
+            if (can_interface != "virtual" or can_channels) and len(can_channels) != n:
                 raise CoophaulError(f"--can-channels: need one channel per truck ({n}), got {len(can_channels)}")
             for i in range(n):
                 channel = can_channels[i] if can_channels else "coophaul"
@@ -104,7 +116,8 @@ class WorldServer:
                 "min_distance_m": None if w.min_distance_m == float("inf") else floor_mm(w.min_distance_m),
                 "trucks": [{**s, **fw.stats()} for s, fw in zip(w.snapshot(), self.firmware, strict=True)]}
 
-    def serve(self, max_seconds: float | None = None, until_done: bool = False, exit_with_parent: bool = False) -> None:
+    def serve(self, max_seconds: float | None = None, until_done: bool = False, exit_with_parent: bool = False) -> str:
+        """Run the loop; returns why it stopped: ``signal``, ``max_seconds``, ``parent_exited`` or ``done``."""
         n = len(self.firmware)
         st_period, fix_period = period_s(FirmwareStatus), period_s(PositionFix)
         t = time.monotonic()
@@ -120,7 +133,7 @@ class WorldServer:
         while not self._stop:
             now = time.monotonic()
             if max_seconds is not None and now - self._t0 >= max_seconds:
-                break
+                return "max_seconds"
             self._advance(last, now)
             last = now
             for i, (fw, link) in enumerate(zip(self.firmware, self.links, strict=True)):
@@ -137,9 +150,9 @@ class WorldServer:
                 next_report = now + self.status_every
                 self.emit("status", **self.status_fields())
                 if exit_with_parent and os.getppid() != parent:
-                    break
+                    return "parent_exited"
             if until_done and self.world.finished:
-                break
+                return "done"
             next_tick += self.period
             wait = next_tick - time.monotonic()
             if wait > 0:
@@ -148,6 +161,7 @@ class WorldServer:
                 self.late_ticks += 1
                 if wait < -self.period:
                     next_tick = time.monotonic()
+        return "signal"
 
     def _advance(self, last: float, now: float) -> None:
         """Drain every firmware link and advance the world from ``last`` to ``now``.
@@ -176,8 +190,8 @@ class WorldServer:
         except CoophaulError:
             self.send_errors += 1
 
-    def final(self) -> None:
-        self.emit("final", **self.status_fields(), events=[e.as_dict() for e in self.world.events],
+    def final(self, stopped: str = "error") -> None:
+        self.emit("final", stopped=stopped, **self.status_fields(), events=[e.as_dict() for e in self.world.events],
                   send_errors=self.send_errors, late_ticks=self.late_ticks, backdated=self.backdated,
                   link_stats={str(i): lk.stats.as_dict() for i, lk in enumerate(self.links)})
 
@@ -189,6 +203,7 @@ def build_parser() -> argparse.ArgumentParser:
         "on the site map, the excavator and the fill area on ground truth, and per truck a firmware that arms "
         "on command, brakes on a 0.2 s watchdog or an e-stop, and reports odometry and noisy position fixes. "
         "Prints JSON lines (ready, status, final) on stdout.",
+        epilog=EXIT_CODES,
     )
     p.add_argument("--site", default="default", help="shipped site name or YAML path (default: default)")
     p.add_argument("--trucks", type=int, help="how many trucks (default: all the site's)")
@@ -200,14 +215,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--port-offset", type=int, default=0, metavar="N", help="shift every MAVLink port by N")
     p.add_argument("--speedup", type=float, default=1.0, metavar="K",
                    help="drive profile speed-up, as given to the runtimes (default 1)")
-    p.add_argument("--physics-hz", type=float, default=100.0, help="world loop rate (default 100)")
-    p.add_argument("--status-every", type=float, default=0.5, metavar="S", help="seconds between status lines")
+    p.add_argument("--physics-hz", type=float, default=100.0, metavar="HZ",
+                   help=f"world loop rate, {PHYSICS_HZ_MIN:g}..{PHYSICS_HZ_MAX:g} (default 100)")
+    p.add_argument("--status-every", type=float, default=0.5, metavar="S",
+                   help=f"seconds between status lines, at least {STATUS_EVERY_MIN_S:g} (default 0.5)")
     p.add_argument("--fix-dropout", type=float, default=0.0, metavar="P", help="chance a position fix is lost")
     p.add_argument("--outliers", type=float, default=FirmwareConfig.outlier_probability, metavar="P",
                    help="chance a position fix is an outlier of 1-2 map units")
     p.add_argument("--seed", type=int, default=0, help="noise seed")
-    p.add_argument("--max-seconds", type=float, metavar="S", help="stop after S seconds")
-    p.add_argument("--until-done", action="store_true", help="stop once the target loads are delivered")
+    p.add_argument("--max-seconds", type=float, metavar="S", help="stop after S seconds (default: until signalled)")
+    p.add_argument("--until-done", action="store_true",
+                   help="stop once the target loads are delivered (exit 1 if --max-seconds comes first)")
     p.add_argument("--exit-with-parent", action="store_true", help="stop when the starting process exits")
     return p
 
@@ -223,6 +241,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         for name, value in (("--fix-dropout", args.fix_dropout), ("--outliers", args.outliers)):
             if not 0.0 <= value <= 1.0:
                 raise CoophaulError(f"{name}: must be a probability in [0, 1], got {value}")
+        if not PHYSICS_HZ_MIN <= args.physics_hz <= PHYSICS_HZ_MAX:  # NaN fails too
+            raise CoophaulError(f"--physics-hz: must be in {PHYSICS_HZ_MIN:g}..{PHYSICS_HZ_MAX:g} (the firmware "
+                                f"reports at {PHYSICS_HZ_MIN:g} Hz), got {args.physics_hz:g}")
+        if not STATUS_EVERY_MIN_S <= args.status_every < math.inf:
+            raise CoophaulError(f"--status-every: must be a finite number >= {STATUS_EVERY_MIN_S:g} s, "
+                                f"got {args.status_every:g}")
+        check_max_seconds(args.max_seconds)
         if args.link == "mavlink":
             from onboard.runtime_config import check_port_offset
 
@@ -238,10 +263,13 @@ def main(argv: Sequence[str] | None = None) -> int:
                              status_every_s=args.status_every)
         signal.signal(signal.SIGTERM, server.request_stop)
         signal.signal(signal.SIGINT, server.request_stop)
+        stopped = "error"
         try:
-            server.serve(args.max_seconds, args.until_done, args.exit_with_parent)
+            stopped = server.serve(args.max_seconds, args.until_done, args.exit_with_parent)
         finally:
-            server.final()
+            server.final(stopped)
+        if args.until_done and stopped == "max_seconds" and not server.world.finished:
+            return 1
     except (CoophaulError, ValueError) as exc:
         print(f"firmware_sim: error: {exc}", file=sys.stderr)
         return 2

@@ -3,7 +3,12 @@
 from __future__ import annotations
 
 import io
+import json
 import math
+import os
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 
@@ -16,6 +21,7 @@ from onboard.messages import ArmCommand, DriveCommand, EStop
 from onboard.site import load_site
 
 SITE = load_site("default")
+REPO = Path(__file__).resolve().parents[2]
 GO = DriveCommand(truck=0, speed_mps=0.5, steer_rad=0.0, enable=True)
 
 
@@ -153,3 +159,39 @@ def test_in_the_steady_state_a_command_acts_from_the_drain_on() -> None:
     server._advance(1.0, 1.01)
     assert server.backdated == 0
     assert server.world.trucks[0].odometer_m - x0 < 0.01 * 0.5  # already braking over this tick
+
+
+def _world_cli(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "firmware_sim", "--can-interface", "virtual", *args], cwd=cwd,
+                          capture_output=True, text=True, timeout=60, env={**os.environ, "PYTHONPATH": str(REPO)})
+
+
+@pytest.mark.parametrize(("args", "message"), [
+    (["--physics-hz", "0"], "--physics-hz: must be in 50..1000 (the firmware reports at 50 Hz), got 0"),
+    (["--physics-hz", "-5"], "--physics-hz: must be in 50..1000"),
+    (["--physics-hz", "nan"], "--physics-hz: must be in 50..1000"),
+    (["--status-every", "0"], "--status-every: must be a finite number >= 0.1 s, got 0"),
+    (["--status-every", "-1"], "--status-every: must be a finite number >= 0.1 s, got -1"),
+    (["--max-seconds", "-1"], "--max-seconds: must be a finite number > 0, got -1"),
+    (["--max-seconds", "0"], "--max-seconds: must be a finite number > 0, got 0"),
+    (["--can-channels", "a,b,c"], "--can-channels: need one channel per truck (2), got 3"),
+    (["--can-interface", "slcan", "--can-channels", "a,b,c"], "--can-channels: need one channel per truck (2), got 3"),
+])
+def test_world_cli_bad_options_one_line(tmp_path: Path, args: list[str], message: str) -> None:
+    proc = _world_cli(*args, cwd=tmp_path)
+    lines = proc.stderr.splitlines()
+    assert proc.returncode == 2 and proc.stdout == "", proc.stdout[:300]
+    assert len(lines) == 1 and lines[0].startswith(f"firmware_sim: error: {message}"), proc.stderr
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_world_cli_until_done_cut_short_by_max_seconds_exits_1(tmp_path: Path) -> None:
+    """Asked to go until done, a world stopped unfinished at --max-seconds says so in its exit code; a plain
+    --max-seconds run (how a timed run ends) exits 0. Both final lines say why they stopped."""
+    for extra, code in ((["--until-done"], 1), ([], 0)):
+        proc = _world_cli("--max-seconds", "0.3", *extra, cwd=tmp_path)
+        final = json.loads(proc.stdout.splitlines()[-1])
+        assert proc.returncode == code, proc.stderr
+        assert final["event"] == "final" and final["stopped"] == "max_seconds" and final["finished"] is False
+    help_text = _world_cli("--help", cwd=tmp_path).stdout
+    assert "Exit codes: 0," in help_text and "1, with --until-done" in " ".join(help_text.split())
