@@ -261,3 +261,12 @@ def test_shared_start_is_a_site_for_the_environment_not_for_the_world(tmp_path: 
     assert sim.returncode == 2 and len(sim.stderr.splitlines()) == 1, sim.stderr
     assert sim.stderr.startswith(f"coophaul sim: error: {message}")
     assert [p.name for p in tmp_path.iterdir()] == ["shared.yaml"]
+
+
+def test_cli_optimal_out_of_reach_names_the_max_states_asked_for(tmp_path: Path) -> None:
+    proc = _site_cli("optimal", "default", "--max-states", "10", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    out = proc.stdout.strip()
+    assert out.startswith("borrow-pit-default: exact search out of reach: more than --max-states 10 states ("), out
+    assert "lower bound" in out
+

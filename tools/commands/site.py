@@ -118,8 +118,8 @@ def cmd_optimal(args: argparse.Namespace) -> int:
         print(f"{result.site}: optimal {result.optimal_steps} steps (exact, {result.states_explored} states, "
               f"{result.seconds:.1f} s)")
     else:
-        print(f"{result.site}: exact search out of reach past {result.states_explored} states; "
-              f"lower bound {result.lower_bound} steps")
+        print(f"{result.site}: exact search out of reach: more than --max-states {args.max_states:,} states "
+              f"({result.states_explored:,} explored); lower bound {result.lower_bound} steps")
     return 0
 
 
