@@ -251,6 +251,8 @@ def resolve_site_path(site: str | Path) -> Path:
     if isinstance(site, str) and site in SHIPPED:
         return shipped_site_path(site)
     path = Path(site)
+    if path.is_dir():
+        raise SiteError(f"{site}: is a directory, not a site file (a YAML file, or one of: {', '.join(SHIPPED)})")
     if not path.is_file():
         raise SiteError(f"{site}: no such site file (shipped sites: {', '.join(SHIPPED)})")
     return path

@@ -270,3 +270,11 @@ def test_cli_optimal_out_of_reach_names_the_max_states_asked_for(tmp_path: Path)
     assert out.startswith("borrow-pit-default: exact search out of reach: more than --max-states 10 states ("), out
     assert "lower bound" in out
 
+
+def test_cli_validate_a_directory_says_so(tmp_path: Path) -> None:
+    (tmp_path / "t0").mkdir()
+    proc = _site_cli("validate", "t0", cwd=tmp_path)
+    assert proc.returncode == 2 and proc.stderr.splitlines() == [
+        "coophaul site: error: t0: is a directory, not a site file (a YAML file, or one of: default, three-trucks, "
+        "two-bottlenecks)"], proc.stderr
+
