@@ -873,7 +873,8 @@ def _parser() -> argparse.ArgumentParser:
             a.add_argument("--root", type=Path, required=True, help="the truck's bundle root (holds current)")
         a.add_argument("--truck", type=int, required=True, help="this truck's id")
         a.add_argument("--pub", type=Path, required=True, help="Ed25519 public key (signing.pub)")
-        a.add_argument("--site-sha256", required=True, help="sha256 of this truck's site (coophaul site validate)")
+        a.add_argument("--site-sha256", required=True,
+                       help="sha256 of this truck's site, as `coophaul site validate SITE` prints it")
         a.add_argument("--layout-version", type=int, default=LAYOUT_VERSION,
                        help=f"observation layout this runtime encodes (default {LAYOUT_VERSION})")
         if name == "install":

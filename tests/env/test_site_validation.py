@@ -278,3 +278,12 @@ def test_cli_validate_a_directory_says_so(tmp_path: Path) -> None:
         "coophaul site: error: t0: is a directory, not a site file (a YAML file, or one of: default, three-trucks, "
         "two-bottlenecks)"], proc.stderr
 
+
+def test_cli_validate_prints_the_sha256_the_bundle_tools_ask_for(tmp_path: Path) -> None:
+    proc = _site_cli("validate", "default", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip().endswith(f"), sha256 {load_site('default').sha256}"), proc.stdout
+    for action in ("verify", "install"):
+        help_text = subprocess.run([sys.executable, "-m", "onboard.bundle", action, "--help"], capture_output=True,
+                                   text=True, timeout=60, cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)})
+        assert "as `coophaul site validate SITE` prints it" in " ".join(help_text.stdout.split()), help_text.stdout

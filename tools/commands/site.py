@@ -19,7 +19,8 @@ def register(sub: argparse._SubParsersAction) -> None:
     )
     actions = p.add_subparsers(dest="action", metavar="ACTION", required=True)
 
-    v = actions.add_parser("validate", help="check a site map; one-line error naming the bad field")
+    v = actions.add_parser("validate", help="check a site map and print its sha256; one-line error naming the bad "
+                           "field")
     v.add_argument("site", metavar="SITE")
     v.add_argument("--json", action="store_true", help="print a JSON summary")
     v.set_defaults(func=cmd_validate)
@@ -76,7 +77,8 @@ def cmd_validate(args: argparse.Namespace) -> int:
     else:
         print(
             f"{info['site']}: ok ({info['nodes']} nodes, {info['edges']} edges, "
-            f"{info['single_lane_edges']} single-lane, {info['cells']} cells, {info['trucks']} trucks)"
+            f"{info['single_lane_edges']} single-lane, {info['cells']} cells, {info['trucks']} trucks), "
+            f"sha256 {info['sha256']}"
         )
     return 0
 
