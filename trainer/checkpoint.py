@@ -13,7 +13,7 @@ import torch
 from onboard.errors import CoophaulError
 
 FORMAT = 1
-CODE_VERSION = "0.1.0"
+CODE_VERSION = "0.1.1"  # 0.1.1: validation and random-start tests on rollout.random_start_states (ccfe583)
 
 
 class CheckpointError(CoophaulError):

@@ -147,6 +147,9 @@ def load_config(name_or_path: str | Path, **overrides: Any) -> TrainConfig:
         path = CONFIG_DIR / f"{text}.yaml"
     else:
         path = Path(text)
+        if path.is_dir():
+            raise CoophaulError(f"{text}: is a directory, not a config file (a YAML file or a named config: "
+                                f"{', '.join(named_configs())})")
         if not path.is_file():
             raise CoophaulError(f"{text}: no such config file or named config (named: {', '.join(named_configs())})")
     try:

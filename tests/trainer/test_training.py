@@ -145,6 +145,7 @@ REPO = Path(__file__).resolve().parents[2]
     (["train", "--out", "F"], "--out: 'F' is not a directory"),
     (["train", "--out", "F/run"], "--out: 'F' is not a directory"),
     (["train", "--out", "run", "--seed-base", "-1"], "--seed-base: must be >= 0, got -1"),
+    (["train", "--out", "run", "--config", "."], ".: is a directory, not a config file"),
     (["train", "--out", "run", "--set", "learning_starts=0", "--set", "batch_size=1"],
      "learning_starts: must be >= 17"),
     *[(["train", "--out", "run", "--set", f"{field}=.inf"], f"--set {field}: Input should be a finite number")
