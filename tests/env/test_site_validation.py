@@ -217,7 +217,9 @@ def test_cli_binary_site_or_config_is_one_line(tmp_path: Path, args: list[str], 
                           cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)})
     lines = proc.stderr.splitlines()
     assert proc.returncode == 2 and len(lines) == 1, proc.stderr
-    assert lines[0].startswith(f"coophaul {args[0]}: error: {name}: not a ") and "not UTF-8 text" in lines[0]
+    # the file as given, or made absolute (train keeps a site path absolute in the run: f"{tmp_path}/{name}")
+    assert lines[0].startswith(f"coophaul {args[0]}: error: ") and f"{name}: not a " in lines[0], lines[0]
+    assert "not UTF-8 text" in lines[0]
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([name, "bundle"])  # nothing written
 
 
