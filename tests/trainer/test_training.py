@@ -174,6 +174,19 @@ def test_bad_train_and_reproduce_options_are_refused_before_any_output(tmp_path:
     assert [p.name for p in tmp_path.iterdir()] == ["F"]  # no run directory created
 
 
+def test_reproduce_refuses_a_non_empty_out_that_is_not_a_reproduction(tmp_path: Path) -> None:
+    out = tmp_path / "notes"
+    out.mkdir()
+    (out / "todo.txt").write_text("mine\n")
+    proc = subprocess.run([sys.executable, "-m", "tools", "reproduce", "--swarms", "1", "--only", "iddpg", "--out",
+                           str(out), "--quiet"], cwd=tmp_path, capture_output=True, text=True, timeout=120,
+                          env={**os.environ, "PYTHONPATH": str(REPO)})
+    lines = proc.stderr.splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert "is not an empty directory, nor a reproduction" in lines[0] and "choose a new --out" in lines[0]
+    assert [p.name for p in out.iterdir()] == ["todo.txt"] and (out / "todo.txt").read_text() == "mine\n"
+
+
 @pytest.mark.parametrize("extra", [[], ["--force"], ["--resume"]])
 def test_train_refuses_a_non_empty_out_that_is_not_a_run(tmp_path: Path, extra: list[str]) -> None:
     root = tmp_path / "truck"  # a flashed truck's root: never a run, never deleted by --force

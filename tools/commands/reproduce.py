@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 from tools.cli import check_dir_path
-from tools.commands.train import check_dask_address, parse_overrides
+from tools.commands.train import check_dask_address, is_run, parse_overrides
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -30,6 +30,19 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.set_defaults(func=cmd_reproduce)
 
 
+def _check_reproduce_out(out: Path, setups: tuple) -> None:
+    """A non-empty ``--out`` must be an earlier reproduction (its report.json or a setup's run), which it reuses;
+    anything else is refused: the report and the setups' runs would be written among someone's files."""
+    from onboard.errors import CoophaulError
+
+    if not out.is_dir() or not any(out.iterdir()):
+        return
+    if (out / "report.json").is_file() or any(is_run(out / s.name) for s in setups):
+        return
+    raise CoophaulError(f"--out: {str(out)!r} already exists and is not an empty directory, nor a reproduction "
+                        "(no report.json, no setup's run); choose a new --out")
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from onboard.errors import CoophaulError
     from trainer.reproduce import LEARNED_BASELINES, SETUPS, reproduce
@@ -44,6 +57,7 @@ def cmd_reproduce(args: argparse.Namespace) -> int:
             raise CoophaulError(f"--only {bad[0]}: unknown setup (have: {', '.join(known)})")
         setups = tuple(known[n] for n in args.only)
     check_dir_path(args.out, "--out")
+    _check_reproduce_out(args.out, SETUPS + LEARNED_BASELINES)
     check_dask_address(args.dask)
     overrides = parse_overrides(args.set)
     from trainer.config import load_config
