@@ -54,10 +54,17 @@ def check_bundle(bundle: Path, run_dir: Path, meta: dict, public_key: PublicKeyL
 
 
 def evaluate_run(run_dir: Path, backend: str = "torch", bundle: Path | None = None,
-                 random_starts: int = 8, public_key: PublicKeyLike | None = None) -> dict:
+                 random_starts: int = 8, public_key: PublicKeyLike | None = None,
+                 progress: Callable[[str], None] | None = None) -> dict:
+    say = progress or (lambda _m: None)
+    say(f"loading {run_dir}")
     meta, learner = load_learner(run_dir)
     cfg = learner.cfg
+    say(f"solving the exact optimum of {meta['site']}")
     optimum = solve(TaskConfig(site=cfg.site)).optimal_steps
+    n = len(meta["seeds"]) if backend == "torch" else 1
+    say(f"scoring {n} swarm(s) through {backend} on the test task"
+        + (f" and {random_starts} random starts" if random_starts else ""))
     if backend == "torch":
         res = test_swarms(learner, cfg, random_starts)
         steps, rnd = res.steps, res.random_finish

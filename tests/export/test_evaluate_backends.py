@@ -18,7 +18,7 @@ from tests.export.test_cli import coophaul, one_line_error
 from tools.commands.keys import load_signing_key, new_keypair
 from trainer.config import load_config
 from trainer.env.task import TaskConfig
-from trainer.evaluate import load_learner
+from trainer.evaluate import evaluate_run, load_learner
 from trainer.export import write_bundle
 from trainer.rollout import run_episodes
 from trainer.train import SwarmTrainer
@@ -103,6 +103,15 @@ def test_evaluate_human_output_shows_the_random_starts(run_dir: Path) -> None:
     swarm_lines = proc.stdout.splitlines()[1:]
     assert len(swarm_lines) == len(SEEDS) and all("/4 random starts finished" in line for line in swarm_lines)
     assert "random starts" not in coophaul("evaluate", run_dir, "--random-starts", "0").stdout
+
+
+def test_evaluate_says_what_it_is_doing_on_the_way(run_dir: Path) -> None:
+    """The 8-11 s of an evaluation: its steps are reported (the CLI shows them in a spinner on a terminal)."""
+    said: list[str] = []
+    report = evaluate_run(run_dir, random_starts=2, progress=said.append)
+    assert [m.split()[0] for m in said] == ["loading", "solving", "scoring"], said
+    assert f"scoring {len(SEEDS)} swarm(s) through torch on the test task and 2 random starts" == said[-1]
+    assert report["random_starts"] == 2 and len(report["swarms"]) == len(SEEDS)
 
 
 def test_random_starts_are_the_same_for_every_swarm_swarm_count_and_backend(tmp_path: Path) -> None:

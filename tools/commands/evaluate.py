@@ -41,9 +41,13 @@ def cmd_evaluate(args: argparse.Namespace) -> int:
     from onboard.bundle import load_public_key
 
     key = load_public_key(args.pub) if args.pub is not None else None  # before the slow imports (torch)
+    from rich.console import Console
+
     from trainer.evaluate import evaluate_run
 
-    report = evaluate_run(args.run_dir, args.backend, args.bundle, args.random_starts, key)
+    with Console(stderr=True).status("evaluating...") as status:  # a spinner on a terminal, nothing otherwise
+        report = evaluate_run(args.run_dir, args.backend, args.bundle, args.random_starts, key,
+                              progress=status.update)
     if args.json:
         print(json.dumps(report))
         return 0
