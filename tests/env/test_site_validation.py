@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import copy
+import json
 import os
 import subprocess
 import sys
@@ -263,6 +264,13 @@ def test_shared_start_is_a_site_for_the_environment_not_for_the_world(tmp_path: 
     assert sim.returncode == 2 and len(sim.stderr.splitlines()) == 1, sim.stderr
     assert sim.stderr.startswith(f"coophaul sim: error: {message}")
     assert [p.name for p in tmp_path.iterdir()] == ["shared.yaml"]
+    validate = _site_cli("validate", str(path), cwd=tmp_path)  # valid, and says what the world will refuse
+    assert validate.returncode == 0 and ": ok (" in validate.stdout, validate.stderr
+    assert validate.stderr.startswith("coophaul site: note: valid for training, but the simulated world and real "
+                                      "trucks cannot run it: ") and message in validate.stderr
+    as_json = json.loads(_site_cli("validate", str(path), "--json", cwd=tmp_path).stdout)
+    assert message in as_json["physical_world_refuses"]
+    assert json.loads(_site_cli("validate", "default", "--json", cwd=tmp_path).stdout)["physical_world_refuses"] is None
 
 
 def test_cli_optimal_out_of_reach_names_the_max_states_asked_for(tmp_path: Path) -> None:

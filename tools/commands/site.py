@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 
 from onboard.errors import CoophaulError
@@ -53,6 +54,17 @@ def register(sub: argparse._SubParsersAction) -> None:
     b.set_defaults(func=cmd_baselines)
 
 
+def _world_refuses(site: object) -> str | None:
+    """Why the physical world (firmware_sim, coophaul sim) cannot run ``site`` though training can, or None."""
+    from onboard.drive_profile import DriveProfile
+
+    try:
+        DriveProfile(site).check_starts()  # type: ignore[arg-type]
+    except CoophaulError as exc:
+        return str(exc)
+    return None
+
+
 def _summary(site_arg: str) -> dict:
     s = load_site(site_arg)
     g = s.graph
@@ -67,6 +79,7 @@ def _summary(site_arg: str) -> dict:
         "trucks": s.n_trucks,
         "actions": 1 + g.max_degree,
         "task": s.task.__dict__,
+        "physical_world_refuses": _world_refuses(s),
     }
 
 
@@ -80,6 +93,9 @@ def cmd_validate(args: argparse.Namespace) -> int:
             f"{info['single_lane_edges']} single-lane, {info['cells']} cells, {info['trucks']} trucks), "
             f"sha256 {info['sha256']}"
         )
+    if info["physical_world_refuses"] and not args.json:
+        print(f"coophaul site: note: valid for training, but the simulated world and real trucks cannot run it: "
+              f"{info['physical_world_refuses']}", file=sys.stderr)
     return 0
 
 
