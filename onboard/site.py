@@ -18,6 +18,7 @@ import hashlib
 import json
 import math
 from collections import deque
+from collections.abc import Iterable
 from dataclasses import dataclass, field
 from functools import cached_property
 from itertools import pairwise
@@ -289,13 +290,18 @@ def _require(data: dict[str, Any], key: str, where: str) -> Any:
     return data[key]
 
 
+def _no_unknown(data: dict[Any, Any], allowed: Iterable[str], where: str, hint: str = "") -> None:
+    """Refuse a field of ``data`` that is not in ``allowed``, naming the first (``where`` prefixes it)."""
+    unknown = set(map(str, data)) - set(allowed)
+    if unknown:
+        raise SiteError(f"{where}{sorted(unknown)[0]}: unknown field{hint}")
+
+
 def parse_site(data: Any, source: str = "<memory>") -> Site:
     """Validate plain data (as loaded from YAML) into a :class:`Site`."""
     if not isinstance(data, dict):
         raise SiteError("site: must be a mapping")
-    unknown = set(map(str, data)) - set(SITE_FIELDS)
-    if unknown:
-        raise SiteError(f"{sorted(unknown)[0]}: unknown field (a site has {', '.join(SITE_FIELDS)})")
+    _no_unknown(data, SITE_FIELDS, "", f" (a site has {', '.join(SITE_FIELDS)})")
     name = _require(data, "name", "")
     if not isinstance(name, str) or not name:
         raise SiteError("name: must be a non-empty string")
@@ -321,9 +327,7 @@ def _parse_nodes(raw: Any) -> tuple[Node, ...]:
         where = f"nodes.{nid}"
         if not isinstance(spec, dict):
             raise SiteError(f"{where}: must be a mapping with xy and role")
-        unknown = set(spec) - {"xy", "role", "capacity"}
-        if unknown:
-            raise SiteError(f"{where}.{sorted(unknown)[0]}: unknown field")
+        _no_unknown(spec, ("xy", "role", "capacity"), f"{where}.")
         xy = _require(spec, "xy", f"{where}.")
         if (
             not isinstance(xy, (list, tuple))
@@ -351,9 +355,7 @@ def _parse_edges(raw: Any, ids: set[str]) -> tuple[Edge, ...]:
         where = f"edges[{i}]"
         if not isinstance(spec, dict):
             raise SiteError(f"{where}: must be a mapping with from, to, length")
-        unknown = set(spec) - {"from", "to", "length", "lanes"}
-        if unknown:
-            raise SiteError(f"{where}.{sorted(unknown)[0]}: unknown field")
+        _no_unknown(spec, ("from", "to", "length", "lanes"), f"{where}.")
         ends = []
         for key in ("from", "to"):
             nid = str(_require(spec, key, f"{where}."))
@@ -377,9 +379,7 @@ def _parse_edges(raw: Any, ids: set[str]) -> tuple[Edge, ...]:
 def _parse_task(raw: Any) -> Task:
     if not isinstance(raw, dict):
         raise SiteError("task: must be a mapping")
-    unknown = set(raw) - set(TASK_DEFAULTS)
-    if unknown:
-        raise SiteError(f"task.{sorted(unknown)[0]}: unknown field")
+    _no_unknown(raw, TASK_DEFAULTS, "task.")
     values = {k: _int(raw.get(k, d), f"task.{k}", 1) for k, d in TASK_DEFAULTS.items()}
     return Task(**values)
 
@@ -392,9 +392,7 @@ def _parse_trucks(raw: Any, ids: set[str]) -> tuple[str, ...]:
         where = f"trucks[{i}]"
         if not isinstance(spec, dict):
             raise SiteError(f"{where}: must be a mapping with id and start")
-        unknown = set(map(str, spec)) - {"id", "start"}
-        if unknown:
-            raise SiteError(f"{where}.{sorted(unknown)[0]}: unknown field")
+        _no_unknown(spec, ("id", "start"), f"{where}.")
         tid = _int(_require(spec, "id", f"{where}."), f"{where}.id", 0)
         if tid in starts:
             raise SiteError(f"{where}.id: duplicate truck id {tid}")
