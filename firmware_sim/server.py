@@ -36,7 +36,7 @@ from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
 from onboard.links.base import Link, Role
 from onboard.messages import FirmwareStatus, PositionFix, period_s
-from onboard.runtime_config import check_max_seconds
+from onboard.runtime_config import check_max_seconds, check_port_offset
 from onboard.site import load_site
 
 RECV_BUDGET = 200
@@ -249,8 +249,6 @@ def main(argv: Sequence[str] | None = None) -> int:
                                 f"got {args.status_every:g}")
         check_max_seconds(args.max_seconds)
         if args.link == "mavlink":
-            from onboard.runtime_config import check_port_offset
-
             check_port_offset(args.port_offset)
         profile = DriveProfile(site, speedup=args.speedup)
         channels = [c for c in args.can_channels.split(",") if c]

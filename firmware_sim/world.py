@@ -31,11 +31,11 @@ SEPARATION_HYSTERESIS_M = 0.05
 MAX_SUBSTEP_S = 0.005
 
 
-
 def floor_mm(d: float) -> float:
     """A distance for reports, rounded down to the millimetre: one under a limit never reads as the limit
     (0.5996 m is a violation of 0.6 m and reads 0.599, not 0.6)."""
     return math.floor(d * 1000.0) / 1000.0 if math.isfinite(d) else d
+
 
 @dataclass
 class TruckTruth:

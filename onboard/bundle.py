@@ -695,10 +695,10 @@ def _check_rollback(root: Path, prev: str, cur: str | None) -> None:
     why = f"{root}: cannot roll back to bundle {prev}"
     kept = f"; current ({cur}) left as it is" if cur else ""
     try:
-        if not (root / PUB_NAME).is_file():
-            verify_files(path, read_manifest(path))
-            return
         m = read_manifest(path)
+        if not (root / PUB_NAME).is_file():
+            verify_files(path, m)
+            return
         site_sha256 = read_manifest(root / "bundles" / cur)["site_sha256"] if cur else m["site_sha256"]
         truck = flashed_truck(root)
         verify_bundle(path, root / PUB_NAME, int(next(iter(m["models"]))) if truck is None else truck, site_sha256)

@@ -16,6 +16,7 @@ from typing import Any
 from onboard.errors import CoophaulError
 from onboard.messages import MONITOR_ESTOP_SOURCE
 from onboard.runtime_config import LINK_NAMES, check_link_options, check_max_seconds
+from tools.cli import check_dir_path
 
 ROS_MISSING = ("the ROS 2 monitor needs rclpy and the message packages: pip install -e '.[ros]' "
                "(ROS 2 Jazzy wheels, Python 3.11)")
@@ -31,8 +32,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "and /diagnostics (diagnostic_msgs/DiagnosticArray), frames map and truck_<id>/base_link. It sends "
         "nothing to the trucks, unless --estop lets /fleet/estop stop them. ROS 2 stays on 127.0.0.1 (a Fast DDS "
         "profile, tools/monitor/fastdds_loopback.xml; nodes started with ROS_AUTOMATIC_DISCOVERY_RANGE=LOCALHOST "
-        "find it) unless the environment chose a discovery range or profile itself. Runs until SIGINT/SIGTERM "
-        "or --max-seconds; prints a summary.",
+        "find it) unless the environment chose its own profile or another discovery range than LOCALHOST. Runs "
+        "until SIGINT/SIGTERM or --max-seconds; prints a summary.",
     )
     p.add_argument("--link", choices=LINK_NAMES, default="can",
                    help="can: one more node on the trucks' CAN bus; mavlink: the ground-station port "
@@ -80,11 +81,8 @@ def check_record(path: Path | None, overwrite: bool, option: str = "--record") -
             raise CoophaulError(f"{option}: {str(path)!r} exists and is not a regular file")
         if not overwrite:
             raise CoophaulError(f"{option}: {str(path)!r} exists (pass --overwrite to replace that recording)")
-    for parent in path.absolute().parents:
-        if parent.exists():
-            if not parent.is_dir():
-                raise CoophaulError(f"{option}: {str(parent)!r} is not a directory, got {str(path)!r}")
-            break
+    else:
+        check_dir_path(path, option)  # the first part of it that exists must be a directory
     return path
 
 
