@@ -7,12 +7,12 @@ STAMP := $(VENV)/.coophaul-installed
 # what a truck gets: the runtime alone (its extra, no torch), reinstalled when a packaged file changes
 ONBOARD_VENV ?= .venv-onboard
 ONBOARD_STAMP := $(ONBOARD_VENV)/.coophaul-installed
-ONBOARD_FILES := pyproject.toml $(shell find onboard tools trainer firmware_sim -type f \( -name '*.py' -o -name '*.yaml' \
+ONBOARD_FILES := pyproject.toml setup.py $(shell find onboard tools trainer firmware_sim -type f \( -name '*.py' -o -name '*.yaml' \
 	-o -name '*.dbc' -o -name '*.xml' \))
 OUT ?= out
 # ROS 2 stays on 127.0.0.1: the CLI and the tests select tools/monitor/fastdds_loopback.xml (tools/monitor/ros_env.py)
 
-.PHONY: demo test setup lint bench
+.PHONY: demo test setup lint bench bench-onboard
 
 $(STAMP): pyproject.toml tools/setup.sh
 	bash tools/setup.sh $(VENV)
@@ -54,3 +54,7 @@ test: $(STAMP) $(ONBOARD_STAMP) lint
 
 bench: $(STAMP)
 	$(BIN)/coophaul bench env
+
+# the truck runtime's budgets in a truck's install (decision path compiled), this checkout's code as the baseline
+bench-onboard: $(STAMP) $(ONBOARD_STAMP)
+	$(BIN)/coophaul bench onboard --json --onboard-python $(abspath $(ONBOARD_VENV))/bin/python

@@ -3,7 +3,7 @@
 The SIL (:mod:`firmware_sim.sil`) runs every truck as its own process, talking over real links in
 real time; what it finds cannot be replayed. Here the same pieces — the world (:class:`World`),
 each truck's firmware (:class:`TruckFirmware`: arming, watchdog, noisy odometry and fixes,
-outliers) and each truck's :class:`~onboard.runtime.TruckRuntime` with its own actor — step together
+outliers) and each truck's :class:`~onboard.truck_runtime.TruckRuntime` with its own actor — step together
 at the control rate, without links: what a truck or its firmware sends reaches its addressees at
 the next tick (one control period of latency, a quiet bus). The same seed gives the same run, bit
 for bit, so a failure found here is replayed here; a run of seeds measures how often the runtime's
@@ -30,8 +30,9 @@ from onboard.arrival import in_send_order
 from onboard.bundle import PublicKeyLike
 from onboard.drive_profile import DriveProfile
 from onboard.messages import FirmwareStatus, Message, PositionFix, period_s
-from onboard.runtime import Actor, TruckRuntime, verified_actor
+from onboard.runtime import verified_actor
 from onboard.site import Site
+from onboard.truck_runtime import Actor, TruckRuntime
 
 CONTROL_DT_S = 0.02  # the runtime's and the firmware's 50 Hz
 T0_S = 100.0  # the simulated clock's start (any monotonic base)

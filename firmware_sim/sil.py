@@ -106,6 +106,10 @@ class SilConfig:
     """With ``ros_monitor``: the MCAP file it records into."""
     ros_estop: bool = False
     """With ``ros_monitor``: it also takes e-stops from ``/fleet/estop`` (``coophaul monitor --estop``)."""
+    runtime_python: str | None = None
+    """The interpreter the truck runtimes run in; None, this one (this checkout's code). The python of a truck's
+    install (``tools/setup.sh --onboard``) runs what a truck runs: that install's own copy of ``onboard``, its
+    decision path compiled, started outside this checkout with no PYTHONPATH of ours."""
 
 
 def _reap(proc: subprocess.Popen[bytes]) -> None:
@@ -159,6 +163,23 @@ def _env() -> dict[str, str]:
     return env
 
 
+def installed_python(python: str, option: str = "--runtime-python") -> str:
+    """``python`` as an absolute path, once it has been seen to import its own installed onboard runtime (run
+    outside this checkout, with no PYTHONPATH); else a one-line :class:`SilError` naming ``option``."""
+    found = shutil.which(python) if os.sep not in python else python
+    path = str(Path(found).absolute()) if found else python
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    try:
+        done = subprocess.run([path, "-c", "import onboard.runtime"], capture_output=True, text=True, env=env,
+                              cwd=tempfile.gettempdir(), timeout=120, check=False)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        raise SilError(f"{option}: cannot run {python!r} ({getattr(exc, 'strerror', None) or exc})") from None
+    if done.returncode != 0:
+        raise SilError(f"{option}: {python!r} has no onboard runtime installed (tools/setup.sh --onboard VENV "
+                       "makes a truck's install)")
+    return path
+
+
 def _compact_stats(stats: dict[str, Any]) -> dict[str, Any]:
     """Link stats without the zero reject counters."""
     out = dict(stats)
@@ -195,6 +216,8 @@ class Sil:
                 raise SilError(f"--keep: not a directory, got {str(config.workdir)!r}")
             if any(config.workdir.iterdir()):
                 raise SilError(f"--keep: {str(config.workdir)!r} is not empty; name a new or empty directory")
+        if config.runtime_python is not None:
+            config = self.config = dataclasses.replace(config, runtime_python=installed_python(config.runtime_python))
         self.n = n
         self._own_dir = config.workdir is None
         self.dir = Path(tempfile.mkdtemp(prefix="coophaul-sil-")) if config.workdir is None else config.workdir
@@ -277,10 +300,10 @@ class Sil:
         self.world = self._spawn(world_args, "world", pipe_stdout=True)
         self._thread(self._read_world, "sil-world")
         for i in range(n):
-            args = [sys.executable, "-m", "onboard.runtime", "--root", str(self.dir / f"truck_{i}"), "--truck", str(i),
-                    "--pub", str(pub), "--summary", str(self.summary_path(i)), "--exit-with-parent", *common,
-                    *runtime_args[i]]
-            self.runtimes.append(self._spawn(args, f"truck_{i}"))
+            args = [cfg.runtime_python or sys.executable, "-m", "onboard.runtime", "--root",
+                    str(self.dir / f"truck_{i}"), "--truck", str(i), "--pub", str(pub), "--summary",
+                    str(self.summary_path(i)), "--exit-with-parent", *common, *runtime_args[i]]
+            self.runtimes.append(self._spawn(args, f"truck_{i}", installed=cfg.runtime_python is not None))
         if cfg.monitor:
             self.monitor = self._open_monitor(monitor_channel)
             self._thread(self._run_monitor, "sil-monitor")
@@ -316,10 +339,17 @@ class Sil:
         self._logs.append(f)
         return f
 
-    def _spawn(self, args: list[str], name: str, pipe_stdout: bool = False) -> subprocess.Popen[bytes]:
+    def _spawn(self, args: list[str], name: str, pipe_stdout: bool = False,
+               installed: bool = False) -> subprocess.Popen[bytes]:
+        """A process of this checkout's code, or, ``installed``, of the interpreter's own install (outside the
+        checkout, whose directory ``python -m`` would otherwise put first on the path)."""
         log = self._log(name)
-        return subprocess.Popen(args, stdout=subprocess.PIPE if pipe_stdout else log, stderr=log, env=_env(),
-                                cwd=REPO, stdin=subprocess.DEVNULL)
+        env, cwd = _env(), REPO
+        if installed:
+            env.pop("PYTHONPATH")
+            cwd = self.dir
+        return subprocess.Popen(args, stdout=subprocess.PIPE if pipe_stdout else log, stderr=log, env=env,
+                                cwd=cwd, stdin=subprocess.DEVNULL)
 
     def _thread(self, target: Callable[[], None], name: str) -> None:
         t = threading.Thread(target=target, name=name, daemon=True)
@@ -566,7 +596,8 @@ class Sil:
             "bundle_id": self.bundle_id,
             "signature": self.signature,
             "ros_monitor": self.ros_summary if self.config.ros_monitor else None,
-            "runtimes": [{"truck": i, "decisions": s.get("decisions"), "delivered": s.get("delivered"),
+            "runtimes": [{"truck": i, "decision_path": s.get("decision_path"), "decisions": s.get("decisions"),
+                          "delivered": s.get("delivered"),
                           "jitter_ms": s.get("jitter_ms"), "decision_us": s.get("decision_us"),
                           "rss_mb": s.get("rss_mb"), "peak_rss_mb": s.get("peak_rss_mb"),
                           "rss_parts_mb": s.get("rss_parts_mb"), "startup_vetoes": s.get("startup_vetoes"),

@@ -31,7 +31,7 @@ Nothing reads a clock: every method takes ``now`` (seconds, any monotonic base).
 from __future__ import annotations
 
 import math
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -42,6 +42,7 @@ from onboard.filterpy_lazy import defer_filterpy_extras
 defer_filterpy_extras()  # before filterpy: keeps scipy.stats and scipy.ndimage (~43 MB) out of the runtime
 
 from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter  # noqa: E402
+from mypy_extensions import mypyc_attr  # noqa: E402
 
 from onboard.messages import FirmwareStatus, PositionFix, TruckState, stale_after_s  # noqa: E402
 
@@ -139,6 +140,7 @@ def _floats_property(name: str, shape: tuple[int, int]) -> property:
     return property(get, put, doc=f"filterpy's ``{name}``, {shape[0]}x{shape[1]} (read-only: assign a new one)")
 
 
+@mypyc_attr(native_class=False)  # compiled (setup.py), these stay Python classes, as filterpy's are
 class _FloatState:
     """filterpy's ``x`` and ``P`` and their ``_prior``/``_post`` records, held as tuples of Python floats.
 
@@ -174,6 +176,7 @@ class _FloatState:
         d["_a_x"] = d["_a_P"] = d["_a_x_" + record] = d["_a_P_" + record] = None
 
 
+@mypyc_attr(native_class=False)
 class _DeferredDiagnostics:
     """filterpy's record of the last update (``y``, ``S``, ``SI``, ``K``), built as arrays only when read.
 
@@ -203,6 +206,7 @@ class _DeferredDiagnostics:
     K = property(lambda self: self._diag("_K"), lambda self, v: self._set_diag("_K", v))
 
 
+@mypyc_attr(native_class=False)
 class _UnicycleEKF(_FloatState, _DeferredDiagnostics, ExtendedKalmanFilter):
     """filterpy's EKF, its predict and update written out for this model and this sensor.
 
@@ -517,6 +521,7 @@ class PeerEstimate:
     state: TruckState  # its last message (cell, action, load: what it said, not predicted)
 
 
+@mypyc_attr(native_class=False)
 class _ConstantVelocityKF(_FloatState, _DeferredDiagnostics, KalmanFilter):
     """filterpy's KalmanFilter over a peer's ``[x, y, vx, vy]`` (constant velocity, white acceleration),
     its broadcast observed whole (``H = I4``, ``R = diag(r_pos, r_pos, r_vel, r_vel)``), with predict and
@@ -570,7 +575,7 @@ class _ConstantVelocityKF(_FloatState, _DeferredDiagnostics, KalmanFilter):
         return m2
 
 
-def _cv_diagnostics(gains: list[tuple[float, ...]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+def _cv_diagnostics(gains: Sequence[tuple[float, ...]]) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """``y``, ``S``, ``SI``, ``K`` of a :class:`_ConstantVelocityKF` update from its two axes' numbers."""
     y, S, SI, K = np.zeros((4, 1)), np.zeros((4, 4)), np.zeros((4, 4)), np.zeros((4, 4))
     for (i, j), (yp, yv, sa, b, sc, inv, k00, k01, k10, k11) in zip(((0, 2), (1, 3)), gains, strict=True):

@@ -46,7 +46,7 @@ def _standin(name: str, real: str, path: str) -> types.ModuleType:
         setattr(mod, attr, value)
         return value
 
-    mod.__getattr__ = __getattr__  # type: ignore[attr-defined]
+    mod.__getattr__ = __getattr__  # type: ignore[attr-defined, method-assign]
     return mod
 
 

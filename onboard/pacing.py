@@ -6,19 +6,32 @@ milliseconds in the host's busy moments (BENCHMARKS.md, "Loop jitter"). :func:`s
 until ``spin_s`` before the deadline and polls the clock for the rest, yielding the CPU (and the GIL,
 so the links' reader threads still take their frames) on every poll: the wake-up latency falls inside
 the polled margin. The price is the margin's share of a core: 1 ms of each 20 ms period is 5 %.
+
+What the tick will need can be brought back into the caches in that margin (``on_wake``: the runtime runs
+its actor once, :meth:`onboard.policy.OnnxActor.warm`), so that a decision after 20 ms asleep costs what
+one taken right after another does, not several times it.
 """
 
 from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
+
+WAKE_LEAD_S = 0.3e-3  # ``on_wake`` runs this long before the deadline: about what a cold actor run costs here
 
 
-def sleep_until(deadline: float, spin_s: float = 0.0) -> None:
+def sleep_until(deadline: float, spin_s: float = 0.0, on_wake: Callable[[], object] | None = None) -> None:
     """Return at ``deadline`` (``time.monotonic`` seconds), or at once if it has passed: asleep until
-    ``spin_s`` before it, then polling the clock with :func:`os.sched_yield` between reads."""
+    ``spin_s`` before it, then polling the clock with :func:`os.sched_yield` between reads; ``on_wake()``
+    is called once in that margin, :data:`WAKE_LEAD_S` before the deadline (only after a sleep: a late
+    tick has no time for it)."""
     wait = deadline - time.monotonic()
     if wait > spin_s:
         time.sleep(wait - spin_s)
+        if on_wake is not None:
+            while time.monotonic() < deadline - WAKE_LEAD_S:
+                os.sched_yield()
+            on_wake()
     while time.monotonic() < deadline:
         os.sched_yield()

@@ -46,6 +46,8 @@ class RuntimeConfig:
     control_hz: float = 50.0
     """Control loop rate."""
     spin_ms: float = 1.0
+    warm_actor: bool = True
+    """Run the actor once, to no effect, at the start of each tick's polled margin (``--no-warm-actor``: not)."""
     """The last part of each control period spent polling the clock instead of asleep
     (:func:`onboard.pacing.sleep_until`): ticks wake on time, for this share of a core; 0 sleeps only."""
     solo: bool = False
@@ -93,6 +95,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--spin-ms", type=float, default=1.0, metavar="MS",
                    help="the end of each control period spent polling the clock instead of asleep, so ticks wake "
                         "on time (default 1, about 5%% of a core at 50 Hz; 0 sleeps only)")
+    p.add_argument("--no-warm-actor", dest="warm_actor", action="store_false",
+                   help="do not run the actor once, to no effect, at the start of each --spin-ms margin (by default "
+                   "it does, so that a decision finds its code and weights in the caches: about 1%% of a core)")
     p.add_argument("--solo", action="store_true", help="expect no peers (bring-up of a single truck)")
     p.add_argument("--summary", type=Path, metavar="FILE",
                    help="write a JSON summary (decisions, vetoes, loop jitter, memory) every second and at exit")
@@ -174,6 +179,7 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
         speedup=args.speedup,
         control_hz=args.control_hz,
         spin_ms=args.spin_ms,
+        warm_actor=args.warm_actor,
         solo=args.solo,
         summary=args.summary,
         max_seconds=args.max_seconds,

@@ -11,6 +11,7 @@ import math
 import sys
 from collections import deque
 from collections.abc import Iterable
+from importlib.machinery import EXTENSION_SUFFIXES
 
 import numpy as np
 
@@ -22,6 +23,15 @@ def forbidden_modules_loaded(modules: Iterable[str] | None = None) -> list[str]:
     """Top-level packages of :data:`FORBIDDEN_PACKAGES` present in ``sys.modules``."""
     names = sys.modules if modules is None else modules
     return sorted({m.split(".")[0] for m in names if m.split(".")[0] in FORBIDDEN_PACKAGES})
+
+
+def decision_path() -> str:
+    """``"compiled"`` where this install's decision path is mypyc's extension modules (``setup.py``,
+    ``COOPHAUL_COMPILE=1``: a truck's install), else ``"interpreted"``."""
+    import onboard.truck_runtime
+
+    name = onboard.truck_runtime.__file__ or ""
+    return "compiled" if name.endswith(tuple(EXTENSION_SUFFIXES)) else "interpreted"
 
 
 def settle_heap() -> None:

@@ -187,21 +187,21 @@ class CellGraph:
             adj[c1].append(c2)
             adj[c2].append(c1)
             single[c1, c2] = single[c2, c1] = s
-        far_end = {}  # (node cell, first cell on an edge) -> node at the edge's other end
-        for chain in edge_cells:
-            far_end[(chain[0], chain[1])] = chain[-1]
-            far_end[(chain[-1], chain[-2])] = chain[0]
+        far_end: dict[tuple[int, int], int] = {}  # (node cell, first cell on an edge) -> node at its other end
+        for ends in edge_cells:
+            far_end[(ends[0], ends[1])] = ends[-1]
+            far_end[(ends[-1], ends[-2])] = ends[0]
         for c in range(c_total):
             if c < n:
-                adj[c].sort(key=lambda nb, c=c: far_end[(c, nb)])
+                adj[c].sort(key=lambda nb, c=c: far_end[(c, nb)])  # type: ignore[misc]  # (c bound per node)
             else:  # interior: towards ``from`` first
-                chain = edge_cells[cell_edge[c]]
-                pos = chain.index(c)
-                adj[c] = [chain[pos - 1], chain[pos + 1]]
-        degree = max(len(a) for a in adj)
+                cells = edge_cells[cell_edge[c]]
+                pos = cells.index(c)
+                adj[c] = [cells[pos - 1], cells[pos + 1]]
+        degree = max(len(nbs) for nbs in adj)
         nbr = np.full((c_total, degree), -1, dtype=np.int32)
-        for c, a in enumerate(adj):
-            nbr[c, : len(a)] = a
+        for c, nbs in enumerate(adj):
+            nbr[c, : len(nbs)] = nbs
         roles = [nd.role for nd in site.nodes] + ["interior"] * (c_total - n)
         return cls(
             n_nodes=n,

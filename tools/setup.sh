@@ -2,7 +2,9 @@
 # Set up a virtual environment with everything coophaul needs (idempotent).
 #   tools/setup.sh [VENV_DIR]                 default: .venv
 #   tools/setup.sh --onboard [VENV_DIR]       default: .venv-onboard: what a truck gets, the runtime alone
-#                                             (pip install ".[onboard]", not editable, no torch)
+#                                             (pip install ".[onboard]", not editable, no torch), its decision
+#                                             path compiled by mypyc (needs a C compiler and the Python headers;
+#                                             COOPHAUL_COMPILE=0 installs it pure Python: setup.py)
 # torch is pinned to 2.13.0 (the CPU build); installing it first keeps pip from
 # resolving a newer, multi-GB CUDA build for any package that asks for torch.
 # A new venv is made with $PYTHON if set, else python3.11 where there is one (the ROS 2 wheels are cp311
@@ -23,9 +25,16 @@ if [ "${1:-}" = "--onboard" ]; then
   # file since deleted from the tree, and a build/ of the user's own is left alone
   src="$(mktemp -d)"
   trap 'rm -rf "$src"' EXIT
-  cp -r pyproject.toml README.md onboard tools trainer firmware_sim "$src"/
-  "$venv/bin/python" -m pip install --quiet "$src[onboard]"  # a local directory is reinstalled every time
-  echo "coophaul: onboard-only environment ready in $venv"
+  cp -r pyproject.toml setup.py README.md onboard tools trainer firmware_sim "$src"/
+  compile="${COOPHAUL_COMPILE:-1}"
+  if ! COOPHAUL_COMPILE="$compile" "$venv/bin/python" -m pip install --quiet "$src[onboard]"; then  # (reinstalled
+    # every time: a local directory)
+    [ "$compile" = 1 ] && echo "coophaul: the onboard install failed; COOPHAUL_COMPILE=0 $0 --onboard $venv" \
+      "installs the runtime without compiling it (no C compiler needed)" >&2
+    exit 1
+  fi
+  if [ "$compile" = 1 ]; then how="its decision path compiled (mypyc)"; else how="pure Python"; fi
+  echo "coophaul: onboard-only environment ready in $venv, $how"
   exit 0
 fi
 venv="${1:-.venv}"

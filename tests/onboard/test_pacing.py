@@ -76,3 +76,55 @@ def test_spin_defaults_to_a_millisecond_and_zero_sleeps_only() -> None:
 def test_a_spin_outside_one_control_period_is_refused_in_one_line(bad: str) -> None:
     with pytest.raises(CoophaulError, match=r"--spin-ms: must be in 0\.\.20 \(one control period\)"):
         _config("--spin-ms", bad)
+
+
+def test_on_wake_runs_once_in_the_polled_margin_just_before_the_deadline() -> None:
+    """The runtime warms its actor there (``--no-warm-actor`` turns it off): once per sleep, WAKE_LEAD_S before
+    the deadline, never before the sleep's end; and not at all when there was no time to sleep."""
+    from onboard.pacing import WAKE_LEAD_S
+
+    calls: list[float] = []
+    deadline = time.monotonic() + 0.03
+    sleep_until(deadline, 0.005, lambda: calls.append(time.monotonic()))
+    assert len(calls) == 1 and deadline - WAKE_LEAD_S <= calls[0] < deadline + 0.005
+    assert time.monotonic() >= deadline
+    late: list[float] = []
+    sleep_until(time.monotonic() + 0.001, 0.005, lambda: late.append(time.monotonic()))  # inside the margin already
+    sleep_until(time.monotonic() - 1.0, 0.005, lambda: late.append(time.monotonic()))  # past
+    assert late == []
+    assert _config().warm_actor and not _config("--no-warm-actor").warm_actor
+
+
+def test_the_runtime_warms_its_actor_only_while_it_may_decide() -> None:
+    from onboard.messages import FirmwareStatus, PositionFix
+    from onboard.site import load_site
+    from onboard.truck_runtime import TruckRuntime
+
+    class Counting:
+        def __init__(self) -> None:
+            self.warmed = 0
+
+        def act(self, obs: object) -> int:
+            return 0
+
+        def warm(self) -> None:
+            self.warmed += 1
+
+    site = load_site("default")
+    actor = Counting()
+    core = TruckRuntime(site, 0, actor, expected_peers=[])
+    core.warm()
+    assert actor.warmed == 0  # not operating yet: no decision can come
+    x, y = (float(v) * site.scale_m for v in site.graph.cell_xy[site.node_index[site.starts[0]]])
+    for k in range(60):
+        t = 0.02 * k
+        core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
+        core.on_message(PositionFix(0, x, y, 0.02), t)
+        core.tick(t)
+    assert core.operating
+    core.warm()
+    assert actor.warmed == 1
+    core.task_done = True
+    core.warm()
+    assert actor.warmed == 1  # the task is over: no decision comes
+    TruckRuntime(site, 0, object(), expected_peers=[]).warm()  # type: ignore[arg-type]  # an actor without warm

@@ -8,9 +8,9 @@ import pytest
 from onboard.actions import WAIT
 from onboard.drive_profile import DriveProfile
 from onboard.messages import FirmwareStatus, PositionFix
-from onboard.runtime import TruckRuntime
 from onboard.site import load_site
 from onboard.standstill import STANDSTILL_DECISIONS, StandstillBreaker
+from onboard.truck_runtime import TruckRuntime
 
 PROBS = np.array([0.9, 0.06, 0.04, 0.0], dtype=np.float32)  # argmax: wait
 

@@ -24,9 +24,9 @@ from onboard.links.base import Link, Role
 from onboard.links.can_link import CanLink
 from onboard.messages import DriveCommand, FirmwareStatus, PositionFix, TruckState
 from onboard.policy import OnnxActor
-from onboard.runtime import TruckRuntime
 from onboard.site import load_site
 from onboard.task_belief import TaskBelief
+from onboard.truck_runtime import TruckRuntime
 from trainer.env.vector import VectorEnv
 
 SITE = load_site("default")
@@ -117,7 +117,7 @@ def test_a_service_ends_with_nothing_done_when_a_decision_finds_the_truck_no_lon
 def test_a_truck_in_service_a_little_beyond_the_start_radius_is_still_served() -> None:
     """A service starts within 0.3 units of the node and goes on within 0.4 (the world's service radius):
     estimate noise at the edge does not abort it."""
-    from onboard.runtime import AT_NODE_UNITS, STILL_AT_NODE_UNITS
+    from onboard.truck_runtime import AT_NODE_UNITS, STILL_AT_NODE_UNITS
 
     ex = NODE["L"]
     core = TruckRuntime(SITE, 0, _Always(WAIT), DriveProfile(SITE), expected_peers=())
@@ -390,7 +390,7 @@ def test_a_truck_off_the_map_drives_slowly_back_onto_the_road() -> None:
     nearest the road, each tick, judged by the safety layer, until it is well back on the road (half a map
     unit from the line, not just over the map's edge), and then decides again where it is."""
     from onboard.control import BicycleState, simulate_step
-    from onboard.runtime import RETURN_UNTIL_UNITS
+    from onboard.truck_runtime import RETURN_UNTIL_UNITS
 
     d = NODE["D"]
     core = TruckRuntime(SITE, 0, _Always(WAIT), DriveProfile(SITE), expected_peers=())
@@ -431,7 +431,7 @@ def test_a_truck_waiting_to_be_served_off_the_service_node_drives_onto_it_and_is
     for the one-truck cell, waited behind it for good. A move may end 0.4 units off the line, and a move
     re-decided on the way out leaves the truck wherever it stopped. Now it drives onto the centre, and dumps."""
     from onboard.control import BicycleState, simulate_step
-    from onboard.runtime import AT_NODE_UNITS
+    from onboard.truck_runtime import AT_NODE_UNITS
 
     d = NODE["D"]
     core = TruckRuntime(SITE, 0, _Always(WAIT), DriveProfile(SITE), expected_peers=())

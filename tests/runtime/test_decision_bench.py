@@ -24,6 +24,9 @@ def test_the_latency_bench_reports_back_to_back_and_paced_decisions(greedy_bundl
     assert r["reference"]["p50"] > 0
     paced = r["paced"]
     assert paced["n"] == 10 and paced["idle_ticks"] == 2 and 0 < paced["p50"] <= paced["max"]
+    without = paced["without_warm_actor"]  # the same decisions, every other one, with the actor left cold
+    assert 0 < without["p50"] <= without["p99"] <= without["max"]
+    assert r["decision_path"] == "interpreted"  # this checkout's code (a truck's install: test_isolation.py)
     assert set(paced["actor_after_busy_gap_p50_us"]) == {"0.1ms", "1ms", "20ms"}
     assert all(v > 0 for v in paced["actor_after_busy_gap_p50_us"].values())
     assert r["trainer_side_modules_loaded"] == []
@@ -66,6 +69,11 @@ def test_the_latency_bench_refuses_a_missing_model_in_one_line(tmp_path: Path) -
     (["env", "--fuzz"], "--fuzz: only for bench onboard, not env (it would be ignored)"),
     (["train", "--decisions", "500"], "--decisions: only for bench onboard, not train (it would be ignored)"),
     (["env", "--link", "can"], "--link: only for bench onboard and sim, not env (it would be ignored)"),
+    (["sim", "--onboard-python", "py"], "--onboard-python: only for bench onboard, not sim (it would be ignored)"),
+    (["onboard", "--rounds", "2"], "--rounds: only with --onboard-python (it would be ignored)"),
+    (["onboard", "--rounds", "0", "--onboard-python", "py"], "--rounds: must be >= 1, got 0"),
+    (["onboard", "--onboard-python", "/nonexistent/python"],
+     "--onboard-python: cannot run '/nonexistent/python' (No such file or directory)"),
 ])
 def test_bench_refuses_bad_options_before_starting(tmp_path: Path, args: list[str], message: str) -> None:
     proc = subprocess.run([sys.executable, "-m", "tools", "bench", *args], cwd=tmp_path, capture_output=True,

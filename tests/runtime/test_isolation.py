@@ -125,7 +125,9 @@ def test_the_runtime_runs_in_an_onboard_only_install(root: Path, tmp_path: Path,
                            str(greedy_bundle[2]), "--link", "can", "--can-interface", "virtual", "--max-seconds", "1.5",
                            "--summary", str(summary)], capture_output=True, text=True, env=env, cwd="/", timeout=60)
     assert proc.returncode == 0, proc.stderr
-    assert json.loads(summary.read_text())["ticks"] > 20
+    ran = json.loads(summary.read_text())
+    assert ran["ticks"] > 20
+    assert ran["decision_path"] == ("interpreted" if os.environ.get("COOPHAUL_COMPILE") == "0" else "compiled")
     where = subprocess.run([python, "-c", "import onboard; print(onboard.__file__)"],
                            capture_output=True, text=True, env=env, cwd="/").stdout.strip()
     assert Path(where).parent.parent.name == "site-packages"  # the installed copy, not this checkout's
@@ -149,3 +151,56 @@ def test_python_m_onboard_runtime_help_explains_itself() -> None:
     proc = run_python(["-m", "onboard.runtime", "--help"])
     assert proc.returncode == 0 and "--root" in proc.stdout and "refusing" in proc.stdout
     assert sys.executable  # the same interpreter the fixtures use
+
+
+needs_onboard_install = pytest.mark.skipif(
+    not os.environ.get("COOPHAUL_ONBOARD_PYTHON") or os.environ.get("COOPHAUL_COMPILE") == "0",
+    reason="set COOPHAUL_ONBOARD_PYTHON to the python of a compiled onboard-only install (make test does)")
+
+
+@needs_onboard_install
+def test_the_compiled_runtimes_deliver_the_task_in_the_loop(greedy_bundle: tuple[Path, Path, Path]) -> None:
+    """The truck's install, its decision path compiled by mypyc (setup.py), drives the whole test task: the
+    world and its firmware from this checkout, the two runtimes from that install (sim --runtime-python)."""
+    from firmware_sim.sil import SilConfig, run_sil
+
+    bundle, _, pub = greedy_bundle
+    r = run_sil(SilConfig(bundle=bundle, pub=pub, runtime_python=os.environ["COOPHAUL_ONBOARD_PYTHON"],
+                          timeout_s=150.0))
+    assert r["finished"] and r["loads_delivered"] == r["target_loads"], r
+    assert r["collisions"] == 0
+    assert [x["decision_path"] for x in r["runtimes"]] == ["compiled", "compiled"]
+    assert all(x["forbidden_modules"] == [] for x in r["runtimes"])
+
+
+@needs_onboard_install
+def test_the_compiled_decision_executes_a_fraction_of_the_bytecodes(greedy_bundle: tuple[Path, Path, Path],
+                                                                     tmp_path: Path) -> None:
+    """Load-independent, like the budget in test_decision_bench.py: in the truck's install the interpreter runs
+    what is left interpreted (the policy, onnxruntime's wrapper, filterpy's base classes), under a third of the
+    interpreted decision's bytecodes, and the decisions are the same ones."""
+    bundle, _, _ = greedy_bundle
+    args = ["-m", "tools.bench.decision_latency", "--model", str(bundle / "truck_0.onnx"), "--decisions", "50",
+            "--bytecodes", "100"]
+    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    compiled = subprocess.run([os.environ["COOPHAUL_ONBOARD_PYTHON"], *args], capture_output=True, text=True,
+                              env=env, cwd=tmp_path, timeout=120)
+    interpreted = run_python(args, timeout=120)
+    assert compiled.returncode == 0 and interpreted.returncode == 0, compiled.stderr + interpreted.stderr
+    c, i = json.loads(compiled.stdout), json.loads(interpreted.stdout)
+    assert (c["decision_path"], i["decision_path"]) == ("compiled", "interpreted")
+    assert c["bytecodes"]["per_decision"] < i["bytecodes"]["per_decision"] / 3, (c["bytecodes"], i["bytecodes"])
+    assert c["ticks_without_a_decision"] == i["ticks_without_a_decision"]
+
+
+def test_a_runtime_python_without_the_runtime_is_refused_in_one_line(tmp_path: Path) -> None:
+    """sim --runtime-python and bench --onboard-python take only an interpreter that has the runtime installed."""
+    from firmware_sim.sil import SilError, installed_python
+
+    with pytest.raises(SilError, match=r"^--runtime-python: cannot run '/nonexistent/python'"):
+        installed_python("/nonexistent/python")
+    bare = Path(sys.base_prefix) / "bin" / "python3"  # this venv's base interpreter: no coophaul there
+    with pytest.raises(SilError, match=r"has no onboard runtime installed \(tools/setup.sh --onboard"):
+        installed_python(str(bare), "--onboard-python")
+    assert installed_python(sys.executable) == sys.executable  # this venv's (editable) install has it
+

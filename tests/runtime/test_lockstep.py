@@ -102,7 +102,11 @@ def test_the_cli_default_timeout_is_long_enough_at_the_rc_trucks_speed(greedy_bu
                                                (["--lockstep", "1", "--stall-ms", "100", "--stall-target", "world"],
                                                 "--stall-target world: not with --lockstep"),
                                                (["--lockstep", "1", "--stall-ms", "-1"], "--stall-ms: must be in"),
-                                               (["--lockstep", "1", "--keep", "k"], "--keep: not with --lockstep")])
+                                               (["--lockstep", "1", "--keep", "k"], "--keep: not with --lockstep"),
+                                               (["--lockstep", "1", "--runtime-python", sys.executable],
+                                                "--runtime-python: not with --lockstep"),
+                                               (["--runtime-python", "/nonexistent/python"],
+                                                "--runtime-python: cannot run '/nonexistent/python'")])
 def test_the_cli_refuses_bad_options_in_one_line_before_starting_anything(greedy_bundle: tuple[Path, Path, Path],
                                                                           args: list[str], message: str) -> None:
     bundle, _, pub = greedy_bundle

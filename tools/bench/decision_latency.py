@@ -6,7 +6,7 @@ figure is taken in an interpreter that has imported the onboard runtime and noth
 torch, whose import the bench's own export needs, and whose heap a collection would walk).
 
 The decision timed is the runtime's real code path: a position fix into the pose filter (EKF
-predict + gated update), then one :meth:`~onboard.runtime.TruckRuntime.tick` that takes a
+predict + gated update), then one :meth:`~onboard.truck_runtime.TruckRuntime.tick` that takes a
 decision (map-matching, peer estimates, the observation built in place, the ONNX actor on one
 thread, the capacity hold, pure pursuit, the safety check). Each decision is taken at a new cell
 of a random walk over the map, with the peer somewhere else, so the observations vary.
@@ -33,13 +33,16 @@ from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
 from onboard.messages import FirmwareStatus, PositionFix, TruckState
 from onboard.observation import TruckObservation
+from onboard.pacing import sleep_until
 from onboard.policy import OnnxActor
-from onboard.runtime import TruckRuntime
-from onboard.runtime_stats import forbidden_modules_loaded, settle_heap
+from onboard.runtime_config import RuntimeConfig
+from onboard.runtime_stats import decision_path, forbidden_modules_loaded, settle_heap
 from onboard.site import Site, load_site
 from onboard.task_belief import TaskBelief
+from onboard.truck_runtime import TruckRuntime
 
 CONTROL_PERIOD_S = 0.02  # the runtime's 50 Hz
+SPIN_S = RuntimeConfig.spin_ms * 1e-3  # the end of each period it polls the clock (--spin-ms), warming the actor
 REFERENCE_WHAT = "a fixed pure-Python loop timed right after each decision: the machine's own tail"
 
 
@@ -103,9 +106,14 @@ class _Harness:
         decided = self.core.tick(self.t).decided
         return (time.perf_counter() - t0) * 1e6, decided
 
-    def idle_tick(self) -> None:
-        """One control period as the runtime spends it between decisions: asleep, then a tick that only steers."""
-        time.sleep(CONTROL_PERIOD_S)
+    def wait_period(self, warm: bool) -> None:
+        """The rest of a control period as the runtime's loop spends it: asleep, then polling the clock for the
+        last ``SPIN_S``, the actor warmed at the start of that margin unless ``warm`` is False (``--no-warm-actor``)."""
+        sleep_until(time.monotonic() + CONTROL_PERIOD_S, SPIN_S, self.core.warm if warm else None)
+
+    def idle_tick(self, warm: bool = True) -> None:
+        """One control period as the runtime spends it between decisions: its wait, then a tick that only steers."""
+        self.wait_period(warm)
         self.t += CONTROL_PERIOD_S
         self.core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), self.t)
         self.core.tick(self.t)
@@ -215,27 +223,37 @@ def actor_after_gaps(actor: OnnxActor, gaps_ms: tuple[float, ...] = (0.1, 1.0, 2
 
 
 def paced_latency(site: Site, model: Path, decisions: int = 300, idle_ticks: int = 4, seed: int = 0) -> dict[str, Any]:
-    """The same decision taken as the runtime takes it: after ``idle_ticks`` control periods of sleeping and
-    steering. The same-run baseline is the reference loop timed after one period asleep (cold) and right
-    after it (warm), so the machine's own cost of coming back from idle shows beside the decision's."""
-    h = _Harness(site, model, decisions, seed)
-    out = np.empty(decisions)
+    """The same decision taken as the runtime's loop takes it: after ``idle_ticks`` control periods of sleeping
+    and steering, and a period's wait, the actor warmed in each period's polled margin (the runtime's default).
+    Every other decision is taken without the warm-up (``--no-warm-actor``: ``without_warm_actor``), so the two
+    share the machine's phases. The same-run baseline is the reference loop timed after one period asleep
+    (cold) and right after it (warm), so the machine's own cost of coming back from idle shows beside the
+    decision's."""
+    h = _Harness(site, model, 2 * decisions, seed)
+    out = {True: np.empty(decisions), False: np.empty(decisions)}
     cold = np.empty(decisions)
     warm = np.empty(decisions)
-    for i in range(decisions):
+    for i in range(2 * decisions):
+        warmed = i % 2 == 0
         for _ in range(idle_ticks):
-            h.idle_tick()
+            h.idle_tick(warmed)
+        h.wait_period(warmed)
         fix, _, _ = h.prepare(i)
-        out[i], _ = h.decide(fix)
-        time.sleep(CONTROL_PERIOD_S)
-        cold[i] = _timed_reference()
-        warm[i] = _timed_reference()
+        out[warmed][i // 2], _ = h.decide(fix)
+        if warmed:
+            time.sleep(CONTROL_PERIOD_S)
+            cold[i // 2] = _timed_reference()
+            warm[i // 2] = _timed_reference()
     c, w = percentiles(cold), percentiles(warm)
-    return {**percentiles(out), "idle_ticks": idle_ticks,
+    without = percentiles(out[False])
+    return {**percentiles(out[True]), "idle_ticks": idle_ticks,
+            "without_warm_actor": {k: without[k] for k in ("p50", "p99", "p99.9", "max")},
             "reference_after_idle": {"p50": c["p50"], "p99": c["p99"]},
             "reference_warm": {"p50": w["p50"], "p99": w["p99"]},
             "actor_after_busy_gap_p50_us": actor_after_gaps(h.actor),
-            "what": f"one decision after {idle_ticks} control periods asleep and steering, as in the runtime's loop"}
+            "what": f"one decision after {idle_ticks} control periods asleep and steering, and a period's wait, "
+                    f"as in the runtime's loop ({SPIN_S * 1e3:g} ms polled at each period's end, the actor warmed "
+                    "at its start)"}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -265,6 +283,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     # what this process holds beyond a truck's runtime, the bench's own package aside: must be empty
     result["trainer_side_modules_loaded"] = [m for m in forbidden_modules_loaded() if m != "tools"]
+    result["decision_path"] = decision_path()  # compiled in a truck's install (setup.py), else interpreted
+    result["python"] = sys.executable
     json.dump(result, sys.stdout)
     print()
     return 0

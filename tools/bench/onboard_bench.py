@@ -30,6 +30,7 @@ import json
 import math
 import os
 import platform
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -73,24 +74,65 @@ def random_bundle(work: Path, site_name: str = "default", hidden: int = 64, seed
 
 
 def decision_latency(site: str, model: Path, decisions: int = 10_000, seed: int = 0,
-                     paced: int = 0, bytecodes: int = 300) -> dict[str, Any]:
+                     paced: int = 0, bytecodes: int = 300, python: str | None = None) -> dict[str, Any]:
     """Time ``decisions`` decisions back to back (and ``paced`` more, paced like the runtime's loop) in a
-    fresh interpreter that loads only the onboard runtime (:mod:`tools.bench.decision_latency`); returns its JSON."""
-    cmd = [sys.executable, "-m", "tools.bench.decision_latency", "--model", str(model), "--site", site,
+    fresh interpreter that loads only the onboard runtime (:mod:`tools.bench.decision_latency`); returns its JSON.
+    That is this checkout's code, or, with ``python``, the code of that interpreter's own install (a truck's)."""
+    cmd = [python or sys.executable, "-m", "tools.bench.decision_latency", "--model", str(model), "--site", site,
            "--decisions", str(decisions), "--seed", str(seed), "--paced", str(paced), "--bytecodes", str(bytecodes)]
-    done = subprocess.run(cmd, capture_output=True, text=True, cwd=REPO, check=False)
+    env, cwd = None, REPO
+    if python is not None:  # outside the checkout, which `python -m` would put first on the path
+        env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+        cwd = model.parent
+    done = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env, check=False)
     if done.returncode != 0:
         last = (done.stderr.strip().splitlines() or ["no output"])[-1]
         raise CoophaulError(f"decision-latency process failed (exit {done.returncode}): {last}")
     return json.loads(done.stdout)
 
 
-def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Progress) -> dict[str, Any]:
+def compared_latency(site: str, model: Path, decisions: int, paced: int, onboard_python: str, rounds: int,
+                     say: Progress) -> dict[str, Any]:
+    """The decision timed in a truck's install (``onboard_python``: its decision path compiled) and, as the
+    same-run baseline, in this checkout (interpreted), alternating for ``rounds`` rounds, so a phase of the
+    shared machine falls on both; paced decisions and bytecodes in the first round only. Per side: each
+    round's figures and their medians; and compiled over interpreted: of the medians, and of each side's median
+    decision over its runs' own reference (the same-run baseline of :mod:`tools.bench.decision_latency`)."""
+    sides: dict[str, list[dict[str, Any]]] = {"installed": [], "interpreted": []}
+    for r in range(rounds):
+        for side, python in (("interpreted", None), ("installed", onboard_python)):
+            say(f"round {r + 1}/{rounds}: timing {decisions} decisions, {side} "
+                f"({'this checkout' if python is None else python})")
+            sides[side].append(decision_latency(site, model, decisions, paced=paced if r == 0 else 0,
+                                                bytecodes=300 if r == 0 else 0, python=python))
+    out: dict[str, Any] = {}
+    for side, runs in sides.items():
+        first = dict(runs[0])
+        first.update({k: round(statistics.median(x[k] for x in runs), 1) for k in ("p50", "p99", "p99.9")})
+        first["rounds"] = [{k: x[k] for k in ("p50", "p99", "p99.9", "max")} | {"reference": x["reference"]}
+                           for x in runs]
+        out[side] = first
+    ratio: dict[str, Any] = {q: round(out["installed"][q] / out["interpreted"][q], 2) for q in ("p50", "p99")}
+
+    def per_reference(runs: list[dict[str, Any]], q: str) -> float:  # the decision in units of its run's reference
+        return statistics.median(x[q] / x["reference"][q] for x in runs)
+
+    # the machine's phases last minutes and need not fall alike on both sides: each run's figure over its own
+    # reference loop's takes the phase out
+    for q in ("p50", "p99"):
+        ratio[f"{q}_per_reference"] = round(per_reference(sides["installed"], q) /
+                                            per_reference(sides["interpreted"], q), 2)
+    out["installed_over_interpreted"] = ratio
+    return out
+
+
+def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Progress,
+                runtime_python: str | None = None) -> dict[str, Any]:
     """Run a SIL for ``seconds`` after start-up and read the runtimes' own jitter and memory figures."""
     from firmware_sim.sil import Sil, SilConfig
 
     config = SilConfig(bundle=bundle, link=link, pub=pub, timeout_s=seconds + 60.0,
-                       stop_when_finished=False)
+                       stop_when_finished=False, runtime_python=runtime_python)
     with Sil(config, progress) as sil:
         sil.wait_until(sil.operating, 60.0, "starting")
         t0 = time.monotonic()
@@ -102,7 +144,8 @@ def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Pr
     return {
         "link": link,
         "measured_s": round(measured, 1),
-        "per_truck": [{"truck": r["truck"], "jitter_ms": r["jitter_ms"], "rss_mb": r["rss_mb"],
+        "per_truck": [{"truck": r["truck"], "decision_path": r.get("decision_path"), "jitter_ms": r["jitter_ms"],
+                       "rss_mb": r["rss_mb"],
                        "peak_rss_mb": r["peak_rss_mb"], "rss_parts_mb": r.get("rss_parts_mb"),
                        "in_loop_decide_us": r["decision_us"]} for r in rts],
         "p99_ms": max((r["jitter_ms"] or {}).get("p99", math.nan) for r in rts),
@@ -119,16 +162,29 @@ def fuzz(cases: int = 100_000, bundle_cases: int = 10_000, seed: int = 0) -> dic
 
 
 def run(site: str = "default", decisions: int = 10_000, jitter_seconds: float = 30.0, link: str = "mavlink",
-        with_fuzz: bool = False, progress: Progress | None = None, paced: int = 300) -> dict[str, Any]:
+        with_fuzz: bool = False, progress: Progress | None = None, paced: int = 300,
+        onboard_python: str | None = None, rounds: int = 4) -> dict[str, Any]:
+    """The onboard suite. With ``onboard_python`` (a truck's install) the decision is timed there and here in
+    alternating rounds (:func:`compared_latency`): ``decision_us`` is the truck's, ``decision_us_interpreted``
+    this checkout's; and the jitter SIL runs the truck runtimes there."""
     say = progress or (lambda _m: None)
     load_site(site)  # a bad site name fails here, in one line, before any work
+    if onboard_python is not None:
+        from firmware_sim.sil import installed_python
+
+        onboard_python = installed_python(onboard_python, "--onboard-python")
     load_before = os.getloadavg()
+    compared: dict[str, Any] | None = None
     with tempfile.TemporaryDirectory(prefix="coophaul-bench-") as tmp:
         say("exporting a random-weight actor")
         bundle, pub = random_bundle(Path(tmp), site)
-        say(f"timing {decisions} decisions back to back, then {paced} paced like the runtime's loop")
-        latency = decision_latency(site, bundle / "truck_0.onnx", decisions, paced=paced)
-        jitter = loop_jitter(bundle, pub, jitter_seconds, link, say)
+        if onboard_python is None:
+            say(f"timing {decisions} decisions back to back, then {paced} paced like the runtime's loop")
+            latency = decision_latency(site, bundle / "truck_0.onnx", decisions, paced=paced)
+        else:
+            compared = compared_latency(site, bundle / "truck_0.onnx", decisions, paced, onboard_python, rounds, say)
+            latency = compared["installed"]
+        jitter = loop_jitter(bundle, pub, jitter_seconds, link, say, runtime_python=onboard_python)
     result: dict[str, Any] = {
         "decision_us": latency,
         "jitter_ms": {"p99": jitter["p99_ms"], "link": link, "measured_s": jitter["measured_s"],
@@ -139,6 +195,9 @@ def run(site: str = "default", decisions: int = 10_000, jitter_seconds: float = 
                     "loadavg_before": [round(x, 2) for x in load_before],
                     "loadavg_after": [round(x, 2) for x in os.getloadavg()]},
     }
+    if compared is not None:
+        result["decision_us_interpreted"] = compared["interpreted"]
+        result["installed_over_interpreted"] = compared["installed_over_interpreted"]
     if with_fuzz:
         say("fuzzing the link decoders (100,000 cases) and the bundle loader (10,000)")
         result["fuzz"] = fuzz()

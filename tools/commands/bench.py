@@ -27,7 +27,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "the default budget. onboard: the truck runtime's decision latency (fix update + observation + ONNX actor + "
         "safety check, p50/p99 over --decisions decisions back to back and --paced decisions paced like the runtime's "
         "loop, and the bytecodes a decision executes: a load-independent figure), its 50 Hz loop jitter and resident "
-        "memory measured in real runtime processes of a SIL left running --jitter-seconds, and with --fuzz the "
+        "memory measured in real runtime processes of a SIL left running --jitter-seconds (with --onboard-python, "
+        "in a truck's install against this checkout), and with --fuzz the "
         "link decoders and the bundle loader under fuzzing. sim: one SIL test task per link (wall time, decision "
         "steps, vetoes).",
     )
@@ -44,6 +45,12 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--link", choices=("can", "mavlink"), help="onboard: the SIL's link (default mavlink); "
                    "sim: only this link (default both)")
     p.add_argument("--fuzz", action="store_true", help="onboard: also fuzz the link decoders and the bundle loader")
+    p.add_argument("--onboard-python", metavar="PY",
+                   help="onboard: also time the decision in a truck's install, PY its python (tools/setup.sh "
+                   "--onboard: the decision path compiled), alternating --rounds rounds with this checkout's "
+                   "interpreted code as the same-run baseline; decision_us is then the truck's, and the jitter "
+                   "SIL runs the runtimes there (make bench-onboard: .venv-onboard)")
+    p.add_argument("--rounds", type=int, default=4, help="onboard, with --onboard-python: rounds (default 4)")
     p.add_argument("--bundle", type=Path, help="sim: the bundle to drive with (default: a random-weight actor)")
     p.add_argument("--pub", type=Path, help="sim: the bundle's signing.pub")
     p.add_argument("--speedup", type=float, default=6.0, help="sim: drive profile speed-up (default 6)")
@@ -55,6 +62,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 # the suites each option is for (not --site and --json: every suite's); one given to another suite is refused
 OPTION_SUITES = {"seconds": ("env",), "config": ("train",), "quick": ("train",), "decisions": ("onboard",),
                  "paced": ("onboard",), "jitter_seconds": ("onboard",), "fuzz": ("onboard",),
+                 "onboard_python": ("onboard",), "rounds": ("onboard",),
                  "link": ("onboard", "sim"), "bundle": ("sim",), "pub": ("sim",), "speedup": ("sim",)}
 
 
@@ -72,6 +80,10 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise CoophaulError(f"--decisions: must be >= 1, got {args.decisions}")
     if args.paced < 0:
         raise CoophaulError(f"--paced: must be >= 0, got {args.paced}")
+    if args.rounds < 1:
+        raise CoophaulError(f"--rounds: must be >= 1, got {args.rounds}")
+    if args.rounds != 4 and args.onboard_python is None:
+        raise CoophaulError("--rounds: only with --onboard-python (it would be ignored)")
     check_speedup(args.speedup)
     stop_on_signals()  # a SIGTERM unwinds through the SILs' and the temporary directories' clean-up
     from rich.console import Console
@@ -84,7 +96,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
             if args.suite == "onboard":
                 result = onboard_bench.run(site=args.site, decisions=args.decisions,
                                            jitter_seconds=args.jitter_seconds, link=args.link or "mavlink",
-                                           with_fuzz=args.fuzz, progress=status.update, paced=args.paced)
+                                           with_fuzz=args.fuzz, progress=status.update, paced=args.paced,
+                                           onboard_python=args.onboard_python, rounds=args.rounds)
             else:
                 result = onboard_bench.run_sim(args.bundle, args.pub, (args.link,) if args.link else ("can", "mavlink"),
                                                speedup=args.speedup, site=args.site, progress=status.update)

@@ -62,6 +62,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "(firmware_sim.lockstep: deterministic, ~100x real time) for SEEDS sensor-noise seeds from "
                    "--seed, and print each run and the finish rate; --pub is required, --timeout is simulated "
                    "seconds")
+    p.add_argument("--runtime-python", metavar="PY",
+                   help="run the truck runtimes with PY, the python of a truck's install (tools/setup.sh --onboard: "
+                   "its own copy of onboard, the decision path compiled) instead of this checkout's code")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="first seed of --lockstep (default 0)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON line")
     p.set_defaults(func=cmd_sim)
@@ -84,10 +87,11 @@ def checked_options(args: argparse.Namespace, site: Site) -> float:
         for given, name in ((args.keep is not None, "--keep"), (args.port_offset is not None, "--port-offset"),
                             (args.link is not None, f"--link {args.link}"),
                             (args.ros, "--ros"), (args.record is not None, "--record"),
+                            (args.runtime_python is not None, "--runtime-python"),
                             (args.stall_target != "runtimes", f"--stall-target {args.stall_target}")):
             if given:
                 raise CoophaulError(f"{name}: not with --lockstep (one process: no links, no files to keep, "
-                                    "only the runtimes stall)")
+                                    "no runtime processes, only the runtimes stall)")
     args.link = args.link or "can"
     if args.record is not None:
         if not args.ros:
@@ -109,6 +113,10 @@ def checked_options(args: argparse.Namespace, site: Site) -> float:
         check_port_offset(args.port_offset)
     check_speedup(args.speedup)
     DriveProfile(site, speedup=args.speedup).check_starts()  # the world could not place the trucks
+    if args.runtime_python is not None:
+        from firmware_sim.sil import installed_python
+
+        args.runtime_python = installed_python(args.runtime_python)
     if args.timeout is None:
         return TIMEOUT_STEPS * DriveProfile(site, speedup=args.speedup).step_s
     if not args.timeout > 0.0:
@@ -156,7 +164,7 @@ def cmd_sim(args: argparse.Namespace) -> int:
                        timeout_s=timeout_s, speedup=args.speedup, port_offset=args.port_offset,
                        fix_dropout=args.fix_dropout, workdir=args.keep, stall_ms=args.stall_ms,
                        stall_every_s=args.stall_every, stall_target=args.stall_target, ros_monitor=args.ros,
-                       ros_record=args.record)
+                       ros_record=args.record, runtime_python=args.runtime_python)
     result = run_sil(config, progress=lambda msg: print(f"coophaul sim: {msg}", file=sys.stderr, flush=True))
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     print(f"coophaul sim: {verdict(result)}", file=sys.stderr, flush=True)
