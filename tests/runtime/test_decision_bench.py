@@ -70,7 +70,9 @@ def test_the_latency_bench_refuses_a_missing_model_in_one_line(tmp_path: Path) -
     (["train", "--decisions", "500"], "--decisions: only for bench onboard, not train (it would be ignored)"),
     (["env", "--link", "can"], "--link: only for bench onboard and sim, not env (it would be ignored)"),
     (["sim", "--onboard-python", "py"], "--onboard-python: only for bench onboard, not sim (it would be ignored)"),
-    (["onboard", "--rounds", "2"], "--rounds: only with --onboard-python (it would be ignored)"),
+    (["onboard", "--rounds", "2", "--onboard-python", "none"],
+     "--rounds: only with a truck's install to compare (--onboard-python, or this checkout's .venv-onboard); it "
+     "would be ignored"),
     (["onboard", "--rounds", "0", "--onboard-python", "py"], "--rounds: must be >= 1, got 0"),
     (["onboard", "--onboard-python", "/nonexistent/python"],
      "--onboard-python: cannot run '/nonexistent/python' (No such file or directory)"),

@@ -11,6 +11,9 @@ from onboard.drive_profile import check_speedup
 from onboard.errors import CoophaulError
 from tools.cli import stop_on_signals
 
+REPO = Path(__file__).resolve().parents[2]
+ONBOARD_VENV = ".venv-onboard"  # the Makefile's: the truck's install that make test and make bench-onboard build
+
 SUITES = ("env", "train", "onboard", "sim")
 
 
@@ -46,10 +49,12 @@ def register(sub: argparse._SubParsersAction) -> None:
                    "sim: only this link (default both)")
     p.add_argument("--fuzz", action="store_true", help="onboard: also fuzz the link decoders and the bundle loader")
     p.add_argument("--onboard-python", metavar="PY",
-                   help="onboard: also time the decision in a truck's install, PY its python (tools/setup.sh "
-                   "--onboard: the decision path compiled), alternating --rounds rounds with this checkout's "
-                   "interpreted code as the same-run baseline; decision_us is then the truck's, and the jitter "
-                   "SIL runs the runtimes there (make bench-onboard: .venv-onboard)")
+                   help="onboard: time the decision in a truck's install, PY its python (tools/setup.sh --onboard: "
+                   "the decision path compiled), alternating --rounds rounds with this checkout's interpreted code "
+                   "as the same-run baseline; decision_us is the truck's, and the jitter SIL runs the runtimes "
+                   f"there. Default: this checkout's {ONBOARD_VENV}/bin/python where it exists (make test and make "
+                   "bench-onboard build it; make bench-onboard rebuilds it first when the code has changed), else "
+                   "none; 'none': this checkout's code only")
     p.add_argument("--rounds", type=int, default=4, help="onboard, with --onboard-python: rounds (default 4)")
     p.add_argument("--bundle", type=Path, help="sim: the bundle to drive with (default: a random-weight actor)")
     p.add_argument("--pub", type=Path, help="sim: the bundle's signing.pub")
@@ -64,6 +69,14 @@ OPTION_SUITES = {"seconds": ("env",), "config": ("train",), "quick": ("train",),
                  "paced": ("onboard",), "jitter_seconds": ("onboard",), "fuzz": ("onboard",),
                  "onboard_python": ("onboard",), "rounds": ("onboard",),
                  "link": ("onboard", "sim"), "bundle": ("sim",), "pub": ("sim",), "speedup": ("sim",)}
+
+
+def onboard_python(given: str | None) -> str | None:
+    """``--onboard-python``: as given, None for 'none', and when not given this checkout's truck install if built."""
+    if given is not None:
+        return None if given == "none" else given
+    default = REPO / ONBOARD_VENV / "bin" / "python"
+    return str(default) if default.exists() else None
 
 
 def cmd_bench(args: argparse.Namespace) -> int:
@@ -82,9 +95,12 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise CoophaulError(f"--paced: must be >= 0, got {args.paced}")
     if args.rounds < 1:
         raise CoophaulError(f"--rounds: must be >= 1, got {args.rounds}")
-    if args.rounds != 4 and args.onboard_python is None:
-        raise CoophaulError("--rounds: only with --onboard-python (it would be ignored)")
     check_speedup(args.speedup)
+    if args.suite == "onboard":
+        args.onboard_python = onboard_python(args.onboard_python)
+        if args.rounds != 4 and args.onboard_python is None:
+            raise CoophaulError(f"--rounds: only with a truck's install to compare (--onboard-python, or this "
+                                f"checkout's {ONBOARD_VENV}); it would be ignored")
     stop_on_signals()  # a SIGTERM unwinds through the SILs' and the temporary directories' clean-up
     from rich.console import Console
 
