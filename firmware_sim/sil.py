@@ -106,6 +106,8 @@ class SilConfig:
     """With ``ros_monitor``: the MCAP file it records into."""
     ros_estop: bool = False
     """With ``ros_monitor``: it also takes e-stops from ``/fleet/estop`` (``coophaul monitor --estop``)."""
+    runtime_args: tuple[str, ...] = ()
+    """More options for every truck runtime (``python -m onboard.runtime --help``), e.g. ``("--no-warm-actor",)``."""
     runtime_python: str | None = None
     """The interpreter the truck runtimes run in; None, this one (this checkout's code). The python of a truck's
     install (``tools/setup.sh --onboard``) runs what a truck runs: that install's own copy of ``onboard``, its
@@ -302,7 +304,7 @@ class Sil:
         for i in range(n):
             args = [cfg.runtime_python or sys.executable, "-m", "onboard.runtime", "--root",
                     str(self.dir / f"truck_{i}"), "--truck", str(i), "--pub", str(pub), "--summary",
-                    str(self.summary_path(i)), "--exit-with-parent", *common, *runtime_args[i]]
+                    str(self.summary_path(i)), "--exit-with-parent", *common, *runtime_args[i], *cfg.runtime_args]
             self.runtimes.append(self._spawn(args, f"truck_{i}", installed=cfg.runtime_python is not None))
         if cfg.monitor:
             self.monitor = self._open_monitor(monitor_channel)
