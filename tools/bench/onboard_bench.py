@@ -15,6 +15,9 @@
   And the bytecodes the interpreter executes per decision (``bytecodes``, with the functions that
   execute most): unlike the microseconds it does not move with the machine's load, so two commits'
   decision paths compare on it even on this host.
+  With ``--onboard-python`` (by default this checkout's ``.venv-onboard`` where it is built) the decision is
+  timed in a truck's install, its decision path compiled by mypyc (``setup.py``), and in this checkout's
+  interpreted code, in alternating rounds (:func:`compared_latency`); ``decision_us`` is then the truck's.
 * **Loop jitter and memory** — from real runtime processes: a SIL (world + one runtime process
   per truck) left running for ``jitter_seconds`` after start-up; each runtime records how late
   every 50 Hz tick woke against its monotonic schedule, and its resident set size.
@@ -109,6 +112,7 @@ def compared_latency(site: str, model: Path, decisions: int, paced: int, onboard
     for side, runs in sides.items():
         first = dict(runs[0])
         first.update({k: round(statistics.median(x[k] for x in runs), 1) for k in ("p50", "p99", "p99.9")})
+        first["max"] = max(x["max"] for x in runs)
         first["rounds"] = [{k: x[k] for k in ("p50", "p99", "p99.9", "max")} | {"reference": x["reference"]}
                            for x in runs]
         out[side] = first
