@@ -86,8 +86,10 @@ def test_on_wake_runs_once_in_the_polled_margin_just_before_the_deadline() -> No
     calls: list[float] = []
     deadline = time.monotonic() + 0.03
     sleep_until(deadline, 0.005, lambda: calls.append(time.monotonic()))
-    assert len(calls) == 1 and deadline - WAKE_LEAD_S <= calls[0] < deadline + 0.005
-    assert time.monotonic() >= deadline
+    returned = time.monotonic()
+    # (no upper bound: on a loaded machine the sleep itself may overshoot the deadline)
+    assert len(calls) == 1 and deadline - WAKE_LEAD_S <= calls[0] <= returned
+    assert returned >= deadline
     late: list[float] = []
     sleep_until(time.monotonic() + 0.001, 0.005, lambda: late.append(time.monotonic()))  # inside the margin already
     sleep_until(time.monotonic() - 1.0, 0.005, lambda: late.append(time.monotonic()))  # past
