@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import functools
 import json
 import os
 import queue
@@ -165,15 +166,21 @@ def _env() -> dict[str, str]:
     return env
 
 
+def installed_env() -> dict[str, str]:
+    """The environment for a process of an interpreter's own install: this one's, without a PYTHONPATH (which
+    would put this checkout's code first)."""
+    return {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+
+
+@functools.lru_cache(maxsize=8)  # the bench checks before its first timing, the SIL again before its runtimes
 def installed_python(python: str, option: str = "--runtime-python") -> str:
     """``python`` as an absolute path, once it has been seen to import its own installed onboard runtime (run
     outside this checkout, with no PYTHONPATH); else a one-line :class:`SilError` naming ``option``."""
     found = shutil.which(python) if os.sep not in python else python
     path = str(Path(found).absolute()) if found else python
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
     try:
-        done = subprocess.run([path, "-c", "import onboard.runtime"], capture_output=True, text=True, env=env,
-                              cwd=tempfile.gettempdir(), timeout=120, check=False)
+        done = subprocess.run([path, "-c", "import onboard.runtime"], capture_output=True, text=True,
+                              env=installed_env(), cwd=tempfile.gettempdir(), timeout=120, check=False)
     except (OSError, subprocess.TimeoutExpired) as exc:
         raise SilError(f"{option}: cannot run {python!r} ({getattr(exc, 'strerror', None) or exc})") from None
     if done.returncode != 0:
@@ -346,10 +353,7 @@ class Sil:
         """A process of this checkout's code, or, ``installed``, of the interpreter's own install (outside the
         checkout, whose directory ``python -m`` would otherwise put first on the path)."""
         log = self._log(name)
-        env, cwd = _env(), REPO
-        if installed:
-            env.pop("PYTHONPATH")
-            cwd = self.dir
+        env, cwd = (installed_env(), self.dir) if installed else (_env(), REPO)
         return subprocess.Popen(args, stdout=subprocess.PIPE if pipe_stdout else log, stderr=log, env=env,
                                 cwd=cwd, stdin=subprocess.DEVNULL)
 

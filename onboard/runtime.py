@@ -154,6 +154,7 @@ class RuntimeLoop:
             raise CoophaulError(f"--truck: {config.truck} is not a truck of site {self.site.name!r} "
                                 f"(0..{self.site.n_trucks - 1})")
         actor, self.bundle_id = load_actor(config.root, config.pub_path, config.truck, self.site)
+        self.decision_path = decision_path()  # what this install runs, for every summary
         profile = DriveProfile(self.site, speedup=config.speedup)
         self.core = TruckRuntime(self.site, config.truck, actor, profile,
                                  expected_peers=() if config.solo else None)
@@ -287,7 +288,7 @@ class RuntimeLoop:
             "bundle_id": self.bundle_id,
             "site": self.site.name,
             "link": self.config.link,
-            "decision_path": decision_path(),
+            "decision_path": self.decision_path,
             "pid": os.getpid(),
             "wall_time": round(time.time(), 3),
             "operating": core.operating,

@@ -116,8 +116,10 @@ def test_the_blocker_itself_blocks() -> None:
                     reason="set COOPHAUL_ONBOARD_PYTHON to the python of an onboard-only install to run this")
 def test_the_runtime_runs_in_an_onboard_only_install(root: Path, tmp_path: Path,
                                                       greedy_bundle: tuple[Path, Path, Path]) -> None:
+    from firmware_sim.sil import installed_env
+
     python = os.environ["COOPHAUL_ONBOARD_PYTHON"]
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    env = installed_env()
     no_torch = subprocess.run([python, "-c", "import torch"], capture_output=True, text=True, env=env, cwd="/")
     assert no_torch.returncode != 0  # really an install without torch
     summary = tmp_path / "s.json"
@@ -182,9 +184,10 @@ def test_the_compiled_decision_executes_a_fraction_of_the_bytecodes(greedy_bundl
     bundle, _, _ = greedy_bundle
     args = ["-m", "tools.bench.decision_latency", "--model", str(bundle / "truck_0.onnx"), "--decisions", "50",
             "--bytecodes", "100"]
-    env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
+    from firmware_sim.sil import installed_env
+
     compiled = subprocess.run([os.environ["COOPHAUL_ONBOARD_PYTHON"], *args], capture_output=True, text=True,
-                              env=env, cwd=tmp_path, timeout=120)
+                              env=installed_env(), cwd=tmp_path, timeout=120)
     interpreted = run_python(args, timeout=120)
     assert compiled.returncode == 0 and interpreted.returncode == 0, compiled.stderr + interpreted.stderr
     c, i = json.loads(compiled.stdout), json.loads(interpreted.stdout)

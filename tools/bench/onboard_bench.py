@@ -85,8 +85,9 @@ def decision_latency(site: str, model: Path, decisions: int = 10_000, seed: int 
            "--decisions", str(decisions), "--seed", str(seed), "--paced", str(paced), "--bytecodes", str(bytecodes)]
     env, cwd = None, REPO
     if python is not None:  # outside the checkout, which `python -m` would put first on the path
-        env = {k: v for k, v in os.environ.items() if k != "PYTHONPATH"}
-        cwd = model.parent
+        from firmware_sim.sil import installed_env
+
+        env, cwd = installed_env(), model.parent
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env, check=False)
     if done.returncode != 0:
         last = (done.stderr.strip().splitlines() or ["no output"])[-1]

@@ -113,10 +113,6 @@ def checked_options(args: argparse.Namespace, site: Site) -> float:
         check_port_offset(args.port_offset)
     check_speedup(args.speedup)
     DriveProfile(site, speedup=args.speedup).check_starts()  # the world could not place the trucks
-    if args.runtime_python is not None:
-        from firmware_sim.sil import installed_python
-
-        args.runtime_python = installed_python(args.runtime_python)
     if args.timeout is None:
         return TIMEOUT_STEPS * DriveProfile(site, speedup=args.speedup).step_s
     if not args.timeout > 0.0:
