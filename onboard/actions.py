@@ -14,9 +14,24 @@ each other on a single-lane road) is a wait as well.
 
 from __future__ import annotations
 
-from onboard.site import Site
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # onboard.site builds its cell graph's next_cell on this module's
+    from onboard.site import Site
 
 WAIT = 0
+
+
+def next_cell(exits: list[list[int]], cell: int, action: int) -> int:
+    """The cell ``action`` leads to from ``cell``, by a cell graph's ``exits`` table: itself for a wait, an
+    exit the cell lacks, or an action out of range (a peer's broadcast is read this way too, so it is not
+    validated here). The decision path calls this one, compiled, rather than ``CellGraph.next_cell``."""
+    row = exits[cell]
+    if 1 <= action <= len(row):
+        nb = row[action - 1]
+        if nb >= 0:
+            return nb
+    return cell
 
 
 def n_actions(site: Site) -> int:

@@ -24,7 +24,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from onboard.actions import WAIT
+from onboard.actions import WAIT, next_cell
 from onboard.control import FollowerConfig, PathFollower, TruckGeometry, pursuit_steer
 from onboard.estimation import PeerEstimate
 from onboard.messages import DriveCommand
@@ -50,7 +50,7 @@ def occupied(site: Site, cell: int, target: int, peers: Sequence[PeerEstimate]) 
         s = p.state
         if p.stale or s.cell != target or not 0 <= s.cell < n_cells:
             continue
-        p_to = site.graph.next_cell(s.cell, s.action)
+        p_to = next_cell(site.graph.exits, s.cell, s.action)
         leaving_ahead = p_to not in (target, cell) and _away(site, target, p_to, cell)
         if not leaving_ahead:  # it stays, or comes our way: wait until it is out
             return True
@@ -69,7 +69,7 @@ def held(site: Site, truck: int, cell: int, target: int, peers: Sequence[PeerEst
         s = p.state
         if p.stale or not 0 <= s.cell < n_cells or s.cell == target:
             continue
-        if s.truck < truck and site.graph.next_cell(s.cell, s.action) == target:
+        if s.truck < truck and next_cell(site.graph.exits, s.cell, s.action) == target:
             return True
     return False
 

@@ -31,6 +31,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
+from onboard.actions import next_cell
 from onboard.messages import DriveCommand
 from onboard.site import Site
 
@@ -125,7 +126,7 @@ class FollowerConfig:
         return replace(scaled, **overrides)
 
 
-@dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
+@dataclass(slots=True, init=False)  # not frozen, its __init__ written out: built every tick (onboard.messages)
 class PathSetpoint:
     """Where the truck is relative to its current flow-line segment."""
 
@@ -134,6 +135,14 @@ class PathSetpoint:
     cross_track_m: float  # signed, left of the direction of travel positive
     goal_x_m: float  # pure-pursuit goal point
     goal_y_m: float
+
+    def __init__(self, along_m: float, remaining_m: float, cross_track_m: float, goal_x_m: float,
+                 goal_y_m: float) -> None:
+        self.along_m = along_m
+        self.remaining_m = remaining_m
+        self.cross_track_m = cross_track_m
+        self.goal_x_m = goal_x_m
+        self.goal_y_m = goal_y_m
 
 
 class PathFollower:
@@ -170,7 +179,7 @@ class PathFollower:
             raise ValueError(f"cell: {cell} is not a cell of site {self.site.name!r} (off the map?)")
         if not 0 <= action <= self._n_exits:
             raise ValueError(f"action: {action} is not in 0..{self._n_exits}")
-        return self.site.graph.next_cell(cell, action)
+        return next_cell(self.site.graph.exits, cell, action)
 
     @property
     def waiting(self) -> bool:

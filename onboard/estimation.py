@@ -506,7 +506,7 @@ class PeerTrackerConfig:
     it: the peer's own filter re-initialised, and its word beats our extrapolation."""
 
 
-@dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
+@dataclass(slots=True, init=False)  # not frozen, its __init__ written out: built every tick (onboard.messages)
 class PeerEstimate:
     """A peer's state predicted to the time asked for."""
 
@@ -519,6 +519,18 @@ class PeerEstimate:
     age_s: float  # since its last message
     stale: bool
     state: TruckState  # its last message (cell, action, load: what it said, not predicted)
+
+    def __init__(self, truck: int, x_m: float, y_m: float, vx_mps: float, vy_mps: float, position_sigma_m: float,
+                 age_s: float, stale: bool, state: TruckState) -> None:
+        self.truck = truck
+        self.x_m = x_m
+        self.y_m = y_m
+        self.vx_mps = vx_mps
+        self.vy_mps = vy_mps
+        self.position_sigma_m = position_sigma_m
+        self.age_s = age_s
+        self.stale = stale
+        self.state = state
 
 
 @mypyc_attr(native_class=False)

@@ -32,7 +32,7 @@ from onboard.site import Site
 OFF_MAP = -1
 
 
-@dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
+@dataclass(slots=True, init=False)  # not frozen, its __init__ written out: built every tick (onboard.messages)
 class MatchResult:
     """Where a position lies on the flow lines."""
 
@@ -40,6 +40,12 @@ class MatchResult:
     edge: int  # edge of the nearest flow-line point
     progress: float  # units from that edge's ``from`` end, at the nearest point
     distance_m: float  # from the nearest point of the chosen cell
+
+    def __init__(self, cell: int, edge: int, progress: float, distance_m: float) -> None:
+        self.cell = cell
+        self.edge = edge
+        self.progress = progress
+        self.distance_m = distance_m
 
     @property
     def on_map(self) -> bool:

@@ -3,77 +3,126 @@
 Both links (CAN and MAVLink) carry exactly these; :data:`RATES` is the one
 table of nominal rates, and a message is *stale* once it is older than
 :data:`STALE_PERIODS` times its period (the openpilot rule).
+
+Each message is a dataclass (equality, hash, ``repr``, :func:`dataclasses.replace`) whose fields are
+``Final``: mypy refuses an assignment to one, and in a truck's compiled install the field is read-only at
+run time. The ``__init__`` is written out, not generated: mypyc compiles a written ``__init__`` to C, where
+a generated one (``frozen=True``'s ``object.__setattr__`` per field) runs interpreted and took some 2.4 µs
+per ``TruckState`` against 0.05 µs (``tests/onboard/test_records.py`` keeps each in step with its fields).
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Final
 
 STALE_PERIODS = 10
 
 
-@dataclass(frozen=True)
+@dataclass(init=False, unsafe_hash=True, slots=True)
 class TruckState:
     """A truck's broadcast state, sent to its peers (and the ground station)."""
 
-    truck: int
-    x_m: float
-    y_m: float
-    heading_rad: float
-    speed_mps: float
-    cell: int  # map-matched cell of the site's cell graph
-    loaded: bool
-    in_service: bool
-    delivered: int  # loads this truck has dumped so far
-    action: int  # the action it is executing
+    truck: Final[int]
+    x_m: Final[float]
+    y_m: Final[float]
+    heading_rad: Final[float]
+    speed_mps: Final[float]
+    cell: Final[int]  # map-matched cell of the site's cell graph
+    loaded: Final[bool]
+    in_service: Final[bool]
+    delivered: Final[int]  # loads this truck has dumped so far
+    action: Final[int]  # the action it is executing
+
+    def __init__(self, truck: int, x_m: float, y_m: float, heading_rad: float, speed_mps: float, cell: int,
+                 loaded: bool, in_service: bool, delivered: int, action: int) -> None:
+        self.truck = truck
+        self.x_m = x_m
+        self.y_m = y_m
+        self.heading_rad = heading_rad
+        self.speed_mps = speed_mps
+        self.cell = cell
+        self.loaded = loaded
+        self.in_service = in_service
+        self.delivered = delivered
+        self.action = action
 
 
-@dataclass(frozen=True)
+@dataclass(init=False, unsafe_hash=True, slots=True)
 class FirmwareStatus:
     """Low-level firmware -> runtime: heartbeat plus wheel odometry."""
 
-    truck: int
-    armed: bool
-    estop: bool
-    wheel_speed_mps: float
-    yaw_rate_rps: float
-    battery_v: float
+    truck: Final[int]
+    armed: Final[bool]
+    estop: Final[bool]
+    wheel_speed_mps: Final[float]
+    yaw_rate_rps: Final[float]
+    battery_v: Final[float]
+
+    def __init__(self, truck: int, armed: bool, estop: bool, wheel_speed_mps: float, yaw_rate_rps: float,
+                 battery_v: float) -> None:
+        self.truck = truck
+        self.armed = armed
+        self.estop = estop
+        self.wheel_speed_mps = wheel_speed_mps
+        self.yaw_rate_rps = yaw_rate_rps
+        self.battery_v = battery_v
 
 
-@dataclass(frozen=True)
+@dataclass(init=False, unsafe_hash=True, slots=True)
 class PositionFix:
     """An absolute position fix (UWB / RTK / motion capture), map frame, metres."""
 
-    truck: int
-    x_m: float
-    y_m: float
-    sigma_m: float
+    truck: Final[int]
+    x_m: Final[float]
+    y_m: Final[float]
+    sigma_m: Final[float]
+
+    def __init__(self, truck: int, x_m: float, y_m: float, sigma_m: float) -> None:
+        self.truck = truck
+        self.x_m = x_m
+        self.y_m = y_m
+        self.sigma_m = sigma_m
 
 
-@dataclass(frozen=True)
+@dataclass(init=False, unsafe_hash=True, slots=True)
 class DriveCommand:
     """Runtime -> firmware: speed and steering set-points. ``enable`` False brakes."""
 
-    truck: int
-    speed_mps: float
-    steer_rad: float
-    enable: bool
+    truck: Final[int]
+    speed_mps: Final[float]
+    steer_rad: Final[float]
+    enable: Final[bool]
+
+    def __init__(self, truck: int, speed_mps: float, steer_rad: float, enable: bool) -> None:
+        self.truck = truck
+        self.speed_mps = speed_mps
+        self.steer_rad = steer_rad
+        self.enable = enable
 
 
-@dataclass(frozen=True)
+@dataclass(init=False, unsafe_hash=True, slots=True)
 class ArmCommand:
     """Runtime (or an operator) -> firmware: arm or disarm the drive."""
 
-    truck: int
-    arm: bool
+    truck: Final[int]
+    arm: Final[bool]
+
+    def __init__(self, truck: int, arm: bool) -> None:
+        self.truck = truck
+        self.arm = arm
 
 
-@dataclass(frozen=True)
+@dataclass(init=False, unsafe_hash=True, slots=True)
 class EStop:
     """Emergency stop, from any node; ``engaged`` False releases it."""
 
-    source: int
-    engaged: bool
+    source: Final[int]
+    engaged: Final[bool]
+
+    def __init__(self, source: int, engaged: bool) -> None:
+        self.source = source
+        self.engaged = engaged
 
 
 Message = TruckState | FirmwareStatus | PositionFix | DriveCommand | ArmCommand | EStop

@@ -70,6 +70,7 @@ from enum import StrEnum
 
 import numpy as np
 
+from onboard.actions import next_cell
 from onboard.control import TruckGeometry, arc_offset
 from onboard.estimation import PeerEstimate, PoseFilter
 from onboard.messages import DriveCommand, EStop, FirmwareStatus, PositionFix, stale_after_s
@@ -140,7 +141,7 @@ class SafetyConfig:
     time; None: the runtime fills in its drive profile's ``max_accel_mps2``, else the RC truck's default."""
 
 
-@dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
+@dataclass(slots=True, init=False)  # not frozen, its __init__ written out: built every tick (onboard.messages)
 class OwnState:
     """What the layer needs to know about its own truck at ``now``."""
 
@@ -155,6 +156,19 @@ class OwnState:
     speed_mps: float = 0.0  # signed, forward positive (the filter's estimate)
     dead_reckoned_m: float = 0.0  # driven on odometry alone since the last accepted fix
 
+    def __init__(self, x_m: float, y_m: float, heading_rad: float, position_sigma_m: float, fix_age_s: float, cell: int,
+                 move_from: int, move_to: int, speed_mps: float = 0.0, dead_reckoned_m: float = 0.0) -> None:
+        self.x_m = x_m
+        self.y_m = y_m
+        self.heading_rad = heading_rad
+        self.position_sigma_m = position_sigma_m
+        self.fix_age_s = fix_age_s
+        self.cell = cell
+        self.move_from = move_from
+        self.move_to = move_to
+        self.speed_mps = speed_mps
+        self.dead_reckoned_m = dead_reckoned_m
+
     @classmethod
     def from_filter(cls, pose: PoseFilter, now: float, cell: int, move_from: int, move_to: int) -> OwnState:
         """The runtime's usual source: the pose filter (predicted to ``now``) and the current move."""
@@ -163,10 +177,14 @@ class OwnState:
                    pose.dead_reckoned_m)
 
 
-@dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
+@dataclass(slots=True, init=False)  # not frozen, its __init__ written out: built every tick (onboard.messages)
 class SafetyDecision:
     command: DriveCommand  # what goes to the firmware
     reasons: tuple[Veto, ...] = field(default=())  # every active veto, in Veto order
+
+    def __init__(self, command: DriveCommand, reasons: tuple[Veto, ...] = ()) -> None:
+        self.command = command
+        self.reasons = reasons
 
     @property
     def vetoed(self) -> bool:
@@ -427,7 +445,7 @@ class SafetyLayer:
             p_cell = p.state.cell
             if not 0 <= p_cell < self._n_cells:
                 continue
-            p_to = self._graph.next_cell(p_cell, p.state.action)
+            p_to = next_cell(self._graph.exits, p_cell, p.state.action)
             interior = self._cell_edge[p_cell] == edge
             if not interior and self._link_edge[p_cell][p_to] != edge:
                 continue  # not on this edge

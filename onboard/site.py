@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 import yaml
 
+from onboard.actions import next_cell
 from onboard.errors import SiteError
 
 ROLES = ("junction", "load", "dump", "start")
@@ -135,26 +136,24 @@ class CellGraph:
     edge_cells: tuple[tuple[int, ...], ...]  # per edge: its cells from ``from`` to ``to``, ends included
     distance: np.ndarray  # (C, C) int32, steps between cells
 
-    @property
+    # cached, not plain properties: after the first read each is an attribute, which the compiled decision
+    # path reads without running interpreted code
+    @cached_property
     def n_cells(self) -> int:
         return int(self.capacity.shape[0])
 
-    @property
+    @cached_property
     def max_degree(self) -> int:
         return int(self.neighbors.shape[1])
 
     @cached_property
-    def _exits(self) -> list[list[int]]:
-        return self.neighbors.tolist()  # plain lists: numpy scalar indexing costs more than the lookup
+    def exits(self) -> list[list[int]]:
+        """``neighbors`` as plain lists (numpy scalar indexing costs more than the lookup)."""
+        return self.neighbors.tolist()
 
     def next_cell(self, cell: int, action: int) -> int:
-        """The cell ``action`` leads to from ``cell``: itself for a wait, an exit the cell lacks, or an action
-        out of range (a peer's broadcast is read this way too, so it is not validated here)."""
-        if 1 <= action <= self.neighbors.shape[1]:
-            nb = self._exits[cell][action - 1]
-            if nb >= 0:
-                return nb
-        return cell
+        """The cell ``action`` leads to from ``cell`` (:func:`onboard.actions.next_cell`)."""
+        return next_cell(self.exits, cell, action)
 
     @classmethod
     def build(cls, site: Site) -> CellGraph:

@@ -32,7 +32,7 @@ from typing import Protocol
 
 import numpy as np
 
-from onboard.actions import WAIT
+from onboard.actions import WAIT, next_cell
 from onboard.capacity_hold import approach, held, hold_spot, make_way, occupied
 from onboard.control import cell_centre_m
 from onboard.drive_profile import DriveProfile
@@ -88,7 +88,7 @@ class Actor(Protocol):
     def act(self, obs: np.ndarray) -> int: ...
 
 
-@dataclass(slots=True)  # not frozen: built every tick, and a frozen dataclass costs ~5x to build
+@dataclass(slots=True, init=False)  # not frozen, its __init__ written out: built every tick (onboard.messages)
 class TickResult:
     """What one control tick wants sent, and what it decided."""
 
@@ -98,6 +98,15 @@ class TickResult:
     state: TruckState | None  # to the peers, when due
     decided: bool  # a decision step was taken this tick
     event: str | None  # "loaded" / "dumped" / "done" when the task belief changed
+
+    def __init__(self, drive: DriveCommand, decision: SafetyDecision, arm: ArmCommand | None, state: TruckState | None,
+                 decided: bool, event: str | None) -> None:
+        self.drive = drive
+        self.decision = decision
+        self.arm = arm
+        self.state = state
+        self.decided = decided
+        self.event = event
 
 
 class TruckRuntime:
@@ -321,7 +330,7 @@ class TruckRuntime:
         if d >= self._make_way_m:
             return None
         p = peers[i]
-        target = self.site.graph.next_cell(p.state.cell, p.state.action)
+        target = next_cell(self.site.graph.exits, p.state.cell, p.state.action)
         path = [(p.x_m, p.y_m), *self.follower.segment_endpoints(p.state.cell, target)]
         if distance_to_path(x, y, path) >= self._make_way_m:
             return None

@@ -4,6 +4,7 @@ encode errors by field, TruckState's two halves, counter wrap and restart, inter
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import random
@@ -54,7 +55,7 @@ def test_id_scheme_kind_high_bits_truck_low_nibble() -> None:
     enc = CanEncoder(SCHEMA)
     for kind, msg in SAMPLES.items():
         for truck in (0, 5, 15):
-            m = EStop(truck, True) if kind is EStop else type(msg)(**{**vars(msg), "truck": truck})
+            m = EStop(truck, True) if kind is EStop else dataclasses.replace(msg, truck=truck)
             for arb, _ in enc.encode(m):
                 assert arb < 0x800 and arb & 0xF == truck
                 assert FRAME_KINDS[SCHEMA.by_base[arb & 0x7F0].name] is kind

@@ -179,8 +179,8 @@ def test_the_compiled_runtimes_deliver_the_task_in_the_loop(greedy_bundle: tuple
 def test_the_compiled_decision_executes_a_fraction_of_the_bytecodes(greedy_bundle: tuple[Path, Path, Path],
                                                                      tmp_path: Path) -> None:
     """Load-independent, like the budget in test_decision_bench.py: in the truck's install the interpreter runs
-    what is left interpreted (the policy, onnxruntime's wrapper, filterpy's base classes), under a third of the
-    interpreted decision's bytecodes, and the decisions are the same ones."""
+    what is left interpreted (the policy, onnxruntime's wrapper, the site's cell graph), under a fifteenth of
+    the interpreted decision's bytecodes, and the decisions are the same ones."""
     bundle, _, _ = greedy_bundle
     args = ["-m", "tools.bench.decision_latency", "--model", str(bundle / "truck_0.onnx"), "--decisions", "50",
             "--bytecodes", "100"]
@@ -192,8 +192,25 @@ def test_the_compiled_decision_executes_a_fraction_of_the_bytecodes(greedy_bundl
     assert compiled.returncode == 0 and interpreted.returncode == 0, compiled.stderr + interpreted.stderr
     c, i = json.loads(compiled.stdout), json.loads(interpreted.stdout)
     assert (c["decision_path"], i["decision_path"]) == ("compiled", "interpreted")
-    assert c["bytecodes"]["per_decision"] < i["bytecodes"]["per_decision"] / 3, (c["bytecodes"], i["bytecodes"])
+    # under a fifteenth: the records a tick builds have compiled __init__s (a generated one would add ~200)
+    assert c["bytecodes"]["per_decision"] < i["bytecodes"]["per_decision"] / 15, (c["bytecodes"], i["bytecodes"])
     assert c["ticks_without_a_decision"] == i["ticks_without_a_decision"]
+
+
+@needs_onboard_install
+def test_the_compiled_messages_are_read_only(tmp_path: Path) -> None:
+    """In the truck's install a message's fields (``Final``) refuse assignment at run time."""
+    from firmware_sim.sil import installed_env
+
+    code = ("from onboard.messages import DriveCommand\n"
+            "c = DriveCommand(0, 1.0, 0.0, True)\n"
+            "try:\n    c.speed_mps = 2.0\nexcept AttributeError as e:\n    print('refused', e)\n"
+            "print(c)")
+    done = subprocess.run([os.environ["COOPHAUL_ONBOARD_PYTHON"], "-c", code], capture_output=True, text=True,
+                          env=installed_env(), cwd=tmp_path, timeout=60)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.startswith("refused"), done.stdout
+    assert "speed_mps=1.0" in done.stdout
 
 
 def test_a_runtime_python_without_the_runtime_is_refused_in_one_line(tmp_path: Path) -> None:

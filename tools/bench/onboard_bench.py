@@ -24,7 +24,9 @@
 * **Fuzz** (``--fuzz``) — :func:`onboard.links.fuzz.run_fuzz` over both decoders and
   :func:`onboard.bundle.fuzz_bundle_loader`.
 
-The machine's load is reported with the figures: this is a shared 2-core machine.
+The machine's load is reported with the figures: this is a shared 2-core machine; and beside each timed
+stretch (each round of decisions, the jitter SIL) the share of the CPUs the hypervisor took meanwhile,
+``host_steal_percent`` (:mod:`tools.bench.host_steal`).
 """
 
 from __future__ import annotations
@@ -46,6 +48,7 @@ from onboard.actions import n_actions
 from onboard.errors import CoophaulError
 from onboard.observation import site_obs_dim
 from onboard.site import load_site
+from tools.bench.host_steal import StealMeter
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -107,15 +110,17 @@ def compared_latency(site: str, model: Path, decisions: int, paced: int, onboard
         for side, python in (("interpreted", None), ("installed", onboard_python)):
             say(f"round {r + 1}/{rounds}: timing {decisions} decisions, {side} "
                 f"({'this checkout' if python is None else python})")
-            sides[side].append(decision_latency(site, model, decisions, paced=paced if r == 0 else 0,
-                                                bytecodes=300 if r == 0 else 0, python=python))
+            with StealMeter() as steal:
+                timed = decision_latency(site, model, decisions, paced=paced if r == 0 else 0,
+                                         bytecodes=300 if r == 0 else 0, python=python)
+            sides[side].append(timed | {"host_steal_percent": steal.percent})
     out: dict[str, Any] = {}
     for side, runs in sides.items():
         first = dict(runs[0])
         first.update({k: round(statistics.median(x[k] for x in runs), 1) for k in ("p50", "p99", "p99.9")})
         first["max"] = max(x["max"] for x in runs)
-        first["rounds"] = [{k: x[k] for k in ("p50", "p99", "p99.9", "max")} | {"reference": x["reference"]}
-                           for x in runs]
+        first["rounds"] = [{k: x[k] for k in ("p50", "p99", "p99.9", "max", "host_steal_percent")}
+                           | {"reference": x["reference"]} for x in runs]
         out[side] = first
     ratio: dict[str, Any] = {q: round(out["installed"][q] / out["interpreted"][q], 2) for q in ("p50", "p99")}
 
@@ -141,7 +146,8 @@ def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Pr
     with Sil(config, progress) as sil:
         sil.wait_until(sil.operating, 60.0, "starting")
         t0 = time.monotonic()
-        sil.wait_until(lambda: False, seconds, f"measuring loop jitter for {seconds:g} s")
+        with StealMeter() as steal:
+            sil.wait_until(lambda: False, seconds, f"measuring loop jitter for {seconds:g} s")
         measured = time.monotonic() - t0
         sil.stop()
         result = sil.result()
@@ -156,6 +162,7 @@ def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Pr
         "p99_ms": max((r["jitter_ms"] or {}).get("p99", math.nan) for r in rts),
         "rss_mb": max(r["peak_rss_mb"] or math.nan for r in rts),
         "task_finished_meanwhile": result["finished"],
+        "host_steal_percent": steal.percent,
     }
 
 
@@ -185,7 +192,9 @@ def run(site: str = "default", decisions: int = 10_000, jitter_seconds: float = 
         bundle, pub = random_bundle(Path(tmp), site)
         if onboard_python is None:
             say(f"timing {decisions} decisions back to back, then {paced} paced like the runtime's loop")
-            latency = decision_latency(site, bundle / "truck_0.onnx", decisions, paced=paced)
+            with StealMeter() as steal:
+                latency = decision_latency(site, bundle / "truck_0.onnx", decisions, paced=paced)
+            latency["host_steal_percent"] = steal.percent
         else:
             compared = compared_latency(site, bundle / "truck_0.onnx", decisions, paced, onboard_python, rounds, say)
             latency = compared["installed"]
@@ -193,7 +202,7 @@ def run(site: str = "default", decisions: int = 10_000, jitter_seconds: float = 
     result: dict[str, Any] = {
         "decision_us": latency,
         "jitter_ms": {"p99": jitter["p99_ms"], "link": link, "measured_s": jitter["measured_s"],
-                      "per_truck": jitter["per_truck"]},
+                      "host_steal_percent": jitter["host_steal_percent"], "per_truck": jitter["per_truck"]},
         "rss_mb": jitter["rss_mb"],
         "targets": {"decision_p99_us": 200, "jitter_p99_ms": 2.0, "rss_mb": 150},
         "machine": {"cpus": os.cpu_count(), "python": platform.python_version(),
