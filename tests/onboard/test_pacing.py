@@ -61,6 +61,34 @@ def test_a_thread_woken_while_it_polls_gets_the_interpreter_at_once() -> None:
     assert got - sent < 0.02, f"the reader waited {1e3 * (got - sent):.1f} ms for the interpreter"
 
 
+CPU_SHARE = """
+import os, subprocess, sys, time
+from onboard.pacing import sleep_until
+cpu = min(os.sched_getaffinity(0))
+os.sched_setaffinity(0, {cpu})
+hog = subprocess.Popen([sys.executable, "-c", f"import os; os.sched_setaffinity(0, {{{cpu}}}); os.nice(10)\\n"
+                        "while True: pass"])
+try:
+    time.sleep(0.3)
+    c0, t0 = time.thread_time(), time.monotonic()
+    sleep_until(time.monotonic() + 0.5, spin_s=0.5)
+    print((time.thread_time() - c0) / (time.monotonic() - t0))
+finally:
+    hog.kill()
+"""
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs sched_setaffinity (Linux)")
+def test_the_polled_margin_keeps_the_cpu_from_other_work_on_its_core() -> None:
+    """A lower-priority process busy on the same core gets what the scheduler's weights give it (about 10 %
+    at nice 10), not the core: yielding it on every poll, this loop used to get 1-2 % of its own margin and
+    woke late by the other's time slice."""
+    done = subprocess.run([sys.executable, "-c", CPU_SHARE], capture_output=True, text=True, timeout=30)
+    assert done.returncode == 0, done.stderr
+    share = float(done.stdout)
+    assert share > 0.5, f"the polling thread had {100 * share:.0f} % of its core during the margin"
+
+
 def _config(*extra: str):
     p = argparse.ArgumentParser()
     add_arguments(p)
