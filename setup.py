@@ -3,9 +3,10 @@ extension modules (what ``tools/setup.sh --onboard`` does for a truck's install)
 package is pure Python, as a workstation's editable install is. Everything else is in pyproject.toml.
 
 The compiled modules are the same source, type-checked by mypy at build time (a type error fails the build)
-and checked at run time against their annotations; a decision takes 0.56× the machine instructions and
-0.7–0.8× the time (BENCHMARKS.md, "Compiled decision path"). A compiled module sits beside its ``.py`` and is
-imported instead of it, so a compiled install is not for editing: change the source and install again.
+and checked at run time against their annotations; a decision takes 0.40× the machine instructions and
+0.54–0.58× the time at the median (BENCHMARKS.md, "The records a tick builds, compiled"). A compiled module
+sits beside its ``.py`` and is imported instead of it, so a compiled install is not for editing: change the
+source and install again.
 """
 
 from __future__ import annotations
