@@ -179,8 +179,8 @@ def test_the_compiled_runtimes_deliver_the_task_in_the_loop(greedy_bundle: tuple
 def test_the_compiled_decision_executes_a_fraction_of_the_bytecodes(greedy_bundle: tuple[Path, Path, Path],
                                                                      tmp_path: Path) -> None:
     """Load-independent, like the budget in test_decision_bench.py: in the truck's install the interpreter runs
-    what is left interpreted (the policy, onnxruntime's wrapper, the site's cell graph), under a fifteenth of
-    the interpreted decision's bytecodes, and the decisions are the same ones."""
+    what is left interpreted (the policy and onnxruntime's wrapper), under a fifteenth of the interpreted
+    decision's bytecodes, and the decisions are the same ones."""
     bundle, _, _ = greedy_bundle
     args = ["-m", "tools.bench.decision_latency", "--model", str(bundle / "truck_0.onnx"), "--decisions", "50",
             "--bytecodes", "100"]

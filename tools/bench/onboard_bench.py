@@ -119,6 +119,8 @@ def compared_latency(site: str, model: Path, decisions: int, paced: int, onboard
         first = dict(runs[0])
         first.update({k: round(statistics.median(x[k] for x in runs), 1) for k in ("p50", "p99", "p99.9")})
         first["max"] = max(x["max"] for x in runs)
+        steals = [x["host_steal_percent"] for x in runs]  # the side's figure is its rounds', like p50 and p99
+        first["host_steal_percent"] = None if None in steals else round(statistics.median(steals), 1)
         first["rounds"] = [{k: x[k] for k in ("p50", "p99", "p99.9", "max", "host_steal_percent")}
                            | {"reference": x["reference"]} for x in runs]
         out[side] = first
