@@ -30,6 +30,7 @@ from onboard.arrival import in_send_order
 from onboard.bundle import PublicKeyLike
 from onboard.drive_profile import DriveProfile
 from onboard.messages import FirmwareStatus, Message, PositionFix, period_s
+from onboard.rehearsal import Rehearsal
 from onboard.runtime import verified_actor
 from onboard.site import Site
 from onboard.truck_runtime import Actor, TruckRuntime
@@ -52,19 +53,23 @@ class LockstepResult:
     min_distance_m: float
     vetoes: dict[str, int] = field(default_factory=dict)  # control ticks vetoed, by reason, all trucks
     stalls: int = 0  # runtime stalls (``stall_ms``), all trucks
+    rehearsals: int = 0  # decisions rehearsed (``rehearse``), all trucks
 
     def as_dict(self) -> dict[str, object]:
         return {"seed": self.seed, "finished": self.finished, "delivered": self.delivered,
                 "target_loads": self.target_loads, "decision_steps": self.decision_steps,
                 "sim_s": round(self.sim_s, 2), "collisions": self.collisions,
-                "min_distance_m": floor_mm(self.min_distance_m), "vetoes": self.vetoes, "stalls": self.stalls}
+                "min_distance_m": floor_mm(self.min_distance_m), "vetoes": self.vetoes, "stalls": self.stalls,
+                "rehearsals": self.rehearsals}
 
 
 def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup: float = 6.0,
                  timeout_s: float = 120.0, firmware: FirmwareConfig | None = None,
-                 stall_ms: float = 0.0, stall_every_s: float = 0.6) -> LockstepResult:
+                 stall_ms: float = 0.0, stall_every_s: float = 0.6, rehearse: bool = False) -> LockstepResult:
     """Run ``actors`` (truck ``i`` runs ``actors[i]``) on ``site`` until the task is done or ``timeout_s``
-    simulated seconds have passed; with ``stall_ms``, stalling the runtimes (module doc)."""
+    simulated seconds have passed; with ``stall_ms``, stalling the runtimes (module doc); with ``rehearse``,
+    rehearsing decisions before each tick as the runtime's loop does (:mod:`onboard.rehearsal`), which must
+    change nothing of the run but its ``rehearsals``."""
     n = len(actors)
     if not 1 <= n <= site.n_trucks:
         raise ValueError(f"actors: site {site.name!r} has {site.n_trucks} trucks, got {n} actors")
@@ -75,6 +80,7 @@ def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup:
     world = World(site, profile, n)
     fws = [TruckFirmware(i, scale_m=site.scale_m, speedup=speedup, config=firmware, seed=seed) for i in range(n)]
     cores = [TruckRuntime(site, i, actors[i], profile, expected_peers=range(n)) for i in range(n)]
+    rehearsals = [Rehearsal(site, i, actors[i], profile) for i in range(n)] if rehearse else []
     fix_every = round(period_s(PositionFix) / CONTROL_DT_S)
     status_every = round(period_s(FirmwareStatus) / CONTROL_DT_S)
     inbox: list[list[Message]] = [[] for _ in range(n)]  # to each runtime, read at its next tick
@@ -100,6 +106,9 @@ def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup:
             for t, _, msg in in_send_order((inbox[i],), now, drained[i]):
                 cores[i].on_message(msg, t)
             inbox[i], drained[i] = [], now
+            if rehearse and cores[i].may_decide:
+                rehearsals[i].run()  # twice, as the loop's polled margin (onboard.pacing) before its tick
+                rehearsals[i].run()
         results = [(i, cores[i].tick(now)) for i in running]
         for i, res in results:
             fws[i].on_message(res.drive, now)
@@ -122,7 +131,8 @@ def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup:
         tick += 1
     steps = max((c.decisions_at_done if c.decisions_at_done is not None else c.decisions) for c in cores)
     return LockstepResult(seed, world.finished, world.delivered, world.target_loads, steps, world.t,
-                          world.collisions, world.min_distance_m, dict(sorted(vetoes.items())), stalls)
+                          world.collisions, world.min_distance_m, dict(sorted(vetoes.items())), stalls,
+                          sum(r.rehearsals for r in rehearsals))
 
 
 def bundle_actors(bundle: str | os.PathLike, site: Site, public_key: PublicKeyLike, trucks: int | None = None

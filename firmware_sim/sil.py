@@ -108,7 +108,7 @@ class SilConfig:
     ros_estop: bool = False
     """With ``ros_monitor``: it also takes e-stops from ``/fleet/estop`` (``coophaul monitor --estop``)."""
     runtime_args: tuple[str, ...] = ()
-    """More options for every truck runtime (``python -m onboard.runtime --help``), e.g. ``("--no-warm-actor",)``."""
+    """More options for every truck runtime (``python -m onboard.runtime --help``), e.g. ``("--no-rehearsal",)``."""
     runtime_python: str | None = None
     """The interpreter the truck runtimes run in; None, this one (this checkout's code). The python of a truck's
     install (``tools/setup.sh --onboard``) runs what a truck runs: that install's own copy of ``onboard``, its
@@ -605,6 +605,7 @@ class Sil:
             "runtimes": [{"truck": i, "decision_path": s.get("decision_path"), "decisions": s.get("decisions"),
                           "delivered": s.get("delivered"),
                           "jitter_ms": s.get("jitter_ms"), "decision_us": s.get("decision_us"),
+                          "rehearsals": s.get("rehearsals"),
                           "rss_mb": s.get("rss_mb"), "peak_rss_mb": s.get("peak_rss_mb"),
                           "rss_parts_mb": s.get("rss_parts_mb"), "startup_vetoes": s.get("startup_vetoes"),
                           "forbidden_modules": s.get("forbidden_modules"),

@@ -4,7 +4,13 @@ A plain ``time.sleep`` to the deadline wakes late by the kernel's timer slack an
 machine, by however long the host takes to run an idle vCPU again — 0.2–0.4 ms typically here, and
 milliseconds in the host's busy moments (BENCHMARKS.md, "Loop jitter"). :func:`sleep_until` sleeps
 until ``spin_s`` before the deadline and polls the clock for the rest: the wake-up latency falls inside
-the polled margin. The price is the margin's share of a core: 1 ms of each 20 ms period is 5 %.
+the polled margin. The price is the margin's share of a core: 2 ms of each 20 ms period is 10 %.
+
+It can sleep in steps of at most ``chunk_s`` (``--sleep-chunk-ms``; by default in one): this host wakes a
+process that slept 1 ms sooner than one that slept 18 ms. Waking 1.7 ms late or more fell from 2.0–8.8 % of
+the periods to 0.7–2.0 % in a loop of its own, for about 3 % of a core (a wake-up costs some 35 µs of CPU
+here), but in the jitter SIL no effect showed beside the host's steal time (BENCHMARKS.md, "Rehearsing the
+decision").
 
 Each poll releases the GIL (a zero-timeout ``select``), so a link's reader thread woken by a frame takes it
 then, but keeps the CPU. Yielding the CPU on every poll (``os.sched_yield``, as this loop did until
@@ -12,9 +18,13 @@ then, but keeps the CPU. Yielding the CPU on every poll (``os.sched_yield``, as 
 other work on the truck's cores a tick woke 2–4 ms late at the median, against 0.01 ms polling without
 yielding (BENCHMARKS.md, "Polling without yielding").
 
-What the tick will need can be brought back into the caches in that margin (``on_wake``: the runtime runs
-its actor once, :meth:`onboard.policy.OnnxActor.warm`), so that a decision after 20 ms asleep costs what
-one taken right after another does, not several times it.
+What the tick will need can be brought back into the caches in that margin (``on_wake``: the runtime
+rehearses a decision, :mod:`onboard.rehearsal`), so that a decision after 20 ms asleep costs about what one
+taken right after another does, not 2–3 times it. It is called twice: as soon as the sleep ends, which brings
+back what the last 20 ms evicted and costs what a cold decision does (0.1–0.4 ms here), then
+:data:`REFRESH_LEAD_S` before the deadline, warm and short, which refreshes it. A single call there would,
+cold, often run past the deadline; a first call at a fixed lead would often be skipped, since a sleep here
+ends 0.2–0.4 ms late. The time is the margin's, polled away otherwise.
 """
 
 from __future__ import annotations
@@ -23,23 +33,34 @@ import select
 import time
 from collections.abc import Callable
 
-WAKE_LEAD_S = 0.3e-3  # ``on_wake`` runs this long before the deadline: about what a cold actor run costs here
+REFRESH_LEAD_S = 0.3e-3  # ``on_wake``'s second call starts this long before the deadline
 
 
-def sleep_until(deadline: float, spin_s: float = 0.0, on_wake: Callable[[], object] | None = None) -> None:
+def sleep_until(deadline: float, spin_s: float = 0.0, on_wake: Callable[[], object] | None = None,
+                chunk_s: float = 0.0) -> None:
     """Return at ``deadline`` (``time.monotonic`` seconds), or at once if it has passed: asleep until
-    ``spin_s`` before it, then polling the clock, the GIL released between reads and the CPU kept;
-    ``on_wake()`` is called once in that margin, :data:`WAKE_LEAD_S` before the deadline (only after a
-    sleep: a late tick has no time for it)."""
+    ``spin_s`` before it (in sleeps of at most ``chunk_s`` if it is positive, else in one), then polling the
+    clock, the GIL released between reads and the CPU kept;
+    ``on_wake()`` is called in that margin as soon as the sleep ends and again :data:`REFRESH_LEAD_S` before
+    the deadline, each time only while that moment is still ahead (and only after a sleep: a late tick has no
+    time for it)."""
     clock = time.monotonic
     wait = deadline - clock()
     if wait > spin_s:
-        time.sleep(wait - spin_s)
+        if chunk_s > 0.0:
+            wake = deadline - spin_s
+            while (left := wake - clock()) > 0.0:
+                time.sleep(min(left, chunk_s))
+        else:
+            time.sleep(wait - spin_s)
         if on_wake is not None:
-            wake_at = deadline - WAKE_LEAD_S
-            while clock() < wake_at:
-                _release_gil()
-            on_wake()
+            refresh_at = deadline - REFRESH_LEAD_S
+            if clock() < refresh_at:
+                on_wake()
+            if clock() < refresh_at:  # not gone by in the first call (cold, or the host's)
+                while clock() < refresh_at:
+                    _release_gil()
+                on_wake()
     while clock() < deadline:
         _release_gil()
 

@@ -94,12 +94,6 @@ class OnnxActor:
         self.session.run_with_iobinding(self._binding)
         return int(self._out.argmax())
 
-    def warm(self) -> None:
-        """Run the model once on whatever the bound input holds, the result unused: its code and weights back
-        in the caches just before a decision (:func:`onboard.pacing.sleep_until`'s ``on_wake``). On this
-        shared machine an actor run costs ~12 µs 0.1 ms after the last one and ~230 µs 20 ms after it."""
-        self.session.run_with_iobinding(self._binding)
-
     def actions(self, obs: np.ndarray) -> np.ndarray:
         """Greedy actions ``(B,)`` int64 for a batch ``(B, obs_dim)``."""
         return self.probs(obs).argmax(axis=-1).astype(np.int64)

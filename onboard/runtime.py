@@ -36,6 +36,7 @@ from onboard.link_health import LinkHealth
 from onboard.messages import ArmCommand, DriveCommand, Message
 from onboard.observation import LAYOUT_VERSION, actor_io
 from onboard.pacing import sleep_until
+from onboard.rehearsal import Rehearsal
 from onboard.runtime_config import RuntimeConfig, add_arguments, config_from_args
 from onboard.runtime_stats import (
     Samples,
@@ -158,6 +159,7 @@ class RuntimeLoop:
         profile = DriveProfile(self.site, speedup=config.speedup)
         self.core = TruckRuntime(self.site, config.truck, actor, profile,
                                  expected_peers=() if config.solo else None)
+        self.rehearsal = Rehearsal(self.site, config.truck, actor, profile) if config.rehearse else None
         self.links = open_links(config, self.site)
         self.vetoes = VetoLog()
         self.jitter_s = Samples()
@@ -175,14 +177,20 @@ class RuntimeLoop:
     def request_stop(self, *_: object) -> None:
         self._stop = True
 
+    def _rehearse(self) -> None:
+        """A decision rehearsed before the tick (``sleep_until``'s ``on_wake``), while one can come at it."""
+        if self.rehearsal is not None and self.core.may_decide:
+            self.rehearsal.run()
+
     def run(self) -> int:
         cfg = self.config
         signal.signal(signal.SIGTERM, self.request_stop)
         signal.signal(signal.SIGINT, self.request_stop)
         period = 1.0 / cfg.control_hz
         spin_s = min(cfg.spin_ms * 1e-3, period)
+        chunk_s = cfg.sleep_chunk_ms * 1e-3
         core = self.core
-        on_wake = core.warm if cfg.warm_actor and spin_s > 0.0 else None
+        on_wake = self._rehearse if self.rehearsal is not None and spin_s > 0.0 else None
         _log(f"onboard truck {cfg.truck}: bundle {self.bundle_id} on site {self.site.name}, link {cfg.link}, "
              f"decision step {core.step_s:.3f} s, control {cfg.control_hz:g} Hz")
         t_start = time.monotonic()
@@ -211,7 +219,7 @@ class RuntimeLoop:
                 next_tick += period
                 wait = next_tick - time.monotonic()
                 if wait > 0:
-                    sleep_until(next_tick, spin_s, on_wake)
+                    sleep_until(next_tick, spin_s, on_wake, chunk_s)
                     self.jitter_s.add(time.monotonic() - next_tick)
                 else:
                     self.overruns += 1
@@ -320,8 +328,11 @@ class RuntimeLoop:
             "active_vetoes": list(self.vetoes.active),
             "veto_events": [[t, r] for t, r in self.vetoes.events],
             "ticks": self.ticks,
-            "jitter_ms": {**self.jitter_s.summary(1e3), "overruns": self.overruns, "spin_ms": self.config.spin_ms},
+            "jitter_ms": {**self.jitter_s.summary(1e3), "overruns": self.overruns, "spin_ms": self.config.spin_ms,
+                          "sleep_chunk_ms": self.config.sleep_chunk_ms},
             "decision_us": core.decision_us.summary(1.0, 1),
+            # decisions rehearsed, to no effect, before ticks (onboard.rehearsal)
+            "rehearsals": 0 if self.rehearsal is None else self.rehearsal.rehearsals,
             "rss_mb": round(mem["rss"], 1),
             "peak_rss_mb": round(mem["peak"], 1),
             # anon (its own) and file (shared libraries' pages) of rss_mb

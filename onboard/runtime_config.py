@@ -45,11 +45,15 @@ class RuntimeConfig:
     """Drive profile speed-up (see :mod:`onboard.drive_profile`); must match the firmware's world."""
     control_hz: float = 50.0
     """Control loop rate."""
-    spin_ms: float = 1.0
-    warm_actor: bool = True
-    """Run the actor once, to no effect, at the start of each tick's polled margin (``--no-warm-actor``: not)."""
+    spin_ms: float = 2.0
     """The last part of each control period spent polling the clock instead of asleep
     (:func:`onboard.pacing.sleep_until`): ticks wake on time, for this share of a core; 0 sleeps only."""
+    sleep_chunk_ms: float = 0.0
+    """The loop sleeps in steps of at most this (``--sleep-chunk-ms``), 0 (the default): in one
+    (:mod:`onboard.pacing`)."""
+    rehearse: bool = True
+    """Rehearse a decision, to no effect, in each tick's polled margin (:mod:`onboard.rehearsal`;
+    ``--no-rehearsal``: not)."""
     solo: bool = False
     """Expect no peers (bring-up of one truck on a multi-truck site): no peer_stale veto for absent peers."""
     summary: Path | None = None
@@ -92,12 +96,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="drive K times faster than the nominal RC truck (same paths; default 1: the RC truck's own "
                    "speed, 2 s a decision step on the default site; coophaul sim uses 6); must match the firmware")
     p.add_argument("--control-hz", type=float, default=50.0, metavar="HZ", help="control loop rate (default 50)")
-    p.add_argument("--spin-ms", type=float, default=1.0, metavar="MS",
+    p.add_argument("--spin-ms", type=float, default=2.0, metavar="MS",
                    help="the end of each control period spent polling the clock instead of asleep, so ticks wake "
-                        "on time (default 1, about 5%% of a core at 50 Hz; 0 sleeps only)")
-    p.add_argument("--no-warm-actor", dest="warm_actor", action="store_false",
-                   help="do not run the actor once, to no effect, at the start of each --spin-ms margin (by default "
-                   "it does, so that a decision finds its code and weights in the caches: about 1%% of a core)")
+                        "on time and a decision is rehearsed there (default 2, about 10%% of a core at 50 Hz: this "
+                        "host wakes a sleeping process 0.2 ms late typically and over 0.7 ms late one time in ten; "
+                        "1 halves the cost; 0 sleeps only)")
+    p.add_argument("--sleep-chunk-ms", type=float, default=0.0, metavar="MS",
+                   help="sleep in steps of at most MS (default 0: in one). On a virtual machine the host may wake "
+                   "a process that slept 1 ms sooner than one that slept 18 ms (here: late by 1.7 ms or more "
+                   "2-4 times less often, for about 3%% of a core, but no effect showed in the loop's jitter)")
+    p.add_argument("--no-rehearsal", dest="rehearse", action="store_false",
+                   help="do not rehearse a decision, to no effect, in each --spin-ms margin (by default it does, "
+                   "twice, so that a decision finds its code and data in the caches; it uses time the margin "
+                   "polls away anyway)")
     p.add_argument("--solo", action="store_true", help="expect no peers (bring-up of a single truck)")
     p.add_argument("--summary", type=Path, metavar="FILE",
                    help="write a JSON summary (decisions, vetoes, loop jitter, memory) every second and at exit")
@@ -161,6 +172,9 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
     if not 0.0 <= args.spin_ms <= 1e3 / args.control_hz:
         raise CoophaulError(f"--spin-ms: must be in 0..{1e3 / args.control_hz:g} (one control period), "
                             f"got {args.spin_ms}")
+    if not 0.0 <= args.sleep_chunk_ms <= 1e3 / args.control_hz:
+        raise CoophaulError(f"--sleep-chunk-ms: must be in 0..{1e3 / args.control_hz:g} (one control period), "
+                            f"got {args.sleep_chunk_ms}")
     check_speedup(args.speedup)
     check_link_options(args)
     check_max_seconds(args.max_seconds)
@@ -179,7 +193,8 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
         speedup=args.speedup,
         control_hz=args.control_hz,
         spin_ms=args.spin_ms,
-        warm_actor=args.warm_actor,
+        sleep_chunk_ms=args.sleep_chunk_ms,
+        rehearse=args.rehearse,
         solo=args.solo,
         summary=args.summary,
         max_seconds=args.max_seconds,

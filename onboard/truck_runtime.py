@@ -82,8 +82,7 @@ STATE_PERIOD_SLACK_S = 0.005  # due this much early, so a tick a little early (o
 
 
 class Actor(Protocol):
-    """What the runtime needs of a policy: the greedy action for one observation (and, optionally, a ``warm()``
-    that runs it once to no effect, as :class:`onboard.policy.OnnxActor` has)."""
+    """What the runtime needs of a policy: the greedy action for one observation."""
 
     def act(self, obs: np.ndarray) -> int: ...
 
@@ -205,13 +204,12 @@ class TruckRuntime:
         self._stop = DriveCommand(truck=truck, speed_mps=0.0, steer_rad=0.0, enable=True)
         self.standstill = StandstillBreaker(truck)  # onboard.standstill: out of a wait the policy would keep
         self._probs = getattr(actor, "probs", None)
-        self._warm = getattr(actor, "warm", None)
 
-    def warm(self) -> None:
-        """Bring the actor back into the caches before a tick (the loop calls it in the tick's polled margin):
-        one run of it, to no effect; nothing for an actor without ``warm``."""
-        if self._warm is not None and self.operating and not self.task_done:
-            self._warm()
+    @property
+    def may_decide(self) -> bool:
+        """Whether a decision can come at a tick: operating (the safety layer has passed a command) and the task
+        not over. The loop rehearses a decision before each tick only then (:mod:`onboard.rehearsal`)."""
+        return self.operating and not self.task_done
 
     # ------------------------------------------------------------------ inputs
 

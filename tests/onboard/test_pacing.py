@@ -95,8 +95,8 @@ def _config(*extra: str):
     return config_from_args(p.parse_args(["--root", "/tmp/x", "--truck", "0", "--can-interface", "virtual", *extra]))
 
 
-def test_spin_defaults_to_a_millisecond_and_zero_sleeps_only() -> None:
-    assert _config().spin_ms == 1.0
+def test_spin_defaults_to_two_milliseconds_and_zero_sleeps_only() -> None:
+    assert _config().spin_ms == 2.0
     assert _config("--spin-ms", "0").spin_ms == 0.0
 
 
@@ -106,55 +106,77 @@ def test_a_spin_outside_one_control_period_is_refused_in_one_line(bad: str) -> N
         _config("--spin-ms", bad)
 
 
-def test_on_wake_runs_once_in_the_polled_margin_just_before_the_deadline() -> None:
-    """The runtime warms its actor there (``--no-warm-actor`` turns it off): once per sleep, WAKE_LEAD_S before
-    the deadline, never before the sleep's end; and not at all when there was no time to sleep."""
-    from onboard.pacing import WAKE_LEAD_S
+def test_on_wake_runs_when_the_sleep_ends_and_again_just_before_the_deadline() -> None:
+    """The runtime rehearses a decision there (``--no-rehearsal`` turns it off): once as soon as the sleep
+    ends, again REFRESH_LEAD_S before the deadline; neither once its moment is gone (a first call that runs
+    past the second's moment is the only one); none when there was no time to sleep."""
+    from onboard.pacing import REFRESH_LEAD_S
 
     calls: list[float] = []
     deadline = time.monotonic() + 0.03
     sleep_until(deadline, 0.005, lambda: calls.append(time.monotonic()))
     returned = time.monotonic()
-    # (no upper bound: on a loaded machine the sleep itself may overshoot the deadline)
-    assert len(calls) == 1 and deadline - WAKE_LEAD_S <= calls[0] <= returned
+    # (no upper bounds: on a loaded machine the sleep itself may overshoot)
+    assert len(calls) == 2, calls
+    assert deadline - 0.005 <= calls[0] < deadline - REFRESH_LEAD_S <= calls[1] <= returned
     assert returned >= deadline
+    slow: list[float] = []
+    deadline = time.monotonic() + 0.03
+    sleep_until(deadline, 0.005, lambda: (slow.append(time.monotonic()), time.sleep(0.005)))
+    assert len(slow) == 1  # the first call ran past the second's moment: it is not taken late
     late: list[float] = []
     sleep_until(time.monotonic() + 0.001, 0.005, lambda: late.append(time.monotonic()))  # inside the margin already
     sleep_until(time.monotonic() - 1.0, 0.005, lambda: late.append(time.monotonic()))  # past
+    short = time.monotonic() + 0.03
+    sleep_until(short, REFRESH_LEAD_S / 2, lambda: late.append(time.monotonic()))  # a margin shorter than the lead
     assert late == []
-    assert _config().warm_actor and not _config("--no-warm-actor").warm_actor
+    assert _config().rehearse and not _config("--no-rehearsal").rehearse
 
 
-def test_the_runtime_warms_its_actor_only_while_it_may_decide() -> None:
+def test_a_runtime_may_decide_only_while_operating_and_not_done() -> None:
     from onboard.messages import FirmwareStatus, PositionFix
     from onboard.site import load_site
     from onboard.truck_runtime import TruckRuntime
 
-    class Counting:
-        def __init__(self) -> None:
-            self.warmed = 0
-
+    class Fixed:
         def act(self, obs: object) -> int:
             return 0
 
-        def warm(self) -> None:
-            self.warmed += 1
-
     site = load_site("default")
-    actor = Counting()
-    core = TruckRuntime(site, 0, actor, expected_peers=[])
-    core.warm()
-    assert actor.warmed == 0  # not operating yet: no decision can come
+    core = TruckRuntime(site, 0, Fixed(), expected_peers=[])
+    assert not core.may_decide  # not operating yet: no decision can come
     x, y = (float(v) * site.scale_m for v in site.graph.cell_xy[site.node_index[site.starts[0]]])
     for k in range(60):
         t = 0.02 * k
         core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
         core.on_message(PositionFix(0, x, y, 0.02), t)
         core.tick(t)
-    assert core.operating
-    core.warm()
-    assert actor.warmed == 1
+    assert core.operating and core.may_decide
     core.task_done = True
-    core.warm()
-    assert actor.warmed == 1  # the task is over: no decision comes
-    TruckRuntime(site, 0, object(), expected_peers=[]).warm()  # type: ignore[arg-type]  # an actor without warm
+    assert not core.may_decide  # the task is over: no decision comes
+
+
+def test_the_sleep_goes_in_steps_of_at_most_the_chunk_and_still_ends_in_the_margin(
+        monkeypatch: pytest.MonkeyPatch) -> None:
+    asked: list[float] = []
+    real_sleep = time.sleep
+
+    def recording(s: float) -> None:
+        asked.append(s)
+        real_sleep(s)
+
+    monkeypatch.setattr(time, "sleep", recording)
+    deadline = time.monotonic() + 0.012
+    sleep_until(deadline, 0.002, None, chunk_s=0.001)
+    assert time.monotonic() >= deadline
+    assert all(0.0 < s <= 0.001 for s in asked) and 2 <= len(asked) <= 10, asked  # 10 ms asleep, steps of 1 ms
+    asked.clear()
+    sleep_until(time.monotonic() + 0.012, 0.002)  # no chunk: one sleep
+    assert len(asked) == 1 and 0.0 < asked[0] <= 0.010
+
+
+def test_the_sleep_goes_in_one_by_default_and_a_chunk_stays_within_a_period() -> None:
+    assert _config().sleep_chunk_ms == 0.0 and _config("--sleep-chunk-ms", "1").sleep_chunk_ms == 1.0
+    for bad in ("-1", "21"):
+        with pytest.raises(CoophaulError, match=r"--sleep-chunk-ms: must be in 0\.\.20 \(one control period\)"):
+            _config("--sleep-chunk-ms", bad)

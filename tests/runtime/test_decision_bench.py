@@ -24,8 +24,9 @@ def test_the_latency_bench_reports_back_to_back_and_paced_decisions(greedy_bundl
     assert r["reference"]["p50"] > 0
     paced = r["paced"]
     assert paced["n"] == 10 and paced["idle_ticks"] == 2 and 0 < paced["p50"] <= paced["max"]
-    without = paced["without_warm_actor"]  # the same decisions, every other one, with the actor left cold
+    without = paced["without_rehearsal"]  # the same decisions, every other one, none rehearsed before them
     assert 0 < without["p50"] <= without["p99"] <= without["max"]
+    assert 10 <= paced["rehearsals"] <= 2 * 10 * 3  # up to two in each of the 3 periods before each of the 10
     assert r["decision_path"] == "interpreted"  # this checkout's code (a truck's install: test_isolation.py)
     assert set(paced["actor_after_busy_gap_p50_us"]) == {"0.1ms", "1ms", "20ms"}
     assert all(v > 0 for v in paced["actor_after_busy_gap_p50_us"].values())

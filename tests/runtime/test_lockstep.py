@@ -10,6 +10,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -34,6 +35,17 @@ def test_a_run_replays_exactly(actors: list[OnnxActor]) -> None:
     assert a.delivered > 0  # it got somewhere in 20 simulated seconds
     other = run_lockstep(SITE, actors, seed=4, timeout_s=20.0)
     assert other.min_distance_m != a.min_distance_m  # the seed is the sensors' noise: another run
+
+
+def test_rehearsed_decisions_change_nothing_the_fleet_does(actors: list[OnnxActor]) -> None:
+    """The runtime's loop rehearses a decision before each tick (onboard.rehearsal) with the live actor: the
+    same ONNX session and its bound buffers. A whole run with rehearsals is the run without them, bit for bit
+    (the closest approach to the last digit), but for the rehearsals counted."""
+    plain = run_lockstep(SITE, actors, seed=3, timeout_s=30.0)
+    rehearsed = run_lockstep(SITE, actors, seed=3, timeout_s=30.0, rehearse=True)
+    assert plain.rehearsals == 0 and rehearsed.rehearsals > 1_000, rehearsed.as_dict()
+    assert replace(rehearsed, rehearsals=0) == plain
+    assert plain.delivered > 0 and plain.decision_steps > 10  # it decided, and got somewhere
 
 
 @pytest.mark.parametrize("seed", range(6))

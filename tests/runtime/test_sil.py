@@ -52,6 +52,8 @@ def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[
         parts = rt["rss_parts_mb"]  # its own memory, and shared libraries' pages
         assert parts["anon"] > 10 and parts["file"] > 10 and abs(parts["anon"] + parts["file"] - rt["rss_mb"]) < 5
         assert rt["send_errors"] == 0
+        # a decision rehearsed before most ticks while it could decide (two at most each: onboard.pacing)
+        assert rt["decisions"] < rt["rehearsals"] <= 2 * result["wall_s"] * 50, rt
     stats = result["link_stats"]
     assert all(v["delivered"] > 100 for s in stats["runtimes"].values() for v in s.values())
     assert stats["firmware"] and all(v["delivered"] > 100 for v in stats["firmware"].values())

@@ -35,6 +35,7 @@ from onboard.messages import FirmwareStatus, PositionFix, TruckState
 from onboard.observation import TruckObservation
 from onboard.pacing import sleep_until
 from onboard.policy import OnnxActor
+from onboard.rehearsal import Rehearsal
 from onboard.runtime_config import RuntimeConfig
 from onboard.runtime_stats import decision_path, forbidden_modules_loaded, settle_heap
 from onboard.site import Site, load_site
@@ -42,7 +43,8 @@ from onboard.task_belief import TaskBelief
 from onboard.truck_runtime import TruckRuntime
 
 CONTROL_PERIOD_S = 0.02  # the runtime's 50 Hz
-SPIN_S = RuntimeConfig.spin_ms * 1e-3  # the end of each period it polls the clock (--spin-ms), warming the actor
+SPIN_S = RuntimeConfig.spin_ms * 1e-3  # the end of each period it polls the clock (--spin-ms), rehearsing there
+CHUNK_S = RuntimeConfig.sleep_chunk_ms * 1e-3  # and it sleeps in steps of this (--sleep-chunk-ms)
 REFERENCE_WHAT = "a fixed pure-Python loop timed right after each decision: the machine's own tail"
 
 
@@ -66,7 +68,9 @@ class _Harness:
     def __init__(self, site: Site, model: Path, decisions: int, seed: int) -> None:
         self.site = site
         self.actor = OnnxActor(model)
-        self.core = core = TruckRuntime(site, 0, self.actor, DriveProfile(site, speedup=8.0))
+        profile = DriveProfile(site, speedup=8.0)
+        self.core = core = TruckRuntime(site, 0, self.actor, profile)
+        self.rehearsal = Rehearsal(site, 0, self.actor, profile)  # as the runtime's loop rehearses
         rng = np.random.default_rng(seed)
         self.xy = xy = site.graph.cell_xy * site.scale_m
         # a walk over the map's cells, the peer somewhere else, so decisions see varied observations
@@ -106,14 +110,15 @@ class _Harness:
         decided = self.core.tick(self.t).decided
         return (time.perf_counter() - t0) * 1e6, decided
 
-    def wait_period(self, warm: bool) -> None:
+    def wait_period(self, rehearse: bool) -> None:
         """The rest of a control period as the runtime's loop spends it: asleep, then polling the clock for the
-        last ``SPIN_S``, the actor warmed at the start of that margin unless ``warm`` is False (``--no-warm-actor``)."""
-        sleep_until(time.monotonic() + CONTROL_PERIOD_S, SPIN_S, self.core.warm if warm else None)
+        last ``SPIN_S``, a decision rehearsed in that margin unless ``rehearse`` is False (``--no-rehearsal``); asleep
+        as it sleeps (in steps of ``CHUNK_S``; 0, its default: in one)."""
+        sleep_until(time.monotonic() + CONTROL_PERIOD_S, SPIN_S, self.rehearsal.run if rehearse else None, CHUNK_S)
 
-    def idle_tick(self, warm: bool = True) -> None:
+    def idle_tick(self, rehearse: bool = True) -> None:
         """One control period as the runtime spends it between decisions: its wait, then a tick that only steers."""
-        self.wait_period(warm)
+        self.wait_period(rehearse)
         self.t += CONTROL_PERIOD_S
         self.core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), self.t)
         self.core.tick(self.t)
@@ -224,8 +229,8 @@ def actor_after_gaps(actor: OnnxActor, gaps_ms: tuple[float, ...] = (0.1, 1.0, 2
 
 def paced_latency(site: Site, model: Path, decisions: int = 300, idle_ticks: int = 4, seed: int = 0) -> dict[str, Any]:
     """The same decision taken as the runtime's loop takes it: after ``idle_ticks`` control periods of sleeping
-    and steering, and a period's wait, the actor warmed in each period's polled margin (the runtime's default).
-    Every other decision is taken without the warm-up (``--no-warm-actor``: ``without_warm_actor``), so the two
+    and steering, and a period's wait, a decision rehearsed in each period's polled margin (the runtime's
+    default). Every other decision is taken without it (``--no-rehearsal``: ``without_rehearsal``), so the two
     share the machine's phases. The same-run baseline is the reference loop timed after one period asleep
     (cold) and right after it (warm), so the machine's own cost of coming back from idle shows beside the
     decision's."""
@@ -234,26 +239,27 @@ def paced_latency(site: Site, model: Path, decisions: int = 300, idle_ticks: int
     cold = np.empty(decisions)
     warm = np.empty(decisions)
     for i in range(2 * decisions):
-        warmed = i % 2 == 0
+        rehearsed = i % 2 == 0
         for _ in range(idle_ticks):
-            h.idle_tick(warmed)
-        h.wait_period(warmed)
-        fix, _, _ = h.prepare(i)
-        out[warmed][i // 2], _ = h.decide(fix)
-        if warmed:
+            h.idle_tick(rehearsed)
+        fix, _, _ = h.prepare(i)  # before the wait, as the runtime's inputs are in before its margin
+        h.wait_period(rehearsed)
+        out[rehearsed][i // 2], _ = h.decide(fix)
+        if rehearsed:
             time.sleep(CONTROL_PERIOD_S)
             cold[i // 2] = _timed_reference()
             warm[i // 2] = _timed_reference()
     c, w = percentiles(cold), percentiles(warm)
     without = percentiles(out[False])
     return {**percentiles(out[True]), "idle_ticks": idle_ticks,
-            "without_warm_actor": {k: without[k] for k in ("p50", "p99", "p99.9", "max")},
+            "without_rehearsal": {k: without[k] for k in ("p50", "p99", "p99.9", "max")},
+            "rehearsals": h.rehearsal.rehearsals,
             "reference_after_idle": {"p50": c["p50"], "p99": c["p99"]},
             "reference_warm": {"p50": w["p50"], "p99": w["p99"]},
             "actor_after_busy_gap_p50_us": actor_after_gaps(h.actor),
             "what": f"one decision after {idle_ticks} control periods asleep and steering, and a period's wait, "
-                    f"as in the runtime's loop ({SPIN_S * 1e3:g} ms polled at each period's end, the actor warmed "
-                    "at its start)"}
+                    f"as in the runtime's loop ({SPIN_S * 1e3:g} ms polled at each period's end, a decision "
+                    "rehearsed in it)"}
 
 
 def main(argv: list[str] | None = None) -> int:

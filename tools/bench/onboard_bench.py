@@ -160,7 +160,7 @@ def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Pr
         "per_truck": [{"truck": r["truck"], "decision_path": r.get("decision_path"), "jitter_ms": r["jitter_ms"],
                        "rss_mb": r["rss_mb"],
                        "peak_rss_mb": r["peak_rss_mb"], "rss_parts_mb": r.get("rss_parts_mb"),
-                       "in_loop_decide_us": r["decision_us"]} for r in rts],
+                       "in_loop_decide_us": r["decision_us"], "rehearsals": r.get("rehearsals")} for r in rts],
         "p99_ms": max((r["jitter_ms"] or {}).get("p99", math.nan) for r in rts),
         "rss_mb": max(r["peak_rss_mb"] or math.nan for r in rts),
         "task_finished_meanwhile": result["finished"],
