@@ -178,9 +178,15 @@ class RuntimeLoop:
         self._stop = True
 
     def _rehearse(self) -> None:
-        """A decision rehearsed before the tick (``sleep_until``'s ``on_wake``), while one can come at it."""
-        if self.rehearsal is not None and self.core.may_decide:
+        """A decision rehearsed before the tick (``sleep_until``'s ``on_wake``), while one can come at it. It only
+        warms the caches: should it ever fail, rehearsals stop and the truck goes on without them."""
+        if self.rehearsal is None or not self.core.may_decide:
+            return
+        try:
             self.rehearsal.run()
+        except Exception as exc:  # nothing of the truck's own control may depend on a rehearsal
+            _log(f"onboard truck {self.config.truck}: rehearsals stopped: {type(exc).__name__}: {exc}")
+            self.rehearsal = None
 
     def run(self) -> int:
         cfg = self.config

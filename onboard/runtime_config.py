@@ -98,13 +98,13 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--control-hz", type=float, default=50.0, metavar="HZ", help="control loop rate (default 50)")
     p.add_argument("--spin-ms", type=float, default=2.0, metavar="MS",
                    help="the end of each control period spent polling the clock instead of asleep, so ticks wake "
-                        "on time and a decision is rehearsed there (default 2, about 10%% of a core at 50 Hz: this "
-                        "host wakes a sleeping process 0.2 ms late typically and over 0.7 ms late one time in ten; "
-                        "1 halves the cost; 0 sleeps only)")
+                        "on time and a decision is rehearsed there (default 2, about 10%% of a core at 50 Hz: on the "
+                        "project's development VM a sleep ends 0.2 ms late typically and 0.7 ms or more late in "
+                        "5-20%% of the periods; 1 halves the cost; 0 sleeps only)")
     p.add_argument("--sleep-chunk-ms", type=float, default=0.0, metavar="MS",
                    help="sleep in steps of at most MS (default 0: in one). On a virtual machine the host may wake "
-                   "a process that slept 1 ms sooner than one that slept 18 ms (here: late by 1.7 ms or more "
-                   "2-4 times less often, for about 3%% of a core, but no effect showed in the loop's jitter)")
+                   "a process that slept 1 ms sooner than one that slept 18 ms (on the development VM: late by 1.7 ms "
+                   "or more 2-4 times less often, for about 3%% of a core, but no effect showed in the loop's jitter)")
     p.add_argument("--no-rehearsal", dest="rehearse", action="store_false",
                    help="do not rehearse a decision, to no effect, in each --spin-ms margin (by default it does, "
                    "twice, so that a decision finds its code and data in the caches; it uses time the margin "

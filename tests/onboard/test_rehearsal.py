@@ -43,3 +43,31 @@ def test_each_rehearsal_is_one_decision_through_the_actor_for_every_truck(site_n
         obs = actor.observations[-1]
         assert obs.shape == (site_obs_dim(site),) and np.isfinite(obs).all() and obs.any()  # a real observation
 
+
+
+def test_a_failing_rehearsal_stops_the_rehearsals_and_not_the_truck(capsys: pytest.CaptureFixture[str]) -> None:
+    """The loop's ``on_wake`` (a unit test of that one method: the loop around it is the SIL's to show)."""
+    from types import SimpleNamespace
+
+    from onboard.runtime import RuntimeLoop
+
+    class Failing:
+        runs = 0
+
+        def run(self) -> None:
+            self.runs += 1
+            raise ValueError("boom")
+
+    loop = RuntimeLoop.__new__(RuntimeLoop)
+    loop.config = SimpleNamespace(truck=1)  # type: ignore[assignment]
+    loop.core = SimpleNamespace(may_decide=False)  # type: ignore[assignment]
+    failing = Failing()
+    loop.rehearsal = failing  # type: ignore[assignment]
+    loop._rehearse()
+    assert failing.runs == 0  # no decision can come: nothing rehearsed
+    loop.core.may_decide = True
+    loop._rehearse()  # no exception out of it
+    assert failing.runs == 1 and loop.rehearsal is None
+    assert capsys.readouterr().err == "onboard truck 1: rehearsals stopped: ValueError: boom\n"
+    loop._rehearse()
+    assert failing.runs == 1
