@@ -159,7 +159,9 @@ class RuntimeLoop:
         profile = DriveProfile(self.site, speedup=config.speedup)
         self.core = TruckRuntime(self.site, config.truck, actor, profile,
                                  expected_peers=() if config.solo else None)
-        self.rehearsal = Rehearsal(self.site, config.truck, actor, profile) if config.rehearse else None
+        # only where it will run: a loop with no polled margin (--spin-ms 0) has no time for it
+        rehearses = config.rehearse and config.spin_ms > 0.0
+        self.rehearsal = Rehearsal(self.site, config.truck, actor, profile) if rehearses else None
         self.links = open_links(config, self.site)
         self.vetoes = VetoLog()
         self.jitter_s = Samples()
@@ -196,7 +198,7 @@ class RuntimeLoop:
         spin_s = min(cfg.spin_ms * 1e-3, period)
         chunk_s = cfg.sleep_chunk_ms * 1e-3
         core = self.core
-        on_wake = self._rehearse if self.rehearsal is not None and spin_s > 0.0 else None
+        on_wake = self._rehearse if self.rehearsal is not None else None
         _log(f"onboard truck {cfg.truck}: bundle {self.bundle_id} on site {self.site.name}, link {cfg.link}, "
              f"decision step {core.step_s:.3f} s, control {cfg.control_hz:g} Hz")
         t_start = time.monotonic()

@@ -141,6 +141,14 @@ def check_port_offset(offset: int, option: str = "--port-offset") -> int:
     return offset
 
 
+def check_within_period(flag: str, ms: float, control_hz: float) -> float:
+    """A duration in ms from 0 to one control period, else a one-line error naming ``flag``."""
+    period_ms = 1e3 / control_hz
+    if not 0.0 <= ms <= period_ms:
+        raise CoophaulError(f"{flag}: must be in 0..{period_ms:g} (one control period), got {ms}")
+    return ms
+
+
 def check_max_seconds(value: float | None) -> float | None:
     """``--max-seconds``: None (run until signalled) or a finite number > 0, else a one-line error."""
     if value is not None and not (math.isfinite(value) and value > 0):
@@ -169,12 +177,8 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
         raise CoophaulError(f"--truck: must be >= 0, got {args.truck}")
     if not 1.0 <= args.control_hz <= 1000.0:
         raise CoophaulError(f"--control-hz: must be in 1..1000, got {args.control_hz}")
-    if not 0.0 <= args.spin_ms <= 1e3 / args.control_hz:
-        raise CoophaulError(f"--spin-ms: must be in 0..{1e3 / args.control_hz:g} (one control period), "
-                            f"got {args.spin_ms}")
-    if not 0.0 <= args.sleep_chunk_ms <= 1e3 / args.control_hz:
-        raise CoophaulError(f"--sleep-chunk-ms: must be in 0..{1e3 / args.control_hz:g} (one control period), "
-                            f"got {args.sleep_chunk_ms}")
+    check_within_period("--spin-ms", args.spin_ms, args.control_hz)
+    check_within_period("--sleep-chunk-ms", args.sleep_chunk_ms, args.control_hz)
     check_speedup(args.speedup)
     check_link_options(args)
     check_max_seconds(args.max_seconds)

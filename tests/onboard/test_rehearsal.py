@@ -44,7 +44,6 @@ def test_each_rehearsal_is_one_decision_through_the_actor_for_every_truck(site_n
         assert obs.shape == (site_obs_dim(site),) and np.isfinite(obs).all() and obs.any()  # a real observation
 
 
-
 def test_a_failing_rehearsal_stops_the_rehearsals_and_not_the_truck(capsys: pytest.CaptureFixture[str]) -> None:
     """The loop's ``on_wake`` (a unit test of that one method: the loop around it is the SIL's to show)."""
     from types import SimpleNamespace
