@@ -74,9 +74,9 @@ MODEL_METADATA_KEYS = (
 _NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]{0,127}")
 _HEX64 = re.compile(r"[0-9a-f]{64}")
 _KEY_ID = re.compile(r"[0-9a-f]{16}")
-PUB_NAME = "signing.pub"  # ROOT/signing.pub: the runtime's default trust anchor (runtime_config.DEFAULT_PUB)
+PUB_NAME = "signing.pub"  # ROOT/signing.pub: the runtime's default trust anchor (its --pub)
 TRUCK_NAME = "truck_id"  # ROOT/truck_id: the truck the root was installed for; the runtime refuses another --truck
-FLEET_KEY_NAME = "fleet.key"  # ROOT/fleet.key: the fleet's MAVLink signing key (runtime_config.DEFAULT_FLEET_KEY)
+FLEET_KEY_NAME = "fleet.key"  # ROOT/fleet.key: the fleet's MAVLink signing key (the runtime's --key)
 
 PublicKeyLike = Ed25519PublicKey | bytes | str | os.PathLike
 

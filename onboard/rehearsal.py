@@ -19,12 +19,14 @@ from __future__ import annotations
 
 from onboard.drive_profile import DriveProfile
 from onboard.messages import FirmwareStatus, PositionFix, TruckState
+from onboard.runtime_stats import Samples
 from onboard.site import Site
 from onboard.task_belief import TaskBelief
 from onboard.truck_runtime import Actor, TruckRuntime
 
 BRING_UP_TICKS = 20  # ticks of the understudy's bring-up: armed, fixed and operating (the safety layer passed it)
 STEP_S = 0.02  # the understudy's clock advances this much per rehearsal: one control period at 50 Hz
+TIMES_KEPT = 256  # the understudy's ring of decision times (the live runtime keeps 131,072: 1 MB once filled)
 
 
 class Rehearsal:
@@ -32,6 +34,7 @@ class Rehearsal:
 
     def __init__(self, site: Site, truck: int, actor: Actor, profile: DriveProfile | None = None) -> None:
         self.understudy = core = TruckRuntime(site, truck, actor, profile)
+        core.decision_us = Samples(TIMES_KEPT)  # nobody reads a rehearsal's times: not a megabyte of them
         s = site.scale_m
         start = site.node_index[site.starts[truck]]
         x, y = (float(v) * s for v in site.graph.cell_xy[start])

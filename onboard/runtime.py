@@ -147,6 +147,12 @@ class RuntimeLoop:
     """The runtime process: bundle, links, a monotonic 50 Hz schedule, logs and a summary."""
 
     RECV_BUDGET = 400  # messages drained per link per tick, so a flood cannot stall the loop
+    # A drain more than this many control periods after the last one follows a stall of this process:
+    # it reads on until each link has been quiet for CATCH_UP_QUIET_S (at most CATCH_UP_MAX_S), so the
+    # whole backlog is spread back over its span at once (Link.recv_backlog).
+    STALL_PERIODS = 2.0
+    CATCH_UP_QUIET_S = 0.002
+    CATCH_UP_MAX_S = 0.02
 
     def __init__(self, config: RuntimeConfig) -> None:
         self.config = config
@@ -171,6 +177,7 @@ class RuntimeLoop:
         self.relayed_estops = 0
         self.backdated = 0  # messages fed at an earlier time than their drain's (a backlog)
         self.max_backdate_s = 0.0
+        self.catch_ups = 0  # drains after a stall that read on until the links were quiet
         self._t_drain = -math.inf
         self._stop = False
         self._t0_wall = time.time()
@@ -211,7 +218,7 @@ class RuntimeLoop:
                 now = time.monotonic()
                 if cfg.max_seconds is not None and now - t_start >= cfg.max_seconds:
                     break
-                self._drain(now)
+                now = self._drain(now)
                 result = core.tick(now)
                 self._send(result)
                 self._note(result, now)
@@ -238,14 +245,22 @@ class RuntimeLoop:
             self._shutdown()
         return 0
 
-    def _drain(self, now: float) -> None:
-        """Read every link, then feed what came in the order (and at the times) it was sent.
+    def _drain(self, now: float) -> float:
+        """Read every link, then feed what came in the order (and at the times) it was sent; returns
+        the time of the drain (later than ``now`` when it had to read a backlog to its end).
 
         A backlog (after a stall of this process) is spread back over the span its streams show
-        (:mod:`onboard.arrival`), so old fixes and odometry are not taken for new ones."""
+        (:mod:`onboard.arrival`), so old fixes and odometry are not taken for new ones. For that the
+        drain must see all of it: after a stall it reads on until the links are quiet."""
         core = self.core
         links = (self.links.firmware,) if self.links.shared else (self.links.firmware, self.links.peers)
-        batches = [link.recv_queued(self.RECV_BUDGET) for link in links]
+        if now - self._t_drain > self.STALL_PERIODS / self.config.control_hz and math.isfinite(self._t_drain):
+            batches = [link.recv_backlog(self.RECV_BUDGET, self.CATCH_UP_QUIET_S, self.CATCH_UP_MAX_S)
+                       for link in links]
+            self.catch_ups += 1
+            now = time.monotonic()
+        else:
+            batches = [link.recv_queued(self.RECV_BUDGET) for link in links]
         since, self._t_drain = self._t_drain, now
         for t, k, msg in in_send_order(batches, now, since):
             if t < now:
@@ -253,6 +268,7 @@ class RuntimeLoop:
                 self.max_backdate_s = max(self.max_backdate_s, now - t)
             if core.on_message(msg, t) and k == 1:  # an e-stop heard from the peers (MAVLink's own link)
                 self._relay_estop(msg)
+        return now
 
     def _relay_estop(self, msg: Message) -> None:
         """MAVLink: the firmware hears only its runtime, so an e-stop from the fleet is passed on."""
@@ -347,7 +363,8 @@ class RuntimeLoop:
             "rss_parts_mb": {k: round(mem[k], 1) for k in ("anon", "file", "shmem") if k in mem},
             "send_errors": self.send_errors,
             "relayed_estops": self.relayed_estops,
-            "backlog": {"backdated": self.backdated, "max_backdate_ms": round(self.max_backdate_s * 1e3, 1)},
+            "backlog": {"backdated": self.backdated, "max_backdate_ms": round(self.max_backdate_s * 1e3, 1),
+                        "catch_ups": self.catch_ups},
             "link_stats": self.links.stats(),
             "forbidden_modules": forbidden_modules_loaded(),
         }

@@ -11,12 +11,12 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+# under --root, where `coophaul flash` puts them: the bundles' public key, the fleet's MAVLink signing key
+from onboard.bundle import FLEET_KEY_NAME, PUB_NAME
 from onboard.drive_profile import check_speedup
 from onboard.errors import CoophaulError
 
 LINK_NAMES = ("can", "mavlink")
-DEFAULT_PUB = "signing.pub"  # under --root, where `coophaul flash` users are told to put it
-DEFAULT_FLEET_KEY = "fleet.key"  # under --root: the MAVLink signing key shared by the fleet
 
 
 @dataclass(frozen=True)
@@ -67,11 +67,11 @@ class RuntimeConfig:
 
     @property
     def pub_path(self) -> Path:
-        return self.pub if self.pub is not None else self.root / DEFAULT_PUB
+        return self.pub if self.pub is not None else self.root / PUB_NAME
 
     @property
     def key_path(self) -> Path:
-        return self.key if self.key is not None else self.root / DEFAULT_FLEET_KEY
+        return self.key if self.key is not None else self.root / FLEET_KEY_NAME
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -88,9 +88,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--can-channel", metavar="CHANNEL",
                    help="CAN channel: serial device or slcan hub pty for slcan, can0 for socketcan")
     p.add_argument("--key", type=Path, metavar="KEYFILE",
-                   help=f"MAVLink signing key shared by the fleet (default ROOT/{DEFAULT_FLEET_KEY})")
+                   help=f"MAVLink signing key shared by the fleet (default ROOT/{FLEET_KEY_NAME})")
     p.add_argument("--pub", type=Path, metavar="PUBKEY",
-                   help=f"Ed25519 public key bundles must verify with (default ROOT/{DEFAULT_PUB})")
+                   help=f"Ed25519 public key bundles must verify with (default ROOT/{PUB_NAME})")
     p.add_argument("--port-offset", type=int, default=0, metavar="N", help="shift every MAVLink port by N (tests)")
     p.add_argument("--speedup", type=float, default=1.0, metavar="K",
                    help="drive K times faster than the nominal RC truck (same paths; default 1: the RC truck's own "

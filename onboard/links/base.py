@@ -190,6 +190,23 @@ class Link(ABC):
             out.append(msg)
         return out
 
+    def recv_backlog(self, limit: int, quiet_s: float, max_s: float) -> list[Message]:
+        """What :meth:`recv_queued` gives, and then what goes on coming in with no pause of ``quiet_s``,
+        for at most ``max_s``: a backlog whole. After a stall of the caller's process, a link that reads
+        in a thread of its own (CAN) may still be parsing the backlog when the caller wakes; what a
+        drain then missed would come in over the next ticks and pass for news of those ticks."""
+        out = self.recv_queued(limit)
+        end = self._clock() + max_s
+        while len(out) < limit:
+            wait = min(quiet_s, end - self._clock())
+            if wait <= 0.0:
+                break
+            msg = self.recv(wait)
+            if msg is None:
+                break
+            out.append(msg)
+        return out
+
     def is_fresh(self, kind: type, truck: int, now: float | None = None) -> bool:
         """Whether (kind, truck) was delivered within 10x its period (``now`` on the link's clock)."""
         return self.freshness.is_fresh(kind, truck, now)

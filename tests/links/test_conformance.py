@@ -79,6 +79,23 @@ class LinkConformance:
         assert [m.delivered for m in got] == list(range(40))  # type: ignore[attr-defined]
         assert rx.stats.rejected_total == 0
 
+    def test_backlog_read_whole(self) -> None:
+        """``recv_backlog`` reads on while messages keep coming (here, while a burst is still on its way
+        or in the reader's hands), stops once the link is quiet, and returns [] from an idle link."""
+        tx, rx = self.h.pair(TruckState)
+        sent = [TruckState(1, 0.5 * i, 0.0, 0.0, 0.1, i, False, True, i, 1) for i in range(40)]
+        for m in sent:
+            tx.send(m)
+        got = rx.recv_backlog(1000, quiet_s=0.25, max_s=10.0)
+        assert [m.delivered for m in got] == list(range(40))  # type: ignore[attr-defined]
+        t0 = time.monotonic()
+        assert rx.recv_backlog(1000, quiet_s=0.05, max_s=10.0) == []
+        assert time.monotonic() - t0 < 1.0  # it waited for quiet, not for max_s
+        for m in sent[:5]:
+            tx.send(m)
+        assert len(rx.recv_backlog(3, quiet_s=0.25, max_s=10.0)) == 3  # at most the limit; the rest stays
+        assert len(collect(rx, lambda: rx.stats.delivered >= 45)) == 2
+
     def test_bad_crc_rejected_then_recovers(self) -> None:
         tx, rx = self.h.pair(DriveCommand)
         for unit in self.h.wire(tx, CMD):

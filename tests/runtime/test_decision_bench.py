@@ -16,7 +16,8 @@ from tests.runtime.conftest import REPO, run_python
 def test_the_latency_bench_reports_back_to_back_and_paced_decisions(greedy_bundle: tuple[Path, Path, Path]) -> None:
     bundle, _, _ = greedy_bundle
     done = run_python(["-m", "tools.bench.decision_latency", "--model", str(bundle / "truck_0.onnx"),
-                       "--decisions", "300", "--paced", "10", "--idle-ticks", "2"], timeout=120)
+                       "--decisions", "300", "--paced", "10", "--idle-ticks", "2", "--rehearsal-memory", "400"],
+                      timeout=120)
     assert done.returncode == 0, done.stderr
     r = json.loads(done.stdout)
     assert r["n"] == 300 and r["ticks_without_a_decision"] < 30
@@ -31,6 +32,9 @@ def test_the_latency_bench_reports_back_to_back_and_paced_decisions(greedy_bundl
     assert set(paced["actor_after_busy_gap_p50_us"]) == {"0.1ms", "1ms", "20ms"}
     assert all(v > 0 for v in paced["actor_after_busy_gap_p50_us"].values())
     assert r["trainer_side_modules_loaded"] == []
+    memory = r["rehearsal_memory"]  # 2,000 rehearsals, then four quarters of 400
+    assert [g["rehearsals"] for g in memory["growth"]] == [2100, 2200, 2300, 2400]
+    assert 50 < memory["rss_mb_after_warm"] < 150 and all(abs(g["grown_mb"]) < 5 for g in memory["growth"])
 
 
 # What one decision executes, in bytecodes (3,807 at 048a724 with this bundle; 3,736 with the demo swarm's): a

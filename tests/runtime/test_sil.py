@@ -119,7 +119,8 @@ def test_trucks_whose_computers_stall_still_finish(greedy_bundle: tuple[Path, Pa
          f"backlogs {[rt['backlog'] for rt in result['runtimes']]}")
     assert result["stalls"]["count"] >= 15
     assert all(rt["stalls"] >= 4 for rt in result["runtimes"])
-    assert all(rt["backlog"]["backdated"] > 0 and rt["backlog"]["max_backdate_ms"] >= 60.0
+    # each stall's backlog read to its end (Link.recv_backlog), so spread back over most of the 100 ms
+    assert all(rt["backlog"]["catch_ups"] >= 4 and rt["backlog"]["max_backdate_ms"] >= 60.0
                for rt in result["runtimes"])
     assert result["finished"] and result["loads_delivered"] == 8
     assert result["decision_steps"] <= 110  # 78-102 in eight runs; unstalled 77-89

@@ -15,6 +15,9 @@ of a random walk over the map, with the peer somewhere else, so the observations
 untimed ones), by function: a figure that, unlike microseconds, does not move with the machine's load, for
 comparing one commit's decision path with another's on a noisy host (`tests/runtime/test_decision_bench.py`
 holds it to a budget).
+
+``--rehearsal-memory N`` also reports how much a process grows over N rehearsals in a row (resident MB after
+2,000 and then after each quarter of N): what the understudy of :mod:`onboard.rehearsal` costs in memory.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from onboard.pacing import sleep_until
 from onboard.policy import OnnxActor
 from onboard.rehearsal import Rehearsal
 from onboard.runtime_config import RuntimeConfig
-from onboard.runtime_stats import decision_path, forbidden_modules_loaded, settle_heap
+from onboard.runtime_stats import decision_path, forbidden_modules_loaded, memory_mb, settle_heap
 from onboard.site import Site, load_site
 from onboard.task_belief import TaskBelief
 from onboard.truck_runtime import TruckRuntime
@@ -262,6 +265,21 @@ def paced_latency(site: Site, model: Path, decisions: int = 300, idle_ticks: int
                     "rehearsed in it)"}
 
 
+def rehearsal_memory(site: Site, model: Path, rehearsals: int, warm: int = 2000) -> dict[str, Any]:
+    """Resident MB of this process after ``warm`` rehearsals, and its growth after each quarter of ``rehearsals``
+    more: what a runtime's understudy holds once it has run for hours (a ring fills, the heap settles)."""
+    rehearsal = Rehearsal(site, 0, OnnxActor(model), DriveProfile(site, speedup=6.0))
+    for _ in range(warm):
+        rehearsal.run()
+    base = memory_mb()["rss"]
+    growth, quarter = [], max(1, rehearsals // 4)
+    for done in range(quarter, rehearsals + 1, quarter):
+        for _ in range(quarter):
+            rehearsal.run()
+        growth.append({"rehearsals": warm + done, "grown_mb": round(memory_mb()["rss"] - base, 2)})
+    return {"rss_mb_after_warm": round(base, 1), "growth": growth}
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m tools.bench.decision_latency", description=__doc__.splitlines()[0])
     p.add_argument("--model", type=Path, required=True, help="an exported actor (truck 0 of the site)")
@@ -274,9 +292,12 @@ def main(argv: list[str] | None = None) -> int:
                    help="control periods between paced decisions (default 4)")
     p.add_argument("--bytecodes", type=int, default=0, metavar="N",
                    help="also count the bytecodes executed per decision over N decisions (default 0: none)")
+    p.add_argument("--rehearsal-memory", type=int, default=0, metavar="N",
+                   help="also report how much the process grows over N rehearsals in a row (default 0: not)")
     args = p.parse_args(argv)
-    if args.decisions < 1 or args.paced < 0 or args.idle_ticks < 0 or args.bytecodes < 0:
-        p.error("--decisions must be at least 1, --paced, --idle-ticks and --bytecodes at least 0")
+    if args.decisions < 1 or min(args.paced, args.idle_ticks, args.bytecodes, args.rehearsal_memory) < 0:
+        p.error("--decisions must be at least 1, --paced, --idle-ticks, --bytecodes and --rehearsal-memory "
+                "at least 0")
     try:
         site = load_site(args.site)
         result = decision_latency(site, args.model, args.decisions, args.seed)
@@ -284,6 +305,8 @@ def main(argv: list[str] | None = None) -> int:
             result["paced"] = paced_latency(site, args.model, args.paced, args.idle_ticks, args.seed)
         if args.bytecodes > 0:
             result["bytecodes"] = decision_bytecodes(site, args.model, args.bytecodes, args.seed)
+        if args.rehearsal_memory > 0:
+            result["rehearsal_memory"] = rehearsal_memory(site, args.model, args.rehearsal_memory)
     except CoophaulError as exc:
         print(f"decision_latency: error: {exc}", file=sys.stderr)
         return 2

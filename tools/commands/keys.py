@@ -20,14 +20,13 @@ from pathlib import Path
 from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
-from onboard.bundle import key_id
+from onboard.bundle import FLEET_KEY_NAME, PUB_NAME, key_id
 from onboard.errors import CoophaulError
 from onboard.links.mavlink_keys import generate_key, save_key
-from onboard.runtime_config import DEFAULT_FLEET_KEY
 
 PRIVATE = "signing.key"
-PUBLIC = "signing.pub"
-FLEET = DEFAULT_FLEET_KEY
+PUBLIC = PUB_NAME  # the name `coophaul flash --pub` installs it under, the runtime's default
+FLEET = FLEET_KEY_NAME
 
 
 class SigningKeyError(CoophaulError):
