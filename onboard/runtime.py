@@ -160,9 +160,10 @@ class RuntimeLoop:
         if not 0 <= config.truck < self.site.n_trucks:
             raise CoophaulError(f"--truck: {config.truck} is not a truck of site {self.site.name!r} "
                                 f"(0..{self.site.n_trucks - 1})")
+        profile = DriveProfile(self.site, speedup=config.speedup)
+        profile.check_starts()  # trucks the site starts on one spot could not be placed there, nor drive off it
         actor, self.bundle_id = load_actor(config.root, config.pub_path, config.truck, self.site)
         self.decision_path = decision_path()  # what this install runs, for every summary
-        profile = DriveProfile(self.site, speedup=config.speedup)
         self.core = TruckRuntime(self.site, config.truck, actor, profile,
                                  expected_peers=() if config.solo else None)
         # only where it will run: a loop with no polled margin (--spin-ms 0) has no time for it

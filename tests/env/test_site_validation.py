@@ -263,6 +263,11 @@ def test_shared_start_is_a_site_for_the_environment_not_for_the_world(tmp_path: 
                          env={**os.environ, "PYTHONPATH": str(REPO)})
     assert sim.returncode == 2 and len(sim.stderr.splitlines()) == 1, sim.stderr
     assert sim.stderr.startswith(f"coophaul sim: error: {message}")
+    runtime = subprocess.run([sys.executable, "-m", "onboard.runtime", "--root", "noroot", "--truck", "0", "--site",
+                              str(path), "--link", "mavlink"], capture_output=True, text=True, timeout=60,
+                             cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)})
+    assert runtime.returncode == 2 and len(runtime.stderr.splitlines()) == 1, runtime.stderr  # before its bundle
+    assert runtime.stderr.startswith(f"onboard: error: {message}")
     assert [p.name for p in tmp_path.iterdir()] == ["shared.yaml"]
     validate = _site_cli("validate", str(path), cwd=tmp_path)  # valid, and says what the world will refuse
     assert validate.returncode == 0 and ": ok (" in validate.stdout, validate.stderr
