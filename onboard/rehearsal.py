@@ -17,8 +17,10 @@ writes is the actor's bound input, which every real decision fills before it run
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from onboard.drive_profile import DriveProfile
-from onboard.messages import FirmwareStatus, PositionFix, TruckState
+from onboard.messages import FirmwareStatus, Message, PositionFix, TruckState
 from onboard.runtime_stats import Samples
 from onboard.site import Site
 from onboard.task_belief import TaskBelief
@@ -27,6 +29,18 @@ from onboard.truck_runtime import Actor, TruckRuntime
 BRING_UP_TICKS = 20  # ticks of the understudy's bring-up: armed, fixed and operating (the safety layer passed it)
 STEP_S = 0.02  # the understudy's clock advances this much per rehearsal: one control period at 50 Hz
 TIMES_KEPT = 256  # the understudy's ring of decision times (the live runtime keeps 131,072: 1 MB once filled)
+
+
+def bring_up(core: TruckRuntime, messages: Sequence[Message], t: float, ticks: int = BRING_UP_TICKS) -> float:
+    """Bring ``core`` up as its loop would: ``ticks`` times, :data:`STEP_S` apart after ``t``, feed it ``messages``
+    (its firmware's status, a fix, its peers' states) and tick, so that it is armed, fixed and operating.
+    Returns its clock's last time. The bench's decision harness brings its runtime up so too."""
+    for _ in range(ticks):
+        t += STEP_S
+        for msg in messages:
+            core.on_message(msg, t)
+        core.tick(t)
+    return t
 
 
 class Rehearsal:
@@ -44,23 +58,17 @@ class Rehearsal:
                 c = site.node_index[site.starts[p]]
                 px, py = (float(v) * s for v in site.graph.cell_xy[c])
                 self._messages.append(TruckState(p, px, py, 0.0, 0.0, c, False, False, 0, 0))
-        self.t = 0.0
+        self.t = bring_up(core, self._messages, 0.0)
         self.rehearsals = 0
-        for _ in range(BRING_UP_TICKS):
-            self._feed()
-            core.tick(self.t)
-
-    def _feed(self) -> None:
-        self.t += STEP_S
-        core, t = self.understudy, self.t
-        for msg in self._messages:
-            core.on_message(msg, t)
 
     def run(self) -> None:
         """One rehearsed decision: what a deciding tick runs, on the understudy."""
         core = self.understudy
         core.task = TaskBelief()  # a load it "delivers" standing still would end its task, and its decisions
-        self._feed()
+        self.t += STEP_S
+        t = self.t
+        for msg in self._messages:
+            core.on_message(msg, t)
         core.force_decision()
-        core.tick(self.t)
+        core.tick(t)
         self.rehearsals += 1

@@ -161,7 +161,7 @@ class RuntimeLoop:
             raise CoophaulError(f"--truck: {config.truck} is not a truck of site {self.site.name!r} "
                                 f"(0..{self.site.n_trucks - 1})")
         profile = DriveProfile(self.site, speedup=config.speedup)
-        profile.check_starts()  # trucks the site starts on one spot could not be placed there, nor drive off it
+        profile.check_starts()  # a site that starts two trucks within the separation: no fleet can be placed so
         actor, self.bundle_id = load_actor(config.root, config.pub_path, config.truck, self.site)
         self.decision_path = decision_path()  # what this install runs, for every summary
         self.core = TruckRuntime(self.site, config.truck, actor, profile,

@@ -38,7 +38,7 @@ from onboard.messages import FirmwareStatus, PositionFix, TruckState
 from onboard.observation import TruckObservation
 from onboard.pacing import sleep_until
 from onboard.policy import OnnxActor
-from onboard.rehearsal import Rehearsal
+from onboard.rehearsal import Rehearsal, bring_up
 from onboard.runtime_config import RuntimeConfig
 from onboard.runtime_stats import decision_path, forbidden_modules_loaded, memory_mb, settle_heap
 from onboard.site import Site, load_site
@@ -78,13 +78,10 @@ class _Harness:
         self.xy = xy = site.graph.cell_xy * site.scale_m
         # a walk over the map's cells, the peer somewhere else, so decisions see varied observations
         self.walk = walk = rng.integers(0, site.graph.n_cells, size=decisions + 64)
-        self.t = 100.0
-        for _ in range(20):  # bring it up: firmware armed, pose fixed, peer heard
-            self.t += 0.02
-            core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), self.t)
-            core.on_message(PositionFix(0, float(xy[walk[0], 0]), float(xy[walk[0], 1]), 0.03), self.t)
-            core.on_message(self.peer_state(int(walk[1]), False), self.t)
-            core.tick(self.t)
+        # brought up as the rehearsals' understudy is: firmware armed, pose fixed, peer heard
+        self.t = bring_up(core, [FirmwareStatus(0, True, False, 0.0, 0.0, 7.4),
+                                 PositionFix(0, float(xy[walk[0], 0]), float(xy[walk[0], 1]), 0.03),
+                                 self.peer_state(int(walk[1]), False)], 100.0)
         settle_heap()  # as the runtime process does before its loop
 
     def peer_state(self, cell: int, loaded: bool) -> TruckState:
