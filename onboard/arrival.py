@@ -19,14 +19,33 @@ drain's time; the runtime feeds the links' batches to its filters merged in that
 odometry is integrated at its own spacing and an old fix is fused where it belongs in time.
 In the steady state (one message per stream and drain) everything is stamped with the drain's
 time, as before.
+
+All this needs the whole backlog in one drain. A link that reads in a thread of its own (CAN: python-can
+reads and parses frame by frame) may still be parsing it when the stalled process goes on, and what a
+drain then missed would come in over the next ones, taken for news of them. So a drain that comes
+:data:`STALL_PERIODS` of its loop's periods or more after the last (:func:`after_stall`) reads on until
+each link has been quiet for :data:`BACKLOG_QUIET_S`, :data:`BACKLOG_MAX_S` at most
+(``Link.recv_backlog``), as the runtime's loop does. The simulated world does not: its stall is the
+simulator's, and reading the commands of one whole there made its runs worse (BENCHMARKS.md, "Stalls").
 """
 
 from __future__ import annotations
 
+import math
 from collections import Counter
 from collections.abc import Sequence
 
 from onboard.messages import EStop, Message, period_s
+
+STALL_PERIODS = 2.0  # a drain this many loop periods after the last follows a stall of the process
+BACKLOG_QUIET_S = 0.002  # ... and reads on until each link has been quiet this long
+BACKLOG_MAX_S = 0.02  # ... for at most this long
+
+
+def after_stall(gap_s: float, period_s: float) -> bool:
+    """Whether a drain ``gap_s`` after the last one, in a loop of period ``period_s``, follows a stall (and
+    must read the links' backlog to its end); never for the first drain (``gap_s`` infinite)."""
+    return STALL_PERIODS * period_s < gap_s < math.inf
 
 
 def stream_of(msg: Message) -> tuple[type, int]:

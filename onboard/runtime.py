@@ -29,7 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from onboard.arrival import in_send_order
+from onboard.arrival import BACKLOG_MAX_S, BACKLOG_QUIET_S, after_stall, in_send_order
 from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
 from onboard.link_health import LinkHealth
@@ -147,12 +147,6 @@ class RuntimeLoop:
     """The runtime process: bundle, links, a monotonic 50 Hz schedule, logs and a summary."""
 
     RECV_BUDGET = 400  # messages drained per link per tick, so a flood cannot stall the loop
-    # A drain more than this many control periods after the last one follows a stall of this process:
-    # it reads on until each link has been quiet for CATCH_UP_QUIET_S (at most CATCH_UP_MAX_S), so the
-    # whole backlog is spread back over its span at once (Link.recv_backlog).
-    STALL_PERIODS = 2.0
-    CATCH_UP_QUIET_S = 0.002
-    CATCH_UP_MAX_S = 0.02
 
     def __init__(self, config: RuntimeConfig) -> None:
         self.config = config
@@ -255,11 +249,11 @@ class RuntimeLoop:
         drain must see all of it: after a stall it reads on until the links are quiet."""
         core = self.core
         links = (self.links.firmware,) if self.links.shared else (self.links.firmware, self.links.peers)
-        if now - self._t_drain > self.STALL_PERIODS / self.config.control_hz and math.isfinite(self._t_drain):
-            batches = [link.recv_backlog(self.RECV_BUDGET, self.CATCH_UP_QUIET_S, self.CATCH_UP_MAX_S)
-                       for link in links]
+        if after_stall(now - self._t_drain, 1.0 / self.config.control_hz):
+            t_read = time.monotonic()
+            batches = [link.recv_backlog(self.RECV_BUDGET, BACKLOG_QUIET_S, BACKLOG_MAX_S) for link in links]
             self.catch_ups += 1
-            now = time.monotonic()
+            now += time.monotonic() - t_read  # what came in while it read is of now, not of the stall
         else:
             batches = [link.recv_queued(self.RECV_BUDGET) for link in links]
         since, self._t_drain = self._t_drain, now

@@ -6,7 +6,7 @@ import math
 
 import pytest
 
-from onboard.arrival import arrival_times, backlog_span_s, in_send_order
+from onboard.arrival import after_stall, arrival_times, backlog_span_s, in_send_order
 from onboard.estimation import PoseFilter
 from onboard.messages import EStop, FirmwareStatus, PositionFix, TruckState, period_s
 
@@ -101,3 +101,10 @@ def test_the_steady_state_is_everything_at_now_in_batch_then_read_order() -> Non
     fix, status = PositionFix(0, 1.0, 2.0, 0.03), FirmwareStatus(0, True, False, 0.5, 0.0, 7.4)
     assert in_send_order([[status], [fix]], 10.0, 9.98) == [(10.0, 0, status), (10.0, 1, fix)]
     assert in_send_order([[], []], 10.0, 9.98) == []
+
+
+def test_a_drain_follows_a_stall_only_after_more_than_two_periods_and_never_the_first() -> None:
+    period = 0.02
+    assert not after_stall(period, period) and not after_stall(2 * period, period)  # the steady state, a late tick
+    assert after_stall(2 * period + 1e-6, period) and after_stall(0.15, period)  # ... a stall of the process
+    assert not after_stall(math.inf, period)  # the first drain (no previous one) reads what is queued
