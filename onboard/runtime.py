@@ -163,6 +163,7 @@ class RuntimeLoop:
         # only where it will run: a loop with no polled margin (--spin-ms 0) has no time for it
         rehearses = config.rehearse and config.spin_ms > 0.0
         self.rehearsal = Rehearsal(self.site, config.truck, actor, profile) if rehearses else None
+        self._rehearsed = 0  # rehearsals taken before they stopped (a rehearsal that raised)
         self.links = open_links(config, self.site)
         self.vetoes = VetoLog()
         self.jitter_s = Samples()
@@ -190,7 +191,12 @@ class RuntimeLoop:
             self.rehearsal.run()
         except Exception as exc:  # nothing of the truck's own control may depend on a rehearsal
             _log(f"onboard truck {self.config.truck}: rehearsals stopped: {type(exc).__name__}: {exc}")
-            self.rehearsal = None
+            self._rehearsed, self.rehearsal = self.rehearsal.rehearsals, None
+
+    @property
+    def rehearsals(self) -> int:
+        """Decisions rehearsed so far, those before rehearsals stopped included."""
+        return self._rehearsed if self.rehearsal is None else self.rehearsal.rehearsals
 
     def run(self) -> int:
         cfg = self.config
@@ -351,7 +357,7 @@ class RuntimeLoop:
                           "sleep_chunk_ms": self.config.sleep_chunk_ms},
             "decision_us": core.decision_us.summary(1.0, 1),
             # decisions rehearsed, to no effect, before ticks (onboard.rehearsal)
-            "rehearsals": 0 if self.rehearsal is None else self.rehearsal.rehearsals,
+            "rehearsals": self.rehearsals,
             "rss_mb": round(mem["rss"], 1),
             "peak_rss_mb": round(mem["peak"], 1),
             # anon (its own) and file (shared libraries' pages) of rss_mb

@@ -52,6 +52,7 @@ def test_a_failing_rehearsal_stops_the_rehearsals_and_not_the_truck(capsys: pyte
 
     class Failing:
         runs = 0
+        rehearsals = 7  # taken before this one failed
 
         def run(self) -> None:
             self.runs += 1
@@ -62,11 +63,13 @@ def test_a_failing_rehearsal_stops_the_rehearsals_and_not_the_truck(capsys: pyte
     loop.core = SimpleNamespace(may_decide=False)  # type: ignore[assignment]
     failing = Failing()
     loop.rehearsal = failing  # type: ignore[assignment]
+    loop._rehearsed = 0
     loop._rehearse()
     assert failing.runs == 0  # no decision can come: nothing rehearsed
     loop.core.may_decide = True
     loop._rehearse()  # no exception out of it
     assert failing.runs == 1 and loop.rehearsal is None
+    assert loop.rehearsals == 7  # the summary still counts those taken before
     assert capsys.readouterr().err == "onboard truck 1: rehearsals stopped: ValueError: boom\n"
     loop._rehearse()
     assert failing.runs == 1
