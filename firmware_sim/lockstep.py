@@ -54,22 +54,29 @@ class LockstepResult:
     vetoes: dict[str, int] = field(default_factory=dict)  # control ticks vetoed, by reason, all trucks
     stalls: int = 0  # runtime stalls (``stall_ms``), all trucks
     rehearsals: int = 0  # decisions rehearsed (``rehearse``), all trucks
+    decisions: int = 0  # decisions taken, all trucks
+    decisions_foreseen: int = 0  # ... at a tick that ``TruckRuntime.decision_ahead`` foresaw after the one before
+    foreseen_ticks: int = 0  # ticks foreseen so, all trucks (those the runtime's loop wakes earlier for)
 
     def as_dict(self) -> dict[str, object]:
         return {"seed": self.seed, "finished": self.finished, "delivered": self.delivered,
                 "target_loads": self.target_loads, "decision_steps": self.decision_steps,
                 "sim_s": round(self.sim_s, 2), "collisions": self.collisions,
                 "min_distance_m": floor_mm(self.min_distance_m), "vetoes": self.vetoes, "stalls": self.stalls,
-                "rehearsals": self.rehearsals}
+                "rehearsals": self.rehearsals, "decisions": self.decisions,
+                "decisions_foreseen": self.decisions_foreseen, "foreseen_ticks": self.foreseen_ticks}
 
 
 def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup: float = 6.0,
                  timeout_s: float = 120.0, firmware: FirmwareConfig | None = None,
-                 stall_ms: float = 0.0, stall_every_s: float = 0.6, rehearse: bool = False) -> LockstepResult:
+                 stall_ms: float = 0.0, stall_every_s: float = 0.6, rehearse: bool = False,
+                 foresee: bool = True) -> LockstepResult:
     """Run ``actors`` (truck ``i`` runs ``actors[i]``) on ``site`` until the task is done or ``timeout_s``
     simulated seconds have passed; with ``stall_ms``, stalling the runtimes (module doc); with ``rehearse``,
     rehearsing decisions before each tick as the runtime's loop does (:mod:`onboard.rehearsal`), which must
-    change nothing of the run but its ``rehearsals``."""
+    change nothing of the run but its ``rehearsals``; with ``foresee`` (the default), counting the decisions
+    each runtime foresaw after the tick before (``TruckRuntime.decision_ahead``, where its loop chooses how early
+    to wake), which must change nothing of the run but those counts."""
     n = len(actors)
     if not 1 <= n <= site.n_trucks:
         raise ValueError(f"actors: site {site.name!r} has {site.n_trucks} trucks, got {n} actors")
@@ -90,6 +97,8 @@ def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup:
     stalled_until = [-float("inf")] * n
     next_stall: float | None = None
     stalls = 0
+    foreseen = [False] * n  # what each runtime's last tick foresaw of its next (the loop's margin)
+    decisions = decisions_foreseen = foreseen_ticks = 0
     tick = 0
     while not world.finished and world.t < timeout_s:
         now = T0_S + tick * CONTROL_DT_S
@@ -109,8 +118,14 @@ def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup:
             if rehearse and cores[i].may_decide:
                 rehearsals[i].run()  # twice, as the loop's polled margin (onboard.pacing) before its tick
                 rehearsals[i].run()
+        before = [c.decisions for c in cores]
         results = [(i, cores[i].tick(now)) for i in running]
         for i, res in results:
+            decided = cores[i].decisions > before[i]  # a decision taken (not the one that finds the task done)
+            decisions += decided
+            decisions_foreseen += decided and foreseen[i]
+            foreseen[i] = foresee and cores[i].decision_ahead(now + CONTROL_DT_S)
+            foreseen_ticks += foreseen[i]
             fws[i].on_message(res.drive, now)
             if res.arm is not None:
                 fws[i].on_message(res.arm, now)
@@ -132,7 +147,7 @@ def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup:
     steps = max((c.decisions_at_done if c.decisions_at_done is not None else c.decisions) for c in cores)
     return LockstepResult(seed, world.finished, world.delivered, world.target_loads, steps, world.t,
                           world.collisions, world.min_distance_m, dict(sorted(vetoes.items())), stalls,
-                          sum(r.rehearsals for r in rehearsals))
+                          sum(r.rehearsals for r in rehearsals), decisions, decisions_foreseen, foreseen_ticks)
 
 
 def bundle_actors(bundle: str | os.PathLike, site: Site, public_key: PublicKeyLike, trucks: int | None = None

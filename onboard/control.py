@@ -250,15 +250,17 @@ class PathFollower:
             goal_y_m=self._ay + sg * self._uy,
         )
 
-    def arrived(self, x_m: float, y_m: float) -> bool:
-        """At the target: along-track within ``arrive_tol_m``, cross-track within ``lateral_tol_m``.
+    def arrived(self, x_m: float, y_m: float, reach_m: float = 0.0) -> bool:
+        """At the target: along-track within ``arrive_tol_m`` (plus ``reach_m``: arriving within that much more
+        travel), cross-track within ``lateral_tol_m``.
 
         Always true while waiting.
         """
         if self.waiting:
             return True
         sp = self.setpoint(x_m, y_m)
-        return sp.remaining_m <= self.config.arrive_tol_m and abs(sp.cross_track_m) <= self.config.lateral_tol_m
+        return (sp.remaining_m <= self.config.arrive_tol_m + reach_m
+                and abs(sp.cross_track_m) <= self.config.lateral_tol_m)
 
     def command(self, x_m: float, y_m: float, heading_rad: float) -> DriveCommand:
         """Pure-pursuit speed and steering from the estimated rear-axle pose."""

@@ -25,6 +25,14 @@ back what the last 20 ms evicted and costs what a cold decision does (0.1–0.4 
 :data:`REFRESH_LEAD_S` before the deadline, warm and short, which refreshes it. A single call there would,
 cold, often run past the deadline; a first call at a fixed lead would often be skipped, since a sleep here
 ends 0.2–0.4 ms late. The time is the margin's, polled away otherwise.
+
+A sleep that ends later than the whole margin leaves no time for a rehearsal, and the tick's decision is then
+cold (3–5 times the cost). Here the host ends 1–5 % of the sleeps 1.7 ms late or more even when it steals little,
+so those cold decisions set the decisions' p99. Only the ticks that take a decision need the rehearsal, and the
+runtime foresees those a tick ahead (:meth:`~onboard.truck_runtime.TruckRuntime.decision_ahead`: in lockstep,
+all of the greedy swarm's decisions, at 1.7 ticks per decision). Before such a tick the loop polls for longer
+(``--decision-spin-ms``, 5 ms), which a late sleep rarely eats up whole; the other ticks keep ``--spin-ms``. At
+speed-up 6 one tick in 12 is foreseen so, about 1 % of a core more; at the RC truck's own speed, one in 70.
 """
 
 from __future__ import annotations

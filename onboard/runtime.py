@@ -160,8 +160,8 @@ class RuntimeLoop:
         self.decision_path = decision_path()  # what this install runs, for every summary
         self.core = TruckRuntime(self.site, config.truck, actor, profile,
                                  expected_peers=() if config.solo else None)
-        # only where it will run: a loop with no polled margin (--spin-ms 0) has no time for it
-        rehearses = config.rehearse and config.spin_ms > 0.0
+        # only where it will run: a loop with no polled margin (--spin-ms 0, --decision-spin-ms 0) has no time for it
+        rehearses = config.rehearse and max(config.spin_ms, config.decision_spin_ms) > 0.0
         self.rehearsal = Rehearsal(self.site, config.truck, actor, profile) if rehearses else None
         self._rehearsed = 0  # rehearsals taken before they stopped (a rehearsal that raised)
         self.links = open_links(config, self.site)
@@ -169,6 +169,8 @@ class RuntimeLoop:
         self.jitter_s = Samples()
         self.overruns = 0
         self.ticks = 0
+        self.foreseen_ticks = 0  # ticks TruckRuntime.decision_ahead foresaw deciding: woken --decision-spin-ms early
+        self.decisions_foreseen = 0  # decisions taken at such a tick
         self.send_errors = 0
         self.relayed_estops = 0
         self.backdated = 0  # messages fed at an earlier time than their drain's (a backlog)
@@ -204,6 +206,8 @@ class RuntimeLoop:
         signal.signal(signal.SIGINT, self.request_stop)
         period = 1.0 / cfg.control_hz
         spin_s = min(cfg.spin_ms * 1e-3, period)
+        decision_spin_s = max(spin_s, min(cfg.decision_spin_ms * 1e-3, period))
+        foreseen = False
         chunk_s = cfg.sleep_chunk_ms * 1e-3
         core = self.core
         on_wake = self._rehearse if self.rehearsal is not None else None
@@ -220,7 +224,9 @@ class RuntimeLoop:
                 if cfg.max_seconds is not None and now - t_start >= cfg.max_seconds:
                     break
                 now = self._drain(now)
+                decisions = core.decisions
                 result = core.tick(now)
+                self.decisions_foreseen += foreseen and core.decisions > decisions
                 self._send(result)
                 self._note(result, now)
                 self.ticks += 1
@@ -233,9 +239,12 @@ class RuntimeLoop:
                         _log(f"onboard truck {cfg.truck}: the starting process is gone; stopping")
                         break
                 next_tick += period
+                # a tick that may decide is woken earlier, so that its decision is rehearsed however late we wake
+                foreseen = decision_spin_s > spin_s and core.decision_ahead(next_tick)
+                self.foreseen_ticks += foreseen
                 wait = next_tick - time.monotonic()
                 if wait > 0:
-                    sleep_until(next_tick, spin_s, on_wake, chunk_s)
+                    sleep_until(next_tick, decision_spin_s if foreseen else spin_s, on_wake, chunk_s)
                     self.jitter_s.add(time.monotonic() - next_tick)
                 else:
                     self.overruns += 1
@@ -356,6 +365,9 @@ class RuntimeLoop:
             "jitter_ms": {**self.jitter_s.summary(1e3), "overruns": self.overruns, "spin_ms": self.config.spin_ms,
                           "sleep_chunk_ms": self.config.sleep_chunk_ms},
             "decision_us": core.decision_us.summary(1.0, 1),
+            # ticks foreseen to decide, woken --decision-spin-ms early, and the decisions taken at them
+            "foresight": {"decision_spin_ms": self.config.decision_spin_ms, "foreseen_ticks": self.foreseen_ticks,
+                          "decisions_foreseen": self.decisions_foreseen},
             # decisions rehearsed, to no effect, before ticks (onboard.rehearsal)
             "rehearsals": self.rehearsals,
             "rss_mb": round(mem["rss"], 1),

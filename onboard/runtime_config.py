@@ -48,6 +48,9 @@ class RuntimeConfig:
     spin_ms: float = 2.0
     """The last part of each control period spent polling the clock instead of asleep
     (:func:`onboard.pacing.sleep_until`): ticks wake on time, for this share of a core; 0 sleeps only."""
+    decision_spin_ms: float = 5.0
+    """The polled margin before a tick that may take a decision (``TruckRuntime.decision_ahead``), when longer
+    than ``spin_ms``: a wake-up the host makes late still leaves time to rehearse that decision."""
     sleep_chunk_ms: float = 0.0
     """The loop sleeps in steps of at most this (``--sleep-chunk-ms``), 0 (the default): in one
     (:mod:`onboard.pacing`)."""
@@ -101,6 +104,12 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "on time and a decision is rehearsed there (default 2, about 10%% of a core at 50 Hz: on the "
                         "project's development VM a sleep ends 0.2 ms late typically and 0.7 ms or more late in "
                         "5-20%% of the periods; 1 halves the cost; 0 sleeps only)")
+    p.add_argument("--decision-spin-ms", type=float, default=5.0, metavar="MS",
+                   help="the polled margin before a tick that may take a decision, when longer than --spin-ms "
+                   "(default 5: on the development VM a sleep ends 1.7 ms late or more in up to 5%% of the periods, "
+                   "too late to rehearse the decision in a 2 ms margin, and it then costs 3-5 times as much; a "
+                   "tick is foreseen to decide in about 1 of 12 at speed-up 6, about 1%% of a core more, and in 1 "
+                   "of 70 at speed-up 1)")
     p.add_argument("--sleep-chunk-ms", type=float, default=0.0, metavar="MS",
                    help="sleep in steps of at most MS (default 0: in one). On a virtual machine the host may wake "
                    "a process that slept 1 ms sooner than one that slept 18 ms (on the development VM: late by 1.7 ms "
@@ -178,6 +187,7 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
     if not 1.0 <= args.control_hz <= 1000.0:
         raise CoophaulError(f"--control-hz: must be in 1..1000, got {args.control_hz}")
     check_within_period("--spin-ms", args.spin_ms, args.control_hz)
+    check_within_period("--decision-spin-ms", args.decision_spin_ms, args.control_hz)
     check_within_period("--sleep-chunk-ms", args.sleep_chunk_ms, args.control_hz)
     check_speedup(args.speedup)
     check_link_options(args)
@@ -197,6 +207,7 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
         speedup=args.speedup,
         control_hz=args.control_hz,
         spin_ms=args.spin_ms,
+        decision_spin_ms=args.decision_spin_ms,
         sleep_chunk_ms=args.sleep_chunk_ms,
         rehearse=args.rehearse,
         solo=args.solo,

@@ -70,6 +70,7 @@ OFF_MAP_UNITS = 0.8  # a truck keeping right at a junction stands 0.4 units off 
 AT_NODE_UNITS = 0.3  # "standing at the node": close enough for the excavator to load it
 STILL_AT_NODE_UNITS = 0.4  # ... and, once in service, still there (a margin for estimate noise at the edge)
 STUCK_STEPS = 6.0  # a move that has not arrived after this many steps is re-decided from where the truck is
+FORESIGHT_SPEED_FACTOR = 2.0  # decision_ahead: a truck may cover twice what its estimated speed says by the tick
 HOLD_MAX_OFF_LINE_UNITS = 0.7  # a truck drives to its waiting spot only while this close to a flow line
 MAKE_WAY_EXTRA_M = 0.2  # a waiting truck makes way for a moving peer closer than min separation + this
 MAKE_WAY_LOOK_M = 0.15  # ... as long as the point this far along its way out is still on the road
@@ -440,19 +441,38 @@ class TruckRuntime:
         """Take a decision at the next tick whatever the schedule says (the bench times decisions with it)."""
         self._force = True
 
+    def decision_ahead(self, t: float) -> bool:
+        """Whether a tick at ``t`` (the next one) may take a decision, foreseen from the last tick: a wait or a
+        hold whose step is over by then, or the move's target within reach of the estimated speed
+        (:data:`FORESIGHT_SPEED_FACTOR`). The loop wakes earlier before such a tick (``--decision-spin-ms``), so
+        that a wake-up the host makes late still leaves time to rehearse the decision. A guess, changing nothing:
+        a foreseen tick may not decide, and a decision not foreseen has the ordinary margin."""
+        if not (self._started and self.may_decide):
+            return False
+        if self._force and self.cell != OFF_MAP:
+            return True
+        x, y, _, v = self.pose.pose
+        reach_m = abs(v) * max(t - self.pose.time, 0.0) * FORESIGHT_SPEED_FACTOR
+        return self._decision_due(t, x, y, reach_m) is not None
+
     def _decision_cell(self, now: float, x: float, y: float) -> int | None:
         """The cell to decide in if a decision is due now, else None."""
-        f = self.follower
         if self._force and self.cell != OFF_MAP:
             self._force = False
             return self.cell
-        since = now - self._t_decision
+        return self._decision_due(now, x, y, 0.0)
+
+    def _decision_due(self, t: float, x: float, y: float, reach_m: float) -> int | None:
+        """The schedule's part of :meth:`_decision_cell` at time ``t``, the truck at ``(x, y)`` and arriving within
+        ``reach_m`` more travel; reads the runtime, changes nothing."""
+        f = self.follower
+        since = t - self._t_decision
         if f.waiting:
             return self.cell if since >= self.step_s and self.cell != OFF_MAP else None
-        if f.arrived(x, y):
+        if f.arrived(x, y, reach_m):
             return f.target_cell
-        blocked = self._blocked_since is not None and now - self._blocked_since >= self.step_s
-        stuck = now - self._t_move >= STUCK_STEPS * self.step_s
+        blocked = self._blocked_since is not None and t - self._blocked_since >= self.step_s
+        stuck = t - self._t_move >= STUCK_STEPS * self.step_s
         if (blocked or stuck) and since >= self.step_s and self.cell != OFF_MAP:
             return self.cell
         return None

@@ -89,6 +89,7 @@ def test_speed_profile_slows_into_the_target_and_stops_there() -> None:
     assert speeds[-1] == 0.0
     assert not f.arrived(1.8, 0.0) and f.arrived(1.9, 0.0) and f.arrived(2.0, 0.3)
     assert not f.arrived(2.0, 0.5)  # too far off the line
+    assert f.arrived(1.8, 0.0, reach_m=0.06) and not f.arrived(1.8, 0.0, reach_m=0.04)  # arriving within 0.06 m more
 
 
 @pytest.mark.parametrize("reverse", [False, True])

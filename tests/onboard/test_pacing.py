@@ -100,10 +100,15 @@ def test_spin_defaults_to_two_milliseconds_and_zero_sleeps_only() -> None:
     assert _config("--spin-ms", "0").spin_ms == 0.0
 
 
+@pytest.mark.parametrize("flag", ["--spin-ms", "--decision-spin-ms"])
 @pytest.mark.parametrize("bad", ["-1", "25", "nan"])
-def test_a_spin_outside_one_control_period_is_refused_in_one_line(bad: str) -> None:
-    with pytest.raises(CoophaulError, match=r"--spin-ms: must be in 0\.\.20 \(one control period\)"):
-        _config("--spin-ms", bad)
+def test_a_spin_outside_one_control_period_is_refused_in_one_line(flag: str, bad: str) -> None:
+    with pytest.raises(CoophaulError, match=flag + r": must be in 0\.\.20 \(one control period\)"):
+        _config(flag, bad)
+
+
+def test_a_tick_foreseen_to_decide_is_polled_for_five_milliseconds_by_default() -> None:
+    assert _config().decision_spin_ms == 5.0 and _config("--decision-spin-ms", "3").decision_spin_ms == 3.0
 
 
 def test_on_wake_runs_when_the_sleep_ends_and_again_just_before_the_deadline() -> None:

@@ -242,6 +242,28 @@ def test_a_move_under_way_into_a_one_truck_cell_becomes_a_wait_when_a_peer_gets_
     assert held(SITE, 0, j2, ex, core.peers.estimates(t + 0.02))  # the decision it will take again agrees
 
 
+def test_the_next_tick_is_foreseen_to_decide_when_a_wait_ends_or_a_decision_is_forced_and_not_mid_move() -> None:
+    """``decision_ahead`` is where the loop chooses how early to wake; it only asks (a forced decision stays)."""
+    j2, ex = NODE["J2"], NODE["L"]
+    to = lambda a, b: 1 + [int(c) for c in G.neighbors[a]].index(b)  # noqa: E731
+    waiting = TruckRuntime(SITE, 0, _Always(WAIT), DriveProfile(SITE), expected_peers=())
+    assert not waiting.decision_ahead(1.0)  # not started, nothing to decide yet
+    t = _operating_at(waiting, j2, 0.0, 5.0)
+    waiting.force_decision()
+    assert waiting.decision_ahead(t + 0.02) and waiting.decision_ahead(t + 0.02)
+    assert waiting.tick(t + 0.02).decided  # asking did not use the forced decision up
+    step = waiting.step_s
+    assert not waiting.decision_ahead(t + 0.02 + 0.9 * step) and waiting.decision_ahead(t + 0.02 + step)
+    moving = TruckRuntime(SITE, 0, _Always(to(j2, ex)), DriveProfile(SITE), expected_peers=())
+    t = _operating_at(moving, j2, 0.0, 5.0)
+    moving.force_decision()
+    assert moving.tick(t + 0.02).decided and moving.move_to == ex
+    assert not moving.decision_ahead(t + 0.04)  # a whole unit from its target, standing still
+    moving.task_done = True
+    moving.force_decision()
+    assert not moving.decision_ahead(t + 0.04)  # a truck whose task is over decides nothing
+
+
 def test_a_waiting_truck_drives_to_its_waiting_spot_and_stays_on_the_road() -> None:
     from onboard.capacity_hold import approach, hold_spot
     from onboard.control import BicycleState, simulate_step

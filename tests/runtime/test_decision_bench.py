@@ -28,6 +28,8 @@ def test_the_latency_bench_reports_back_to_back_and_paced_decisions(greedy_bundl
     without = paced["without_rehearsal"]  # the same decisions, every other one, none rehearsed before them
     assert 0 < without["p50"] <= without["p99"] <= without["max"]
     assert 10 <= paced["rehearsals"] <= 2 * 10 * 3  # up to two in each of the 3 periods before each of the 10
+    # the wait before each decision, rehearsed or not, foreseen to decide: polled for --decision-spin-ms
+    assert paced["decision_spin_ms"] == 5.0 and paced["foreseen_waits"] >= 2 * 10
     assert r["decision_path"] == "interpreted"  # this checkout's code (a truck's install: test_isolation.py)
     assert set(paced["actor_after_busy_gap_p50_us"]) == {"0.1ms", "1ms", "20ms"}
     assert all(v > 0 for v in paced["actor_after_busy_gap_p50_us"].values())

@@ -48,12 +48,23 @@ def test_rehearsed_decisions_change_nothing_the_fleet_does(actors: list[OnnxActo
     assert plain.delivered > 0 and plain.decision_steps > 10  # it decided, and got somewhere
 
 
+def test_foreseeing_decisions_changes_nothing_the_fleet_does(actors: list[OnnxActor]) -> None:
+    """After each tick the runtime's loop asks whether the next may decide (``TruckRuntime.decision_ahead``), to
+    wake earlier for it: a question only. A run that asks is the run that does not, but for what it counts."""
+    asked = run_lockstep(SITE, actors, seed=3, timeout_s=30.0)
+    plain = run_lockstep(SITE, actors, seed=3, timeout_s=30.0, foresee=False)
+    assert plain.foreseen_ticks == 0 and asked.decisions_foreseen > 10, asked.as_dict()
+    assert replace(asked, decisions_foreseen=0, foreseen_ticks=0) == plain
+
+
 @pytest.mark.parametrize("seed", range(6))
 def test_the_greedy_swarm_finishes_from_every_seed_without_a_violation(actors: list[OnnxActor], seed: int) -> None:
     r = run_lockstep(SITE, actors, seed=seed)
     assert r.finished and r.delivered == SITE.task.target_loads, r.as_dict()
     assert r.collisions == 0 and r.min_distance_m >= 0.6, r.as_dict()
     assert r.decision_steps <= 100, r.as_dict()  # the environment's greedy dispatcher needs 69; measured 78-84
+    # nearly every decision foreseen one tick ahead (measured: all of them), at under 2 ticks per decision
+    assert r.decisions_foreseen >= 0.9 * r.decisions and r.foreseen_ticks <= 3 * r.decisions, r.as_dict()
 
 
 def test_lost_fixes_and_outliers_slow_it_down_but_it_still_finishes(actors: list[OnnxActor]) -> None:

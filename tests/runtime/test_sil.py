@@ -54,6 +54,10 @@ def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[
         assert rt["send_errors"] == 0
         # a decision rehearsed before most ticks while it could decide (two at most each: onboard.pacing)
         assert rt["decisions"] < rt["rehearsals"] <= 2 * result["wall_s"] * 50, rt
+        # most decisions foreseen a tick ahead, so woken --decision-spin-ms early (lockstep: all of them)
+        foresight = rt["foresight"]
+        assert foresight["decisions_foreseen"] >= 0.75 * rt["decisions"], rt
+        assert foresight["foreseen_ticks"] <= 4 * rt["decisions"], rt
     stats = result["link_stats"]
     assert all(v["delivered"] > 100 for s in stats["runtimes"].values() for v in s.values())
     assert stats["firmware"] and all(v["delivered"] > 100 for v in stats["firmware"].values())

@@ -44,9 +44,11 @@ from onboard.runtime_stats import decision_path, forbidden_modules_loaded, memor
 from onboard.site import Site, load_site
 from onboard.task_belief import TaskBelief
 from onboard.truck_runtime import TruckRuntime
+from tools.bench.host_steal import StealMeter
 
 CONTROL_PERIOD_S = 0.02  # the runtime's 50 Hz
 SPIN_S = RuntimeConfig.spin_ms * 1e-3  # the end of each period it polls the clock (--spin-ms), rehearsing there
+DECISION_SPIN_MS = RuntimeConfig.decision_spin_ms  # ... and before a tick it foresees deciding (--decision-spin-ms)
 CHUNK_S = RuntimeConfig.sleep_chunk_ms * 1e-3  # and it sleeps in steps of this (--sleep-chunk-ms)
 REFERENCE_WHAT = "a fixed pure-Python loop timed right after each decision: the machine's own tail"
 
@@ -68,8 +70,11 @@ def percentiles(us: np.ndarray) -> dict[str, float]:
 class _Harness:
     """A truck-0 runtime brought up on ``site``, and the inputs for decisions taken at varied cells."""
 
-    def __init__(self, site: Site, model: Path, decisions: int, seed: int) -> None:
+    def __init__(self, site: Site, model: Path, decisions: int, seed: int,
+                 decision_spin_ms: float = DECISION_SPIN_MS) -> None:
         self.site = site
+        self.decision_spin_s = max(SPIN_S, decision_spin_ms * 1e-3)  # as the runtime's loop takes it
+        self.foreseen = 0  # waits before a tick foreseen to decide (TruckRuntime.decision_ahead)
         self.actor = OnnxActor(model)
         profile = DriveProfile(site, speedup=8.0)
         self.core = core = TruckRuntime(site, 0, self.actor, profile)
@@ -110,15 +115,19 @@ class _Harness:
         decided = self.core.tick(self.t).decided
         return (time.perf_counter() - t0) * 1e6, decided
 
-    def wait_period(self, rehearse: bool) -> None:
+    def wait_period(self, rehearse: bool, t_next: float) -> None:
         """The rest of a control period as the runtime's loop spends it: asleep, then polling the clock for the
-        last ``SPIN_S``, a decision rehearsed in that margin unless ``rehearse`` is False (``--no-rehearsal``); asleep
-        as it sleeps (in steps of ``CHUNK_S``; 0, its default: in one)."""
-        sleep_until(time.monotonic() + CONTROL_PERIOD_S, SPIN_S, self.rehearsal.run if rehearse else None, CHUNK_S)
+        last ``SPIN_S`` (``decision_spin_s`` if the tick at ``t_next`` is foreseen to decide), a decision rehearsed
+        in that margin unless ``rehearse`` is False (``--no-rehearsal``); asleep as it sleeps (in steps of
+        ``CHUNK_S``; 0, its default: in one)."""
+        foreseen = self.decision_spin_s > SPIN_S and self.core.decision_ahead(t_next)
+        self.foreseen += foreseen
+        sleep_until(time.monotonic() + CONTROL_PERIOD_S, self.decision_spin_s if foreseen else SPIN_S,
+                    self.rehearsal.run if rehearse else None, CHUNK_S)
 
     def idle_tick(self, rehearse: bool = True) -> None:
         """One control period as the runtime spends it between decisions: its wait, then a tick that only steers."""
-        self.wait_period(rehearse)
+        self.wait_period(rehearse, self.t + CONTROL_PERIOD_S)
         self.t += CONTROL_PERIOD_S
         self.core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), self.t)
         self.core.tick(self.t)
@@ -227,39 +236,44 @@ def actor_after_gaps(actor: OnnxActor, gaps_ms: tuple[float, ...] = (0.1, 1.0, 2
     return out
 
 
-def paced_latency(site: Site, model: Path, decisions: int = 300, idle_ticks: int = 4, seed: int = 0) -> dict[str, Any]:
+def paced_latency(site: Site, model: Path, decisions: int = 300, idle_ticks: int = 4, seed: int = 0,
+                  decision_spin_ms: float = DECISION_SPIN_MS) -> dict[str, Any]:
     """The same decision taken as the runtime's loop takes it: after ``idle_ticks`` control periods of sleeping
     and steering, and a period's wait, a decision rehearsed in each period's polled margin (the runtime's
-    default). Every other decision is taken without it (``--no-rehearsal``: ``without_rehearsal``), so the two
-    share the machine's phases. The same-run baseline is the reference loop timed after one period asleep
+    default; the wait before the decision polled for ``decision_spin_ms``, as the loop polls before a tick it
+    foresees deciding). Every other decision is taken without it (``--no-rehearsal``: ``without_rehearsal``), so
+    the two share the machine's phases. The same-run baseline is the reference loop timed after one period asleep
     (cold) and right after it (warm), so the machine's own cost of coming back from idle shows beside the
-    decision's."""
-    h = _Harness(site, model, 2 * decisions, seed)
+    decision's; and the host's steal meanwhile."""
+    h = _Harness(site, model, 2 * decisions, seed, decision_spin_ms)
     out = {True: np.empty(decisions), False: np.empty(decisions)}
     cold = np.empty(decisions)
     warm = np.empty(decisions)
-    for i in range(2 * decisions):
-        rehearsed = i % 2 == 0
-        for _ in range(idle_ticks):
-            h.idle_tick(rehearsed)
-        fix, _, _ = h.prepare(i)  # before the wait, as the runtime's inputs are in before its margin
-        h.wait_period(rehearsed)
-        out[rehearsed][i // 2], _ = h.decide(fix)
-        if rehearsed:
-            time.sleep(CONTROL_PERIOD_S)
-            cold[i // 2] = _timed_reference()
-            warm[i // 2] = _timed_reference()
+    with StealMeter() as steal:  # in the host's busy phases no margin is enough
+        for i in range(2 * decisions):
+            rehearsed = i % 2 == 0
+            for _ in range(idle_ticks):
+                h.idle_tick(rehearsed)
+            fix, _, _ = h.prepare(i)  # before the wait, as the runtime's inputs are in before its margin
+            h.wait_period(rehearsed, h.t)  # a decision is due at the tick (forced): foreseen, as the loop foresees
+            out[rehearsed][i // 2], _ = h.decide(fix)
+            if rehearsed:
+                time.sleep(CONTROL_PERIOD_S)
+                cold[i // 2] = _timed_reference()
+                warm[i // 2] = _timed_reference()
     c, w = percentiles(cold), percentiles(warm)
     without = percentiles(out[False])
     return {**percentiles(out[True]), "idle_ticks": idle_ticks,
             "without_rehearsal": {k: without[k] for k in ("p50", "p99", "p99.9", "max")},
             "rehearsals": h.rehearsal.rehearsals,
+            "decision_spin_ms": round(h.decision_spin_s * 1e3, 3), "foreseen_waits": h.foreseen,
+            "host_steal_percent": steal.percent,
             "reference_after_idle": {"p50": c["p50"], "p99": c["p99"]},
             "reference_warm": {"p50": w["p50"], "p99": w["p99"]},
             "actor_after_busy_gap_p50_us": actor_after_gaps(h.actor),
             "what": f"one decision after {idle_ticks} control periods asleep and steering, and a period's wait, "
-                    f"as in the runtime's loop ({SPIN_S * 1e3:g} ms polled at each period's end, a decision "
-                    "rehearsed in it)"}
+                    f"as in the runtime's loop ({SPIN_S * 1e3:g} ms polled at each period's end, "
+                    f"{h.decision_spin_s * 1e3:g} ms before a tick foreseen to decide, a decision rehearsed there)"}
 
 
 def rehearsal_memory(site: Site, model: Path, rehearsals: int, warm: int = 2000) -> dict[str, Any]:
@@ -287,6 +301,9 @@ def main(argv: list[str] | None = None) -> int:
                    help="also time N decisions paced like the runtime's loop (default 0: none)")
     p.add_argument("--idle-ticks", type=int, default=4, metavar="K",
                    help="control periods between paced decisions (default 4)")
+    p.add_argument("--decision-spin-ms", type=float, default=DECISION_SPIN_MS, metavar="MS",
+                   help="the polled margin before a paced decision, as the runtime's --decision-spin-ms "
+                   f"(default {DECISION_SPIN_MS:g}; {SPIN_S * 1e3:g} or less: the ordinary margin)")
     p.add_argument("--bytecodes", type=int, default=0, metavar="N",
                    help="also count the bytecodes executed per decision over N decisions (default 0: none)")
     p.add_argument("--rehearsal-memory", type=int, default=0, metavar="N",
@@ -295,11 +312,14 @@ def main(argv: list[str] | None = None) -> int:
     if args.decisions < 1 or min(args.paced, args.idle_ticks, args.bytecodes, args.rehearsal_memory) < 0:
         p.error("--decisions must be at least 1, --paced, --idle-ticks, --bytecodes and --rehearsal-memory "
                 "at least 0")
+    if not 0.0 <= args.decision_spin_ms <= CONTROL_PERIOD_S * 1e3:
+        p.error(f"--decision-spin-ms: must be in 0..{CONTROL_PERIOD_S * 1e3:g} (one control period)")
     try:
         site = load_site(args.site)
         result = decision_latency(site, args.model, args.decisions, args.seed)
         if args.paced > 0:
-            result["paced"] = paced_latency(site, args.model, args.paced, args.idle_ticks, args.seed)
+            result["paced"] = paced_latency(site, args.model, args.paced, args.idle_ticks, args.seed,
+                                            args.decision_spin_ms)
         if args.bytecodes > 0:
             result["bytecodes"] = decision_bytecodes(site, args.model, args.bytecodes, args.seed)
         if args.rehearsal_memory > 0:
