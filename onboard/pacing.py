@@ -44,6 +44,15 @@ from collections.abc import Callable
 REFRESH_LEAD_S = 0.3e-3  # ``on_wake``'s second call starts this long before the deadline
 
 
+def margin_before(t_next: float, spin_s: float, decision_spin_s: float,
+                  decision_ahead: Callable[[float], bool]) -> tuple[float, bool]:
+    """The polled margin before the tick at ``t_next`` and whether that tick was foreseen to decide:
+    ``decision_spin_s`` where ``decision_ahead(t_next)`` says a decision may come there (asked only when that
+    margin is the longer), else ``spin_s``. The runtime's loop and the paced bench choose so."""
+    foreseen = decision_spin_s > spin_s and decision_ahead(t_next)
+    return (decision_spin_s if foreseen else spin_s), foreseen
+
+
 def sleep_until(deadline: float, spin_s: float = 0.0, on_wake: Callable[[], object] | None = None,
                 chunk_s: float = 0.0) -> None:
     """Return at ``deadline`` (``time.monotonic`` seconds), or at once if it has passed: asleep until

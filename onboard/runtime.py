@@ -35,7 +35,7 @@ from onboard.errors import CoophaulError
 from onboard.link_health import LinkHealth
 from onboard.messages import ArmCommand, DriveCommand, Message
 from onboard.observation import LAYOUT_VERSION, actor_io
-from onboard.pacing import sleep_until
+from onboard.pacing import margin_before, sleep_until
 from onboard.rehearsal import Rehearsal
 from onboard.runtime_config import RuntimeConfig, add_arguments, config_from_args
 from onboard.runtime_stats import (
@@ -240,11 +240,11 @@ class RuntimeLoop:
                         break
                 next_tick += period
                 # a tick that may decide is woken earlier, so that its decision is rehearsed however late we wake
-                foreseen = decision_spin_s > spin_s and core.decision_ahead(next_tick)
+                margin, foreseen = margin_before(next_tick, spin_s, decision_spin_s, core.decision_ahead)
                 self.foreseen_ticks += foreseen
                 wait = next_tick - time.monotonic()
                 if wait > 0:
-                    sleep_until(next_tick, decision_spin_s if foreseen else spin_s, on_wake, chunk_s)
+                    sleep_until(next_tick, margin, on_wake, chunk_s)
                     self.jitter_s.add(time.monotonic() - next_tick)
                 else:
                     self.overruns += 1

@@ -13,7 +13,7 @@ import time
 import pytest
 
 from onboard.errors import CoophaulError
-from onboard.pacing import sleep_until
+from onboard.pacing import margin_before, sleep_until
 from onboard.runtime_config import add_arguments, config_from_args
 
 
@@ -109,6 +109,19 @@ def test_a_spin_outside_one_control_period_is_refused_in_one_line(flag: str, bad
 
 def test_a_tick_foreseen_to_decide_is_polled_for_five_milliseconds_by_default() -> None:
     assert _config().decision_spin_ms == 5.0 and _config("--decision-spin-ms", "3").decision_spin_ms == 3.0
+
+
+def test_the_longer_margin_is_taken_only_before_a_tick_foreseen_to_decide() -> None:
+    asked: list[float] = []
+
+    def ahead(t: float) -> bool:
+        asked.append(t)
+        return t > 1.0
+
+    assert margin_before(2.0, 0.002, 0.005, ahead) == (0.005, True)
+    assert margin_before(0.5, 0.002, 0.005, ahead) == (0.002, False)
+    assert margin_before(2.0, 0.002, 0.002, ahead) == (0.002, False)  # no longer margin: not even asked
+    assert asked == [2.0, 0.5]
 
 
 def test_on_wake_runs_when_the_sleep_ends_and_again_just_before_the_deadline() -> None:

@@ -36,7 +36,7 @@ from onboard.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
 from onboard.messages import FirmwareStatus, PositionFix, TruckState
 from onboard.observation import TruckObservation
-from onboard.pacing import sleep_until
+from onboard.pacing import margin_before, sleep_until
 from onboard.policy import OnnxActor
 from onboard.rehearsal import Rehearsal, bring_up
 from onboard.runtime_config import RuntimeConfig
@@ -120,10 +120,9 @@ class _Harness:
         last ``SPIN_S`` (``decision_spin_s`` if the tick at ``t_next`` is foreseen to decide), a decision rehearsed
         in that margin unless ``rehearse`` is False (``--no-rehearsal``); asleep as it sleeps (in steps of
         ``CHUNK_S``; 0, its default: in one)."""
-        foreseen = self.decision_spin_s > SPIN_S and self.core.decision_ahead(t_next)
+        margin, foreseen = margin_before(t_next, SPIN_S, self.decision_spin_s, self.core.decision_ahead)
         self.foreseen += foreseen
-        sleep_until(time.monotonic() + CONTROL_PERIOD_S, self.decision_spin_s if foreseen else SPIN_S,
-                    self.rehearsal.run if rehearse else None, CHUNK_S)
+        sleep_until(time.monotonic() + CONTROL_PERIOD_S, margin, self.rehearsal.run if rehearse else None, CHUNK_S)
 
     def idle_tick(self, rehearse: bool = True) -> None:
         """One control period as the runtime spends it between decisions: its wait, then a tick that only steers."""
