@@ -605,6 +605,7 @@ class Sil:
             "runtimes": [{"truck": i, "decision_path": s.get("decision_path"), "decisions": s.get("decisions"),
                           "delivered": s.get("delivered"),
                           "jitter_ms": s.get("jitter_ms"), "decision_us": s.get("decision_us"),
+                          "decision_split_us": s.get("decision_split_us"),
                           "rehearsals": s.get("rehearsals"), "foresight": s.get("foresight"),
                           "rss_mb": s.get("rss_mb"), "peak_rss_mb": s.get("peak_rss_mb"),
                           "rss_parts_mb": s.get("rss_parts_mb"), "startup_vetoes": s.get("startup_vetoes"),

@@ -49,6 +49,7 @@ class Rehearsal:
     def __init__(self, site: Site, truck: int, actor: Actor, profile: DriveProfile | None = None) -> None:
         self.understudy = core = TruckRuntime(site, truck, actor, profile)
         core.decision_us = Samples(TIMES_KEPT)  # nobody reads a rehearsal's times: not a megabyte of them
+        core.decision_split = None  # nor where they went
         s = site.scale_m
         start = site.node_index[site.starts[truck]]
         x, y = (float(v) * s for v in site.graph.cell_xy[start])

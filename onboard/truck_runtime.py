@@ -50,7 +50,7 @@ from onboard.messages import (
     period_s,
 )
 from onboard.observation import TruckObservation, site_obs_dim
-from onboard.runtime_stats import Samples
+from onboard.runtime_stats import DecisionSplit, Samples
 from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer, Veto
 from onboard.site import Site
 from onboard.standoff import (
@@ -182,6 +182,7 @@ class TruckRuntime:
         self.fw_status: FirmwareStatus | None = None
         self.fw_armed_seen = False
         self.decision_us = Samples()
+        self.decision_split: DecisionSplit | None = DecisionSplit()  # where each decision's time went
         self._started = False
         self._force = False
         self._t_decision = -math.inf
@@ -256,9 +257,14 @@ class TruckRuntime:
         if self.operating and not self.task_done:
             c = self._decision_cell(now, x, y)
             if c is not None:
+                split = self.decision_split
+                before = DecisionSplit.mark() if split is not None else None
                 t0 = time.perf_counter()
                 event = self._decide(now, c, x, y, h, peers)
-                self.decision_us.add((time.perf_counter() - t0) * 1e6)
+                wall_us = (time.perf_counter() - t0) * 1e6
+                self.decision_us.add(wall_us)
+                if split is not None and before is not None:
+                    split.add(before, DecisionSplit.mark(), wall_us)
                 decided = True
 
         if self.operating and not self.task_done and not self.follower.waiting:

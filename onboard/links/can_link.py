@@ -21,6 +21,7 @@ from onboard.links.base import Link, Role
 from onboard.links.can_codec import DEFAULT_MAX_COUNTER_DELTA, CanDecoder, CanEncoder
 from onboard.links.can_schema import CanSchema, load_schema
 from onboard.links.errors import LinkError, LinkInitError, LinkSendError
+from onboard.links.slcan_bus import READ_TIMEOUT_S, SlcanBus
 from onboard.messages import Message
 
 # Interfaces refused outright: udp_multicast sends beyond 127.0.0.0/8, which coophaul never does.
@@ -141,7 +142,9 @@ class CanLink(Link):
         if interface == "slcan":
             bus_kwargs.setdefault("sleep_after_open", 0.0)
         try:
-            bus = can.Bus(interface=interface, channel=channel, **bus_kwargs)
+            # slcan: python-can's adapter with a reader that takes a chunk at a time (onboard.links.slcan_bus)
+            bus = (SlcanBus(channel, **bus_kwargs) if interface == "slcan"
+                   else can.Bus(interface=interface, channel=channel, **bus_kwargs))
             if interface == "slcan" and bus.get_version(handshake_timeout_s) == (None, None):
                 bus.shutdown()
                 raise LinkInitError(f"CAN slcan:{channel}: no slcan adapter answered within {handshake_timeout_s} s")
@@ -154,7 +157,7 @@ class CanLink(Link):
     def _read_bus(self) -> None:
         while not self._stop.is_set():
             try:
-                frame = self.bus.recv(0.05)
+                frame = self.bus.recv(READ_TIMEOUT_S)
             except Exception as err:  # the bus is gone; recv() raises it in the owner's thread
                 if not self._stop.is_set():
                     self._rx.fail(err)

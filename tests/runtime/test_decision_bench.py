@@ -28,6 +28,9 @@ def test_the_latency_bench_reports_back_to_back_and_paced_decisions(greedy_bundl
     without = paced["without_rehearsal"]  # the same decisions, every other one, none rehearsed before them
     assert 0 < without["p50"] <= without["p99"] <= without["max"]
     assert 10 <= paced["rehearsals"] <= 2 * 10 * 3  # up to two in each of the 3 periods before each of the 10
+    split = paced["split_us"]  # where each rehearsed decision's time went
+    assert split["on_cpu"]["n"] == split["off_cpu"]["n"] == 10 and sum(split["over_budget"].values()) <= 10
+    assert 0 < split["on_cpu"]["p50"] <= paced["max"]
     # the wait before each decision, rehearsed or not, foreseen to decide: polled for --decision-spin-ms
     assert paced["decision_spin_ms"] == 5.0 and paced["foreseen_waits"] >= 2 * 10
     assert r["decision_path"] == "interpreted"  # this checkout's code (a truck's install: test_isolation.py)

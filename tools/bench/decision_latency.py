@@ -40,7 +40,7 @@ from onboard.pacing import margin_before, sleep_until
 from onboard.policy import OnnxActor
 from onboard.rehearsal import Rehearsal, bring_up
 from onboard.runtime_config import RuntimeConfig
-from onboard.runtime_stats import decision_path, forbidden_modules_loaded, memory_mb, settle_heap
+from onboard.runtime_stats import DecisionSplit, decision_path, forbidden_modules_loaded, memory_mb, settle_heap
 from onboard.site import Site, load_site
 from onboard.task_belief import TaskBelief
 from onboard.truck_runtime import TruckRuntime
@@ -108,12 +108,17 @@ class _Harness:
         core.force_decision()
         return PositionFix(0, float(xy[c, 0]) + 0.01, float(xy[c, 1]), 0.03), c, pc
 
-    def decide(self, fix: PositionFix) -> tuple[float, bool]:
-        """The timed decision: the fix into the pose filter, then a deciding tick; (µs, whether it decided)."""
+    def decide(self, fix: PositionFix, split: DecisionSplit | None = None) -> tuple[float, bool]:
+        """The timed decision: the fix into the pose filter, then a deciding tick; (µs, whether it decided).
+        ``split`` notes where its time went (on the CPU, on the run queue, other)."""
+        before = DecisionSplit.mark() if split is not None else None
         t0 = time.perf_counter()
         self.core.on_message(fix, self.t)
         decided = self.core.tick(self.t).decided
-        return (time.perf_counter() - t0) * 1e6, decided
+        us = (time.perf_counter() - t0) * 1e6
+        if split is not None and before is not None:
+            split.add(before, DecisionSplit.mark(), us)
+        return us, decided
 
     def wait_period(self, rehearse: bool, t_next: float) -> None:
         """The rest of a control period as the runtime's loop spends it: asleep, then polling the clock for the
@@ -248,6 +253,7 @@ def paced_latency(site: Site, model: Path, decisions: int = 300, idle_ticks: int
     out = {True: np.empty(decisions), False: np.empty(decisions)}
     cold = np.empty(decisions)
     warm = np.empty(decisions)
+    split = DecisionSplit()  # where the rehearsed decisions' time went
     with StealMeter() as steal:  # in the host's busy phases no margin is enough
         for i in range(2 * decisions):
             rehearsed = i % 2 == 0
@@ -255,7 +261,7 @@ def paced_latency(site: Site, model: Path, decisions: int = 300, idle_ticks: int
                 h.idle_tick(rehearsed)
             fix, _, _ = h.prepare(i)  # before the wait, as the runtime's inputs are in before its margin
             h.wait_period(rehearsed, h.t)  # a decision is due at the tick (forced): foreseen, as the loop foresees
-            out[rehearsed][i // 2], _ = h.decide(fix)
+            out[rehearsed][i // 2], _ = h.decide(fix, split if rehearsed else None)
             if rehearsed:
                 time.sleep(CONTROL_PERIOD_S)
                 cold[i // 2] = _timed_reference()
@@ -265,6 +271,7 @@ def paced_latency(site: Site, model: Path, decisions: int = 300, idle_ticks: int
     return {**percentiles(out[True]), "idle_ticks": idle_ticks,
             "without_rehearsal": {k: without[k] for k in ("p50", "p99", "p99.9", "max")},
             "rehearsals": h.rehearsal.rehearsals,
+            "split_us": split.summary(),
             "decision_spin_ms": round(h.decision_spin_s * 1e3, 3), "foreseen_waits": h.foreseen,
             "host_steal_percent": steal.percent,
             "reference_after_idle": {"p50": c["p50"], "p99": c["p99"]},

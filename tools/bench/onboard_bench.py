@@ -11,7 +11,9 @@
   decision after idle costs several times a back-to-back one (the caches that held onnxruntime's
   path are gone: a 20 ms busy spin leaves it as cold as a 20 ms sleep); the reference loop timed
   after the same idle shows the machine's share. The runtimes of the jitter SIL report their own
-  ``decide`` time in the loop too (``in_loop_decide_us``: the policy step only, without the fix).
+  ``decide`` time in the loop too (``in_loop_decide_us``: the policy step only, without the fix), and where
+  it went (``in_loop_split_us``: on the CPU, waiting on the run queue for one, other; the decisions over
+  200 µs counted by the part that took most of them, :class:`onboard.runtime_stats.DecisionSplit`).
   And the bytecodes the interpreter executes per decision (``bytecodes``, with the functions that
   execute most): unlike the microseconds it does not move with the machine's load, so two commits'
   decision paths compare on it even on this host.
@@ -160,7 +162,8 @@ def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Pr
         "per_truck": [{"truck": r["truck"], "decision_path": r.get("decision_path"), "jitter_ms": r["jitter_ms"],
                        "rss_mb": r["rss_mb"],
                        "peak_rss_mb": r["peak_rss_mb"], "rss_parts_mb": r.get("rss_parts_mb"),
-                       "in_loop_decide_us": r["decision_us"], "rehearsals": r.get("rehearsals"),
+                       "in_loop_decide_us": r["decision_us"], "in_loop_split_us": r.get("decision_split_us"),
+                       "rehearsals": r.get("rehearsals"),
                        "foresight": r.get("foresight")} for r in rts],
         "p99_ms": max((r["jitter_ms"] or {}).get("p99", math.nan) for r in rts),
         "rss_mb": max(r["peak_rss_mb"] or math.nan for r in rts),
