@@ -122,27 +122,34 @@ class DecisionSplit:
         self.budget_us = budget_us
         self.over_budget = dict.fromkeys(SPLIT_CAUSES, 0)
         self.switches = {"involuntary": 0, "voluntary": 0}  # during the decisions, all of them
+        self.page_faults = {"all": 0, "over_budget": 0}  # during them (the kernel's time for one is on_cpu)
 
     @staticmethod
-    def mark() -> tuple[int, int, int, int]:
-        """The clocks now: wall (perf counter) and this thread's CPU time (ns), and its voluntary and
-        involuntary context switches so far (-1 each where the platform does not count them per thread)."""
+    def mark() -> tuple[int, int, int, int, int]:
+        """The clocks now: wall (perf counter) and this thread's CPU time (ns); its voluntary and involuntary
+        context switches and its page faults so far (-1 each where the platform does not count them per
+        thread)."""
         if _RUSAGE_WHO is None:
-            return time.perf_counter_ns(), time.thread_time_ns(), -1, -1
+            return time.perf_counter_ns(), time.thread_time_ns(), -1, -1, -1
         ru = resource.getrusage(_RUSAGE_WHO)
-        return time.perf_counter_ns(), time.thread_time_ns(), ru.ru_nvcsw, ru.ru_nivcsw
+        return time.perf_counter_ns(), time.thread_time_ns(), ru.ru_nvcsw, ru.ru_nivcsw, ru.ru_minflt + ru.ru_majflt
 
-    def add(self, start: tuple[int, int, int, int], end: tuple[int, int, int, int], wall_us: float) -> None:
+    def add(self, start: tuple[int, int, int, int, int], end: tuple[int, int, int, int, int],
+            wall_us: float) -> None:
         """One decision, from the marks either side of it and its own timed wall time."""
         cpu = min(wall_us, (end[1] - start[1]) * 1e-3)
         off = wall_us - cpu
         self.on_cpu_us.add(cpu)
         self.off_cpu_us.add(off)
-        voluntary, involuntary = end[2] - start[2], end[3] - start[3]
+        voluntary, involuntary, faults = end[2] - start[2], end[3] - start[3], end[4] - start[4]
+        slow = wall_us > self.budget_us
         if start[2] >= 0:
             self.switches["voluntary"] += voluntary
             self.switches["involuntary"] += involuntary
-        if wall_us > self.budget_us:
+            self.page_faults["all"] += faults
+            if slow:
+                self.page_faults["over_budget"] += faults
+        if slow:
             if cpu >= off:
                 cause = "on_cpu"
             elif voluntary > 0:
@@ -155,8 +162,9 @@ class DecisionSplit:
 
     def summary(self) -> dict[str, object]:
         return {"on_cpu": self.on_cpu_us.summary(1.0, 1), "off_cpu": self.off_cpu_us.summary(1.0, 1),
-                "switches": dict(self.switches), "switches_counted": _RUSAGE_WHO is not None,
-                "budget_us": self.budget_us, "over_budget": dict(self.over_budget)}
+                "switches": dict(self.switches), "page_faults": dict(self.page_faults),
+                "switches_counted": _RUSAGE_WHO is not None, "budget_us": self.budget_us,
+                "over_budget": dict(self.over_budget)}
 
 
 class VetoLog:
