@@ -607,6 +607,7 @@ class Sil:
                           "jitter_ms": s.get("jitter_ms"), "decision_us": s.get("decision_us"),
                           "decision_split_us": s.get("decision_split_us"),
                           "rehearsals": s.get("rehearsals"), "foresight": s.get("foresight"),
+                          "loop_policy": s.get("loop_policy"),
                           "rss_mb": s.get("rss_mb"), "peak_rss_mb": s.get("peak_rss_mb"),
                           "rss_parts_mb": s.get("rss_parts_mb"), "startup_vetoes": s.get("startup_vetoes"),
                           "forbidden_modules": s.get("forbidden_modules"),

@@ -36,6 +36,7 @@ from onboard.link_health import LinkHealth
 from onboard.messages import ArmCommand, DriveCommand, Message
 from onboard.observation import LAYOUT_VERSION, actor_io
 from onboard.pacing import margin_before, sleep_until
+from onboard.realtime import loop_policy, use_fifo
 from onboard.rehearsal import Rehearsal
 from onboard.runtime_config import RuntimeConfig, add_arguments, config_from_args
 from onboard.runtime_stats import (
@@ -165,6 +166,12 @@ class RuntimeLoop:
         self.rehearsal = Rehearsal(self.site, config.truck, actor, profile) if rehearses else None
         self._rehearsed = 0  # rehearsals taken before they stopped (a rehearsal that raised)
         self.links = open_links(config, self.site)
+        if config.rt_priority:  # the loop's thread only, after the links' readers started (onboard.realtime)
+            try:
+                use_fifo(config.rt_priority)
+            except CoophaulError:
+                self.links.close()
+                raise
         self.vetoes = VetoLog()
         self.jitter_s = Samples()
         self.overruns = 0
@@ -372,6 +379,7 @@ class RuntimeLoop:
                           "decisions_foreseen": self.decisions_foreseen},
             # decisions rehearsed, to no effect, before ticks (onboard.rehearsal)
             "rehearsals": self.rehearsals,
+            "loop_policy": loop_policy(),  # the loop thread's scheduler (--rt-priority)
             "rss_mb": round(mem["rss"], 1),
             "peak_rss_mb": round(mem["peak"], 1),
             # anon (its own) and file (shared libraries' pages) of rss_mb

@@ -15,6 +15,7 @@ from pathlib import Path
 from onboard.bundle import FLEET_KEY_NAME, PUB_NAME
 from onboard.drive_profile import check_speedup
 from onboard.errors import CoophaulError
+from onboard.realtime import check_priority
 
 LINK_NAMES = ("can", "mavlink")
 
@@ -54,6 +55,9 @@ class RuntimeConfig:
     sleep_chunk_ms: float = 0.0
     """The loop sleeps in steps of at most this (``--sleep-chunk-ms``), 0 (the default): in one
     (:mod:`onboard.pacing`)."""
+    rt_priority: int = 0
+    """``SCHED_FIFO`` priority of the loop's thread (:mod:`onboard.realtime`); 0 (the default): the normal
+    scheduler."""
     rehearse: bool = True
     """Rehearse a decision, to no effect, in each tick's polled margin (:mod:`onboard.rehearsal`;
     ``--no-rehearsal``: not)."""
@@ -114,6 +118,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="sleep in steps of at most MS (default 0: in one). On a virtual machine the host may wake "
                    "a process that slept 1 ms sooner than one that slept 18 ms (on the development VM: late by 1.7 ms "
                    "or more 2-4 times less often, for about 3%% of a core, but no effect showed in the loop's jitter)")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="run the loop's thread at SCHED_FIFO priority N (1-99; default 0: the normal scheduler), so "
+                   "that no task that wakes up takes the CPU from a tick; needs root, CAP_SYS_NICE or an rtprio "
+                   "limit (in the CAN SIL on 2 cores, with 10: no decision over 200 us, against 6-9 %% without)")
     p.add_argument("--no-rehearsal", dest="rehearse", action="store_false",
                    help="do not rehearse a decision, to no effect, in each --spin-ms margin (by default it does, "
                    "twice, so that a decision finds its code and data in the caches; it uses time the margin "
@@ -190,6 +198,7 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
     check_within_period("--decision-spin-ms", args.decision_spin_ms, args.control_hz)
     check_within_period("--sleep-chunk-ms", args.sleep_chunk_ms, args.control_hz)
     check_speedup(args.speedup)
+    check_priority(args.rt_priority)
     check_link_options(args)
     check_max_seconds(args.max_seconds)
     if args.summary is not None:
@@ -209,6 +218,7 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
         spin_ms=args.spin_ms,
         decision_spin_ms=args.decision_spin_ms,
         sleep_chunk_ms=args.sleep_chunk_ms,
+        rt_priority=args.rt_priority,
         rehearse=args.rehearse,
         solo=args.solo,
         summary=args.summary,

@@ -137,6 +137,7 @@ def test_a_root_installed_for_one_truck_is_refused_as_another(tmp_path: Path,
     (["--key", "/x/fleet.key"], "--key: only with --link mavlink, not can"),
     (["--port-offset", "7"], "--port-offset: only with --link mavlink, not can"),
     (["--link", "mavlink", "--can-channel", "P2"], "--can-channel: only with --link can, not mavlink"),
+    (["--rt-priority", "100"], "--rt-priority: must be 0 (off) or a SCHED_FIFO priority 1..99, got 100"),
 ])
 def test_bad_runtime_options_are_refused_before_starting(tmp_path: Path, extra: list[str], needle: str) -> None:
     extra = [a.replace("MISSING", str(tmp_path / "missing")).replace("ROOT", str(tmp_path)) for a in extra]

@@ -59,6 +59,7 @@ def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[
         assert foresight["decisions_foreseen"] >= 0.75 * rt["decisions"], rt
         assert foresight["foreseen_ticks"] <= 4 * rt["decisions"], rt
         # where each decision's time went, every decision split; the slow ones sorted by the part that took most
+        assert rt["loop_policy"] == "other"  # the normal scheduler unless --rt-priority (test_realtime.py)
         split = rt["decision_split_us"]
         assert split["switches_counted"] is True
         assert split["on_cpu"]["n"] == split["off_cpu"]["n"] == rt["decision_us"]["n"]

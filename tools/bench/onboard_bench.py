@@ -141,12 +141,14 @@ def compared_latency(site: str, model: Path, decisions: int, paced: int, onboard
 
 
 def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Progress,
-                runtime_python: str | None = None) -> dict[str, Any]:
-    """Run a SIL for ``seconds`` after start-up and read the runtimes' own jitter and memory figures."""
+                runtime_python: str | None = None, rt_priority: int = 0) -> dict[str, Any]:
+    """Run a SIL for ``seconds`` after start-up and read the runtimes' own jitter and memory figures; with
+    ``rt_priority``, their loops at SCHED_FIFO (``--rt-priority``)."""
     from firmware_sim.sil import Sil, SilConfig
 
     config = SilConfig(bundle=bundle, link=link, pub=pub, timeout_s=seconds + 60.0,
-                       stop_when_finished=False, runtime_python=runtime_python)
+                       stop_when_finished=False, runtime_python=runtime_python,
+                       runtime_args=("--rt-priority", str(rt_priority)) if rt_priority else ())
     with Sil(config, progress) as sil:
         sil.wait_until(sil.operating, 60.0, "starting")
         t0 = time.monotonic()
@@ -164,7 +166,7 @@ def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Pr
                        "peak_rss_mb": r["peak_rss_mb"], "rss_parts_mb": r.get("rss_parts_mb"),
                        "in_loop_decide_us": r["decision_us"], "in_loop_split_us": r.get("decision_split_us"),
                        "rehearsals": r.get("rehearsals"),
-                       "foresight": r.get("foresight")} for r in rts],
+                       "foresight": r.get("foresight"), "loop_policy": r.get("loop_policy")} for r in rts],
         "p99_ms": max((r["jitter_ms"] or {}).get("p99", math.nan) for r in rts),
         "rss_mb": max(r["peak_rss_mb"] or math.nan for r in rts),
         "task_finished_meanwhile": result["finished"],
@@ -181,7 +183,7 @@ def fuzz(cases: int = 100_000, bundle_cases: int = 10_000, seed: int = 0) -> dic
 
 def run(site: str = "default", decisions: int = 10_000, jitter_seconds: float = 30.0, link: str = "mavlink",
         with_fuzz: bool = False, progress: Progress | None = None, paced: int = 300,
-        onboard_python: str | None = None, rounds: int = 4) -> dict[str, Any]:
+        onboard_python: str | None = None, rounds: int = 4, rt_priority: int = 0) -> dict[str, Any]:
     """The onboard suite. With ``onboard_python`` (a truck's install) the decision is timed there and here in
     alternating rounds (:func:`compared_latency`): ``decision_us`` is the truck's, ``decision_us_interpreted``
     this checkout's; and the jitter SIL runs the truck runtimes there."""
@@ -204,7 +206,8 @@ def run(site: str = "default", decisions: int = 10_000, jitter_seconds: float = 
         else:
             compared = compared_latency(site, bundle / "truck_0.onnx", decisions, paced, onboard_python, rounds, say)
             latency = compared["installed"]
-        jitter = loop_jitter(bundle, pub, jitter_seconds, link, say, runtime_python=onboard_python)
+        jitter = loop_jitter(bundle, pub, jitter_seconds, link, say, runtime_python=onboard_python,
+                             rt_priority=rt_priority)
     result: dict[str, Any] = {
         "decision_us": latency,
         "jitter_ms": {"p99": jitter["p99_ms"], "link": link, "measured_s": jitter["measured_s"],

@@ -9,6 +9,7 @@ from pathlib import Path
 
 from onboard.drive_profile import check_speedup
 from onboard.errors import CoophaulError
+from onboard.realtime import check_priority
 from tools.cli import stop_on_signals
 
 REPO = Path(__file__).resolve().parents[2]
@@ -55,6 +56,9 @@ def register(sub: argparse._SubParsersAction) -> None:
                    f"there. Default: this checkout's {ONBOARD_VENV}/bin/python where it exists (make test and make "
                    "bench-onboard build it; make bench-onboard rebuilds it first when the code has changed), else "
                    "none; 'none': this checkout's code only")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="onboard: the jitter SIL's runtimes with their loops at SCHED_FIFO priority N (coophaul "
+                   "onboard --rt-priority; needs root or CAP_SYS_NICE; default 0: the normal scheduler)")
     p.add_argument("--rounds", type=int, default=4, help="onboard, with --onboard-python: rounds (default 4)")
     p.add_argument("--bundle", type=Path, help="sim: the bundle to drive with (default: a random-weight actor)")
     p.add_argument("--pub", type=Path, help="sim: the bundle's signing.pub")
@@ -67,7 +71,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 # the suites each option is for (not --site and --json: every suite's); one given to another suite is refused
 OPTION_SUITES = {"seconds": ("env",), "config": ("train",), "quick": ("train",), "decisions": ("onboard",),
                  "paced": ("onboard",), "jitter_seconds": ("onboard",), "fuzz": ("onboard",),
-                 "onboard_python": ("onboard",), "rounds": ("onboard",),
+                 "onboard_python": ("onboard",), "rounds": ("onboard",), "rt_priority": ("onboard",),
                  "link": ("onboard", "sim"), "bundle": ("sim",), "pub": ("sim",), "speedup": ("sim",)}
 
 
@@ -96,6 +100,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
     if args.rounds < 1:
         raise CoophaulError(f"--rounds: must be >= 1, got {args.rounds}")
     check_speedup(args.speedup)
+    check_priority(args.rt_priority)
     if args.suite == "onboard":
         args.onboard_python = onboard_python(args.onboard_python)
         if args.rounds != 4 and args.onboard_python is None:
@@ -113,7 +118,8 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 result = onboard_bench.run(site=args.site, decisions=args.decisions,
                                            jitter_seconds=args.jitter_seconds, link=args.link or "mavlink",
                                            with_fuzz=args.fuzz, progress=status.update, paced=args.paced,
-                                           onboard_python=args.onboard_python, rounds=args.rounds)
+                                           onboard_python=args.onboard_python, rounds=args.rounds,
+                                           rt_priority=args.rt_priority)
             else:
                 result = onboard_bench.run_sim(args.bundle, args.pub, (args.link,) if args.link else ("can", "mavlink"),
                                                speedup=args.speedup, site=args.site, progress=status.update)

@@ -65,6 +65,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--runtime-python", metavar="PY",
                    help="run the truck runtimes with PY, the python of a truck's install (tools/setup.sh --onboard: "
                    "its own copy of onboard, the decision path compiled) instead of this checkout's code")
+    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+                   help="run each truck runtime's loop thread at SCHED_FIFO priority N (coophaul onboard "
+                   "--rt-priority; needs root or CAP_SYS_NICE; default 0: the normal scheduler)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="first seed of --lockstep (default 0)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON line")
     p.set_defaults(func=cmd_sim)
@@ -128,6 +131,9 @@ def cmd_lockstep(args: argparse.Namespace) -> int:
 
     if args.lockstep < 1:
         raise CoophaulError(f"--lockstep: {args.lockstep} seeds; give at least 1")
+    if args.rt_priority:
+        raise CoophaulError("--rt-priority: only for the runtime processes of the SIL, not --lockstep "
+                            "(it would be ignored)")
     if args.pub is None:
         raise CoophaulError("--lockstep: needs --pub, the bundle's signing.pub (its actors are verified as on a truck)")
     site = load_site(args.site)
@@ -151,16 +157,19 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.lockstep is not None:
         return cmd_lockstep(args)
     from firmware_sim.sil import SilConfig, run_sil
+    from onboard.realtime import check_priority
     from onboard.site import load_site
 
     stop_on_signals()  # unwinds through the SIL's clean-up, which stops every process it started
 
     timeout_s = checked_options(args, load_site(args.site))
+    check_priority(args.rt_priority)
     config = SilConfig(bundle=args.bundle, site=args.site, link=args.link, trucks=args.trucks, pub=args.pub,
                        timeout_s=timeout_s, speedup=args.speedup, port_offset=args.port_offset,
                        fix_dropout=args.fix_dropout, workdir=args.keep, stall_ms=args.stall_ms,
                        stall_every_s=args.stall_every, stall_target=args.stall_target, ros_monitor=args.ros,
-                       ros_record=args.record, runtime_python=args.runtime_python)
+                       ros_record=args.record, runtime_python=args.runtime_python,
+                       runtime_args=("--rt-priority", str(args.rt_priority)) if args.rt_priority else ())
     result = run_sil(config, progress=lambda msg: print(f"coophaul sim: {msg}", file=sys.stderr, flush=True))
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     print(f"coophaul sim: {verdict(result)}", file=sys.stderr, flush=True)
