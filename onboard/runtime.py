@@ -372,7 +372,7 @@ class RuntimeLoop:
             "jitter_ms": {**self.jitter_s.summary(1e3), "overruns": self.overruns, "spin_ms": self.config.spin_ms,
                           "sleep_chunk_ms": self.config.sleep_chunk_ms},
             "decision_us": core.decision_us.summary(1.0, 1),
-            # where it went: on the CPU, waiting for one, other; decisions over budget by the part that took most
+            # where it went: on the CPU or off it (preempted, blocked, host); decisions over budget by cause
             "decision_split_us": core.decision_split.summary() if core.decision_split is not None else None,
             # ticks foreseen to decide, woken --decision-spin-ms early, and the decisions taken at them
             "foresight": {"decision_spin_ms": self.config.decision_spin_ms, "foreseen_ticks": self.foreseen_ticks,

@@ -125,25 +125,24 @@ class DecisionSplit:
         self.page_faults = {"all": 0, "over_budget": 0}  # during them (the kernel's time for one is on_cpu)
 
     @staticmethod
-    def mark() -> tuple[int, int, int, int, int]:
-        """The clocks now: wall (perf counter) and this thread's CPU time (ns); its voluntary and involuntary
-        context switches and its page faults so far (-1 each where the platform does not count them per
-        thread)."""
+    def mark() -> tuple[int, int, int, int]:
+        """This thread's counters now: its CPU time (ns), its voluntary and involuntary context switches and its
+        page faults so far (-1 each of the last three where the platform does not count them per thread). The
+        wall time is the caller's own timing of the decision (:meth:`add`'s ``wall_us``)."""
         if _RUSAGE_WHO is None:
-            return time.perf_counter_ns(), time.thread_time_ns(), -1, -1, -1
+            return time.thread_time_ns(), -1, -1, -1
         ru = resource.getrusage(_RUSAGE_WHO)
-        return time.perf_counter_ns(), time.thread_time_ns(), ru.ru_nvcsw, ru.ru_nivcsw, ru.ru_minflt + ru.ru_majflt
+        return time.thread_time_ns(), ru.ru_nvcsw, ru.ru_nivcsw, ru.ru_minflt + ru.ru_majflt
 
-    def add(self, start: tuple[int, int, int, int, int], end: tuple[int, int, int, int, int],
-            wall_us: float) -> None:
+    def add(self, start: tuple[int, int, int, int], end: tuple[int, int, int, int], wall_us: float) -> None:
         """One decision, from the marks either side of it and its own timed wall time."""
-        cpu = min(wall_us, (end[1] - start[1]) * 1e-3)
+        cpu = min(wall_us, (end[0] - start[0]) * 1e-3)
         off = wall_us - cpu
         self.on_cpu_us.add(cpu)
         self.off_cpu_us.add(off)
-        voluntary, involuntary, faults = end[2] - start[2], end[3] - start[3], end[4] - start[4]
+        voluntary, involuntary, faults = end[1] - start[1], end[2] - start[2], end[3] - start[3]
         slow = wall_us > self.budget_us
-        if start[2] >= 0:
+        if start[1] >= 0:
             self.switches["voluntary"] += voluntary
             self.switches["involuntary"] += involuntary
             self.page_faults["all"] += faults

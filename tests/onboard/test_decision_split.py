@@ -93,12 +93,12 @@ def test_sharing_a_cpu_with_busy_processes_is_preempted() -> None:
 
 def test_the_parts_add_up_to_the_wall_time_and_the_classes_follow_the_switches() -> None:
     split = DecisionSplit(budget_us=100.0)
-    # marks: (wall ns, cpu ns, voluntary, involuntary, page faults)
-    split.add((0, 0, 5, 5, 9), (0, 150_000, 5, 5, 12), 200.0)  # mostly on the CPU, 3 page faults
-    split.add((0, 0, 5, 5, 9), (0, 20_000, 6, 7, 9), 300.0)  # off it, waited once (and preempted): blocked
-    split.add((0, 0, 5, 5, 9), (0, 20_000, 5, 7, 9), 300.0)  # off it, preempted only
-    split.add((0, 0, 5, 5, 9), (0, 20_000, 5, 5, 9), 300.0)  # off it with no switch: the host
-    split.add((0, 0, 5, 5, 9), (0, 50_000, 5, 5, 10), 60.0)  # under budget; its CPU time capped at its wall time
+    # marks: (cpu ns, voluntary, involuntary, page faults)
+    split.add((0, 5, 5, 9), (150_000, 5, 5, 12), 200.0)  # mostly on the CPU, 3 page faults
+    split.add((0, 5, 5, 9), (20_000, 6, 7, 9), 300.0)  # off it, waited once (and preempted): blocked
+    split.add((0, 5, 5, 9), (20_000, 5, 7, 9), 300.0)  # off it, preempted only
+    split.add((0, 5, 5, 9), (20_000, 5, 5, 9), 300.0)  # off it with no switch: the host
+    split.add((0, 5, 5, 9), (50_000, 5, 5, 10), 60.0)  # under budget; its CPU time capped at its wall time
     s = split.summary()
     assert s["over_budget"] == {"on_cpu": 1, "blocked": 1, "preempted": 1, "host": 1}
     assert list(split.on_cpu_us.values()) == [150.0, 20.0, 20.0, 20.0, 50.0]

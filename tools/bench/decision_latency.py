@@ -110,7 +110,7 @@ class _Harness:
 
     def decide(self, fix: PositionFix, split: DecisionSplit | None = None) -> tuple[float, bool]:
         """The timed decision: the fix into the pose filter, then a deciding tick; (µs, whether it decided).
-        ``split`` notes where its time went (on the CPU, on the run queue, other)."""
+        ``split`` notes where its time went (on the CPU, or off it: preempted, blocked, host)."""
         before = DecisionSplit.mark() if split is not None else None
         t0 = time.perf_counter()
         self.core.on_message(fix, self.t)

@@ -12,8 +12,8 @@
   path are gone: a 20 ms busy spin leaves it as cold as a 20 ms sleep); the reference loop timed
   after the same idle shows the machine's share. The runtimes of the jitter SIL report their own
   ``decide`` time in the loop too (``in_loop_decide_us``: the policy step only, without the fix), and where
-  it went (``in_loop_split_us``: on the CPU, waiting on the run queue for one, other; the decisions over
-  200 µs counted by the part that took most of them, :class:`onboard.runtime_stats.DecisionSplit`).
+  it went (``in_loop_split_us``: on the CPU, or off it — preempted, blocked, host; the decisions over 200 µs
+  counted by the cause that kept them longest, :class:`onboard.runtime_stats.DecisionSplit`).
   And the bytecodes the interpreter executes per decision (``bytecodes``, with the functions that
   execute most): unlike the microseconds it does not move with the machine's load, so two commits'
   decision paths compare on it even on this host.
