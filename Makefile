@@ -7,7 +7,7 @@ STAMP := $(VENV)/.coophaul-installed
 # what a truck gets: the runtime alone (its extra, no torch), reinstalled when a packaged file changes
 ONBOARD_VENV ?= .venv-onboard
 ONBOARD_STAMP := $(ONBOARD_VENV)/.coophaul-installed
-ONBOARD_FILES := pyproject.toml setup.py $(shell find onboard tools trainer firmware_sim -type f \( -name '*.py' -o -name '*.yaml' \
+ONBOARD_FILES := pyproject.toml $(shell find onboard tools trainer firmware_sim -type f \( -name '*.py' -o -name '*.yaml' \
 	-o -name '*.dbc' -o -name '*.xml' \))
 OUT ?= out
 # ROS 2 stays on 127.0.0.1: the CLI and the tests select tools/monitor/fastdds_loopback.xml (tools/monitor/ros_env.py)
@@ -32,13 +32,13 @@ demo: $(STAMP)
 	$(BIN)/coophaul site validate default
 	$(BIN)/coophaul site show default --out $(OUT)/default-map.png
 	$(BIN)/coophaul site baselines default
-	$(BIN)/coophaul train --config maximum-fee0 --seeds 1 --out $(OUT)/demo-run
+	$(BIN)/coophaul train --config maximum-fee0 --seeds 4 --out $(OUT)/demo-run
 	$(BIN)/coophaul evaluate $(OUT)/demo-run
 	test -f $(OUT)/keys/signing.key || $(BIN)/coophaul keys new --out $(OUT)/keys
 	$(BIN)/coophaul export $(OUT)/demo-run --out $(OUT)/demo-bundle --key $(OUT)/keys/signing.key
 	$(BIN)/coophaul evaluate $(OUT)/demo-run --backend onnx --bundle $(OUT)/demo-bundle
-	@# the in-the-loop run ends with its own one-line verdict ("finished: 8/8 loads ..."); the quick one-seed swarm
-	@# does not always learn the task (evaluate says so above), and then cannot finish in the loop either: that
+	@# the in-the-loop run ends with its own one-line verdict ("finished: 8/8 loads ..."); none of the quick swarms may
+	@# learn the task (evaluate says so above), and then cannot finish in the loop either: that
 	@# verdict ends the demo, not make
 	@# the ROS 2 monitor watches it (one more node on the bus) and records it: open $(OUT)/fleet.mcap in Foxglove;
 	@# where the set-up left ROS 2 out (a Python other than 3.11, tools/setup.sh says so) the run goes unwatched
@@ -55,6 +55,6 @@ test: $(STAMP) $(ONBOARD_STAMP) lint
 bench: $(STAMP)
 	$(BIN)/coophaul bench env
 
-# the truck runtime's budgets in a truck's install (decision path compiled), this checkout's code as the baseline
+# the truck runtime's budgets, measured in a truck's install
 bench-onboard: $(STAMP) $(ONBOARD_STAMP)
 	$(BIN)/coophaul bench onboard --json --onboard-python $(abspath $(ONBOARD_VENV))/bin/python

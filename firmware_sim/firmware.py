@@ -1,15 +1,15 @@
 """One truck's simulated low-level firmware: the safety rules a motor controller enforces by itself.
 
-* Controls are off until an :class:`~onboard.messages.ArmCommand` arms the drive; disarming brakes.
+* Controls are off until an :class:`~onboard.contract.messages.ArmCommand` arms the drive; disarming brakes.
 * A DriveCommand is applied only while fresh: if commands stop for longer than ``watchdog_s``
   the drive brakes (and says so by counting a watchdog trip) until commands come back.
-* An engaged :class:`~onboard.messages.EStop` from any source brakes and latches until that
+* An engaged :class:`~onboard.contract.messages.EStop` from any source brakes and latches until that
   source releases it; the status reports it.
 * Set-points are applied through the bicycle model's acceleration and steering-rate limits
-  (:func:`onboard.control.simulate_step`), so a command cannot jump the truck's speed.
+  (:func:`onboard.control.pursuit.simulate_step`), so a command cannot jump the truck's speed.
 
-It reports :class:`~onboard.messages.FirmwareStatus` (armed, e-stop, wheel speed and gyro yaw
-rate with noise, battery) and :class:`~onboard.messages.PositionFix` (a positioning system:
+It reports :class:`~onboard.contract.messages.FirmwareStatus` (armed, e-stop, wheel speed and gyro yaw
+rate with noise, battery) and :class:`~onboard.contract.messages.PositionFix` (a positioning system:
 Gaussian noise, occasional outliers, configurable dropout) about its truck's ground truth.
 """
 
@@ -19,8 +19,8 @@ import math
 import random
 from dataclasses import dataclass
 
-from onboard.control import BicycleState
-from onboard.messages import ArmCommand, DriveCommand, EStop, FirmwareStatus, Message, PositionFix
+from onboard.contract.messages import ArmCommand, DriveCommand, EStop, FirmwareStatus, Message, PositionFix
+from onboard.control.pursuit import BicycleState
 
 
 @dataclass(frozen=True)

@@ -3,16 +3,18 @@
 The world runs on the monotonic clock at ``physics_hz``; each truck's firmware drains its own
 link (CAN role FIRMWARE on its own slcan hub port, or ``MavlinkLink.firmware`` on 14600+id),
 applies what it was told, and reports FirmwareStatus and PositionFix at their RATES, staggered
-across trucks. Runtimes follow the same clock (CLOCK_MONOTONIC is shared by every process on
-the machine), so no time sync is needed; the speed-up of :mod:`onboard.drive_profile` is what
-makes a test task short.
+across trucks. Over MAVLink each firmware port also answers a ground station as a Rover would
+(:mod:`firmware_sim.gcs`: position telemetry, a COMMAND_ACK for every command). Runtimes follow
+the same clock (CLOCK_MONOTONIC is shared by every process on the machine), so no time sync is
+needed; the speed-up of :mod:`onboard.control.drive_profile` is what makes a test task short.
 
 It prints JSON lines on stdout: ``{"event": "ready", ...}`` once its links are open, a
-``"status"`` line every ``--status-every`` seconds (ground truth per truck, loads delivered,
-collisions, closest approach) and a ``"final"`` line (with events and link statistics) when it
-stops on SIGINT/SIGTERM, after ``--max-seconds``, or — with ``--until-done`` — once the
-target loads are delivered (its ``"stopped"`` field says which). The exit code is 1 only where a run asked
-to go until done stopped at ``--max-seconds`` first (see :data:`EXIT_CODES`).
+``"status"`` line every ``--status-every`` seconds (5, or 0.5 with ``--verbose``: ground truth
+per truck, loads delivered, collisions, closest approach) and a ``"final"`` line (with events and
+link statistics) when it stops on SIGINT/SIGTERM, after ``--max-seconds``, or — with
+``--until-done`` — once the target loads are delivered (its ``"stopped"`` field says which). The
+exit code is 1 only where a run asked to go until done stopped at ``--max-seconds`` first (see
+:data:`EXIT_CODES`).
 """
 
 from __future__ import annotations
@@ -31,19 +33,20 @@ from typing import Any, TextIO
 
 from firmware_sim.firmware import FirmwareConfig, TruckFirmware
 from firmware_sim.world import World, floor_mm
-from onboard.arrival import in_send_order
-from onboard.drive_profile import DriveProfile
+from onboard.contract.arrival import in_send_order
+from onboard.contract.messages import FirmwareStatus, PositionFix, period_s
+from onboard.contract.site import load_site
+from onboard.control.drive_profile import DriveProfile
 from onboard.errors import CoophaulError
 from onboard.links.base import Link, Role
-from onboard.messages import FirmwareStatus, PositionFix, period_s
-from onboard.runtime_config import check_max_seconds, check_port_offset
-from onboard.site import load_site
+from onboard.runtime.config import check_max_seconds, check_port_offset
 
 RECV_BUDGET = 200
 MAX_CATCH_UP_S = 0.5  # the longest gap one iteration simulates (a longer stall of the world loses time)
 # the loop sends at most one FirmwareStatus per truck a tick: slower than its rate, the reports fall behind
 PHYSICS_HZ_MIN, PHYSICS_HZ_MAX = 1.0 / period_s(FirmwareStatus), 1000.0
 STATUS_EVERY_MIN_S = 0.1  # the shortest gap between status lines
+STATUS_EVERY_S, STATUS_EVERY_VERBOSE_S = 5.0, 0.5
 EXIT_CODES = (
     "Exit codes: 0, stopped on SIGINT/SIGTERM, when the starting process exited (--exit-with-parent), at "
     "--max-seconds without --until-done, or with --until-done once the target loads are delivered; 1, with "
@@ -84,12 +87,25 @@ def open_firmware_links(link: str, n: int, *, can_interface: str = "slcan", can_
     return links
 
 
+def _ground_station_ports(links: list[Link], world: World) -> list[Any]:
+    """A ground-station face (:class:`firmware_sim.gcs.GroundStationPort`) for each MAVLink firmware link."""
+    mavlink_link = sys.modules.get("onboard.links.mavlink_link")  # not loaded: no MAVLink link (a CAN run)
+    if mavlink_link is None or not any(isinstance(lk, mavlink_link.MavlinkLink) for lk in links):
+        return []
+    from firmware_sim.gcs import GroundStationPort
+
+    t = time.monotonic()
+    return [GroundStationPort(lk, i, world.site.origin, phase=t + 0.1 * i / len(links))
+            for i, lk in enumerate(links) if isinstance(lk, mavlink_link.MavlinkLink)]
+
+
 class WorldServer:
     """The loop: firmware links in, world physics, reports out, JSON lines to ``out``."""
 
     def __init__(self, world: World, firmware: list[TruckFirmware], links: list[Link], *,
-                 physics_hz: float = 100.0, status_every_s: float = 0.5, out: TextIO = sys.stdout) -> None:
+                 physics_hz: float = 100.0, status_every_s: float = STATUS_EVERY_S, out: TextIO = sys.stdout) -> None:
         self.world, self.firmware, self.links = world, firmware, links
+        self.gcs = _ground_station_ports(links, world)
         self.period = 1.0 / physics_hz
         self.status_every = status_every_s
         self.out = out
@@ -125,6 +141,7 @@ class WorldServer:
         next_status = [t + st_period * i / n for i in range(n)]
         next_fix = [t + fix_period * i / n for i in range(n)]
         next_report = t
+        reported_finished = False
         last = t
         next_tick = t
         parent = os.getppid()
@@ -146,7 +163,10 @@ class WorldServer:
                     fix = fw.fix(truth)
                     if fix is not None:
                         self._send(link, fix)
-            if now >= next_report:
+            for port in self.gcs:
+                port.poll(now, self.world.trucks[port.truck].state)
+            if now >= next_report or (self.world.finished and not reported_finished):
+                reported_finished = self.world.finished  # the moment of finishing gets its own line
                 next_report = now + self.status_every
                 self.emit("status", **self.status_fields())
                 if exit_with_parent and os.getppid() != parent:
@@ -166,7 +186,7 @@ class WorldServer:
     def _advance(self, last: float, now: float) -> None:
         """Drain every firmware link and advance the world from ``last`` to ``now``.
 
-        What a link delivers in one drain is applied at the times it was sent (:mod:`onboard.arrival`):
+        What a link delivers in one drain is applied at the times it was sent (:mod:`onboard.contract.arrival`):
         in the steady state that is ``now`` for everything, and the world steps once under the new
         commands; after a stall of this process the backlog of commands is replayed in order, the world
         stepping between them, instead of the last command standing for the whole gap."""
@@ -193,6 +213,7 @@ class WorldServer:
     def final(self, stopped: str = "error") -> None:
         self.emit("final", stopped=stopped, **self.status_fields(), events=[e.as_dict() for e in self.world.events],
                   send_errors=self.send_errors, late_ticks=self.late_ticks, backdated=self.backdated,
+                  gcs={str(p.truck): {"acks": p.acks, "positions": p.positions} for p in self.gcs},
                   link_stats={str(i): lk.stats.as_dict() for i, lk in enumerate(self.links)})
 
 
@@ -217,8 +238,11 @@ def build_parser() -> argparse.ArgumentParser:
                    help="drive profile speed-up, as given to the runtimes (default 1)")
     p.add_argument("--physics-hz", type=float, default=100.0, metavar="HZ",
                    help=f"world loop rate, {PHYSICS_HZ_MIN:g}..{PHYSICS_HZ_MAX:g} (default 100)")
-    p.add_argument("--status-every", type=float, default=0.5, metavar="S",
-                   help=f"seconds between status lines, at least {STATUS_EVERY_MIN_S:g} (default 0.5)")
+    p.add_argument("--status-every", type=float, metavar="S",
+                   help=f"seconds between status lines, at least {STATUS_EVERY_MIN_S:g} (default "
+                   f"{STATUS_EVERY_S:g}, or {STATUS_EVERY_VERBOSE_S:g} with --verbose)")
+    p.add_argument("--verbose", action="store_true",
+                   help=f"a status line every {STATUS_EVERY_VERBOSE_S:g} s (unless --status-every says otherwise)")
     p.add_argument("--fix-dropout", type=float, default=0.0, metavar="P", help="chance a position fix is lost")
     p.add_argument("--outliers", type=float, default=FirmwareConfig.outlier_probability, metavar="P",
                    help="chance a position fix is an outlier of 1-2 map units")
@@ -244,6 +268,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if not PHYSICS_HZ_MIN <= args.physics_hz <= PHYSICS_HZ_MAX:  # NaN fails too
             raise CoophaulError(f"--physics-hz: must be in {PHYSICS_HZ_MIN:g}..{PHYSICS_HZ_MAX:g} (the firmware "
                                 f"reports at {PHYSICS_HZ_MIN:g} Hz), got {args.physics_hz:g}")
+        if args.status_every is None:
+            args.status_every = STATUS_EVERY_VERBOSE_S if args.verbose else STATUS_EVERY_S
         if not STATUS_EVERY_MIN_S <= args.status_every < math.inf:
             raise CoophaulError(f"--status-every: must be a finite number >= {STATUS_EVERY_MIN_S:g} s, "
                                 f"got {args.status_every:g}")

@@ -46,10 +46,10 @@ from onboard.bundle import (
     read_manifest,
     write_manifest,
 )
+from onboard.contract.messages import OPERATOR_ESTOP_SOURCE, EStop, TruckState
+from onboard.contract.site import Site, load_site
 from onboard.errors import CoophaulError
 from onboard.links.base import Link, Role
-from onboard.messages import OPERATOR_ESTOP_SOURCE, EStop, TruckState
-from onboard.site import Site, load_site
 
 REPO = Path(__file__).resolve().parents[1]
 OPERATOR_SOURCE = OPERATOR_ESTOP_SOURCE  # the e-stop source of the SIL's ground station
@@ -77,7 +77,7 @@ class SilConfig:
     the copy's hashes against its manifest), so the trucks still verify what they run."""
     timeout_s: float = 180.0
     speedup: float = 6.0
-    """Drive profile speed-up for the world and every runtime (see :mod:`onboard.drive_profile`). At 6 a
+    """Drive profile speed-up for the world and every runtime (see :mod:`onboard.control.drive_profile`). At 6 a
     decision step is 0.33 s on the default site; at 8 (0.25 s) the 10 Hz peer states trail a 4 m/s truck
     by up to 0.4 m, and the ground-truth separation was seen to dip below 0.6 m in about one run in four."""
     port_offset: int | None = None
@@ -108,11 +108,11 @@ class SilConfig:
     ros_estop: bool = False
     """With ``ros_monitor``: it also takes e-stops from ``/fleet/estop`` (``coophaul monitor --estop``)."""
     runtime_args: tuple[str, ...] = ()
-    """More options for every truck runtime (``python -m onboard.runtime --help``), e.g. ``("--no-rehearsal",)``."""
+    """More options for every truck runtime (``python -m onboard.runtime --help``), e.g. ``("--spin-ms", "0")``."""
     runtime_python: str | None = None
     """The interpreter the truck runtimes run in; None, this one (this checkout's code). The python of a truck's
-    install (``tools/setup.sh --onboard``) runs what a truck runs: that install's own copy of ``onboard``, its
-    decision path compiled, started outside this checkout with no PYTHONPATH of ours."""
+    install (``tools/setup.sh --onboard``) runs what a truck runs: that install's own copy of ``onboard``,
+    started outside this checkout with no PYTHONPATH of ours."""
 
 
 def _reap(proc: subprocess.Popen[bytes]) -> None:
@@ -179,7 +179,7 @@ def installed_python(python: str, option: str = "--runtime-python") -> str:
     found = shutil.which(python) if os.sep not in python else python
     path = str(Path(found).absolute()) if found else python
     try:
-        done = subprocess.run([path, "-c", "import onboard.runtime"], capture_output=True, text=True,
+        done = subprocess.run([path, "-c", "import onboard.runtime.loop"], capture_output=True, text=True,
                               env=installed_env(), cwd=tempfile.gettempdir(), timeout=120, check=False)
     except (OSError, subprocess.TimeoutExpired) as exc:
         raise SilError(f"{option}: cannot run {python!r} ({getattr(exc, 'strerror', None) or exc})") from None
@@ -284,7 +284,7 @@ class Sil:
         self.pub = pub
         common = ["--site", cfg.site, "--speedup", str(cfg.speedup)]
         world_args = [sys.executable, "-m", "firmware_sim", *common, "--trucks", str(n), "--link", cfg.link,
-                      "--fix-dropout", str(cfg.fix_dropout), "--exit-with-parent"]
+                      "--fix-dropout", str(cfg.fix_dropout), "--exit-with-parent", "--verbose"]  # status 2 Hz
         runtime_args: list[list[str]] = []
         monitor_channel: str | None = None
         if cfg.link == "can":
@@ -305,6 +305,7 @@ class Sil:
             runtime_args = [["--link", "mavlink", "--key", str(key), "--port-offset", str(self.port_offset)]
                             for _ in range(n)]
             ros_link = runtime_args[0]
+        runtime_args = self.wire_runtimes(runtime_args)
         self.say(f"starting the world and {n} truck runtimes over {cfg.link} (speed-up {cfg.speedup:g})")
         self.world = self._spawn(world_args, "world", pipe_stdout=True)
         self._thread(self._read_world, "sil-world")
@@ -342,6 +343,12 @@ class Sil:
         if not line:
             raise SilError(f"the slcan hub did not start (log: {self.dir / 'hub.log'})")
         return list(json.loads(line)["ports"])
+
+    def wire_runtimes(self, link_args: list[list[str]]) -> list[list[str]]:
+        """Each runtime's link options (``--can-channel``, ``--port-offset``, ...), once the hub's ports and the world's
+        port offset are known and before any runtime starts; a SIL that puts something on the wire (the fault taps
+        of :mod:`firmware_sim.faults`) starts it here and returns the options that lead through it."""
+        return link_args
 
     def _log(self, name: str) -> Any:
         f = open(self.dir / f"{name}.log", "wb")  # noqa: SIM115 - closed in close()
@@ -576,7 +583,7 @@ class Sil:
         episode_s = None
         if self.t_finished is not None and self.t_operating is not None:
             episode_s = round(self.t_finished - self.t_operating, 2)
-        from onboard.drive_profile import DriveProfile
+        from onboard.control.drive_profile import DriveProfile
 
         return {
             "site": self.site.name,
@@ -599,14 +606,15 @@ class Sil:
             "stalls": {"count": sum(self.stalls) + self.world_stalls, "world": self.world_stalls,
                        "ms": self.config.stall_ms, "every_s": self.config.stall_every_s,
                        "target": self.config.stall_target} if self.config.stall_ms > 0.0 else None,
+            "port_offset": self.port_offset if self.config.link == "mavlink" else None,
             "bundle_id": self.bundle_id,
             "signature": self.signature,
             "ros_monitor": self.ros_summary if self.config.ros_monitor else None,
-            "runtimes": [{"truck": i, "decision_path": s.get("decision_path"), "decisions": s.get("decisions"),
+            "runtimes": [{"truck": i, "decisions": s.get("decisions"),
                           "delivered": s.get("delivered"),
                           "jitter_ms": s.get("jitter_ms"), "decision_us": s.get("decision_us"),
                           "decision_split_us": s.get("decision_split_us"),
-                          "rehearsals": s.get("rehearsals"), "foresight": s.get("foresight"),
+                          "tick_us": s.get("tick_us"), "tick_parts_us": s.get("tick_parts_us"),
                           "loop_policy": s.get("loop_policy"),
                           "rss_mb": s.get("rss_mb"), "peak_rss_mb": s.get("peak_rss_mb"),
                           "rss_parts_mb": s.get("rss_parts_mb"), "startup_vetoes": s.get("startup_vetoes"),

@@ -1,11 +1,11 @@
 """Ground truth of the site: where every truck really is, what it carries, what has been delivered.
 
-Each truck is a kinematic bicycle (:func:`onboard.control.simulate_step`) in metres on the
+Each truck is a kinematic bicycle (:func:`onboard.control.pursuit.simulate_step`) in metres on the
 site's map. Service follows the environment's rule on ground truth: the excavator loads an
 empty truck that stands at a load node, one truck at a time, and the fill area empties a loaded
 one standing at a dump node. "Stands" means within ``service_radius_units`` of the node and
 slower than the profile's stop speed; the service takes ``steps - 0.5`` decision steps of
-standing, half a step less than the truck's own count (:mod:`onboard.task_belief`) waits, so a
+standing, half a step less than the truck's own count (:mod:`onboard.decider.task_belief`) waits, so a
 truck that really stands where it believes it does is served before it drives off.
 
 Separation is judged on ground truth: a *collision* is a pair of trucks closer than the safety
@@ -20,11 +20,11 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from onboard.control import BicycleState, simulate_step
-from onboard.drive_profile import DriveProfile
-from onboard.messages import DriveCommand
-from onboard.safety import SafetyConfig
-from onboard.site import Site
+from onboard.contract.messages import DriveCommand
+from onboard.contract.site import Site
+from onboard.control.drive_profile import DriveProfile
+from onboard.control.pursuit import BicycleState, simulate_step
+from onboard.control.safety import SafetyConfig
 
 SERVICE_RADIUS_UNITS = 0.4
 SEPARATION_HYSTERESIS_M = 0.05

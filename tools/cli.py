@@ -30,7 +30,8 @@ def check_dir_path(path: str | os.PathLike, option: str) -> None:
 
 # modules in tools.commands, in --help order; a command whose module is not installed is not offered, and one
 # whose packages are not (an onboard-only install on a truck has no torch, pydantic or rclpy) says so when run
-COMMANDS = ("train", "evaluate", "reproduce", "export", "keys", "site", "sim", "onboard", "flash", "monitor", "bench")
+COMMANDS = ("train", "evaluate", "reproduce", "league", "export", "keys", "site", "sim", "faults", "onboard",
+            "flash", "monitor", "bench")
 # the extra that brings a command's packages (the rest need the train extra's)
 EXTRAS = {"monitor": "ros", "keys": "onboard", "onboard": "onboard", "flash": "onboard"}
 

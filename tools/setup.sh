@@ -2,9 +2,7 @@
 # Set up a virtual environment with everything coophaul needs (idempotent).
 #   tools/setup.sh [VENV_DIR]                 default: .venv
 #   tools/setup.sh --onboard [VENV_DIR]       default: .venv-onboard: what a truck gets, the runtime alone
-#                                             (pip install ".[onboard]", not editable, no torch), its decision
-#                                             path compiled by mypyc (needs a C compiler and the Python headers;
-#                                             COOPHAUL_COMPILE=0 installs it pure Python: setup.py)
+#                                             (pip install ".[onboard]", not editable, no torch), pure Python
 # torch is pinned to 2.13.0 (the CPU build); installing it first keeps pip from
 # resolving a newer, multi-GB CUDA build for any package that asks for torch.
 # A new venv is made with $PYTHON if set, else python3.11 where there is one (the ROS 2 wheels are cp311
@@ -25,16 +23,9 @@ if [ "${1:-}" = "--onboard" ]; then
   # file since deleted from the tree, and a build/ of the user's own is left alone
   src="$(mktemp -d)"
   trap 'rm -rf "$src"' EXIT
-  cp -r pyproject.toml setup.py README.md onboard tools trainer firmware_sim "$src"/
-  compile="${COOPHAUL_COMPILE:-1}"
-  if ! COOPHAUL_COMPILE="$compile" "$venv/bin/python" -m pip install --quiet "$src[onboard]"; then  # (reinstalled
-    # every time: a local directory)
-    [ "$compile" = 1 ] && echo "coophaul: the onboard install failed; COOPHAUL_COMPILE=0 $0 --onboard $venv" \
-      "installs the runtime without compiling it (no C compiler needed)" >&2
-    exit 1
-  fi
-  if [ "$compile" = 1 ]; then how="its decision path compiled (mypyc)"; else how="pure Python"; fi
-  echo "coophaul: onboard-only environment ready in $venv, $how"
+  cp -r pyproject.toml README.md onboard tools trainer firmware_sim "$src"/
+  "$venv/bin/python" -m pip install --quiet "$src[onboard]"  # (reinstalled every time: a local directory)
+  echo "coophaul: onboard-only environment ready in $venv"
   exit 0
 fi
 venv="${1:-.venv}"
@@ -51,4 +42,7 @@ fi
 # TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu takes the CPU build where the default index has only CUDA's
 "$venv/bin/python" -m pip install --quiet "torch==2.13.0" ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"}
 "$venv/bin/python" -m pip install --quiet -e ".[$extras]"
+if [ "$extras" = "dev,dask,ros" ] && ! bash tools/monitor/build_tf2_msgs.sh "$venv"; then
+  echo "coophaul: going on without tf2_msgs: \`coophaul monitor\` refuses to start until it is built" >&2
+fi
 echo "coophaul: environment ready in $venv"

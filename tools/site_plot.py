@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from onboard.site import Site
+from onboard.contract.site import Site
 
 ROLE_STYLE = {
     "load": ("#d62728", "s", "excavator"),

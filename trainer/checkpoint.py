@@ -12,8 +12,11 @@ import torch
 
 from onboard.errors import CoophaulError
 
-FORMAT = 1
-CODE_VERSION = "0.1.1"  # 0.1.1: validation and random-start tests on rollout.random_start_states (ccfe583)
+FORMAT = 2  # 2: per-swarm random streams
+CODE_VERSION = "0.2.0"  # 0.2.0: each swarm's random streams from its own seed; the pairwise critic for N > 2
+
+
+START_OVER = "pass --force to start the run over (its files are replaced)"
 
 
 class CheckpointError(CoophaulError):
@@ -48,13 +51,15 @@ def load(path: Path, expect: dict[str, Any] | None = None) -> tuple[dict[str, An
     try:
         blob = torch.load(path, map_location="cpu", weights_only=False)
     except (pickle.UnpicklingError, RuntimeError, EOFError, ValueError, OSError) as exc:
-        raise CheckpointError(f"{path}: corrupt checkpoint ({type(exc).__name__})") from None
+        raise CheckpointError(f"{path}: corrupt checkpoint ({type(exc).__name__}); {START_OVER}") from None
     if not isinstance(blob, dict) or "header" not in blob or "payload" not in blob:
-        raise CheckpointError(f"{path}: not a coophaul checkpoint")
+        raise CheckpointError(f"{path}: not a coophaul checkpoint; {START_OVER}")
     header = blob["header"]
     if header.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: checkpoint format {header.get('format')}, this trainer reads {FORMAT}")
+        raise CheckpointError(f"{path}: checkpoint format {header.get('format')}, this trainer reads {FORMAT}; "
+                              f"{START_OVER}")
     for key, want in (expect or {}).items():
         if header.get(key) != want:
-            raise CheckpointError(f"{path}: {key} mismatch (checkpoint {header.get(key)!r}, this run {want!r})")
+            raise CheckpointError(f"{path}: {key} mismatch (checkpoint {header.get(key)!r}, this run {want!r}); "
+                                  f"{START_OVER}")
     return header, blob["payload"]

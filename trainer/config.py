@@ -10,8 +10,8 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
+from onboard.contract.site import SHIPPED
 from onboard.errors import CoophaulError
-from onboard.site import SHIPPED
 
 CONFIG_DIR = Path(__file__).parent / "configs"  # the named setups
 
@@ -28,6 +28,10 @@ class TrainConfig(BaseModel):
     belief: Literal["maximum", "expectation"] = "maximum"
     """How the partner estimate weights the critic (study eq. 6-8): ``expectation`` w = p(a_p);
     ``maximum`` w = delta at argmax p(a_p)."""
+    critic: Literal["auto", "joint", "pairwise"] = "auto"
+    """Form of the ``ma-ddpg`` critic (:mod:`trainer.maddpg`): ``joint``, the study's Q(o, a_self, a_partners)
+    with A^N outputs; ``pairwise``, a sum over partners of Q_p(o, a_self, a_p), (N-1) A^2 outputs, each term
+    weighted by that partner's belief; ``auto``, joint for two trucks (the study's form) and pairwise beyond."""
     fee: float = Field(0.0, ge=0.0, le=1.0)
     """Cooperation fee delta (study eq. 11): each other truck receives fee x every direct reward."""
     actor_loss: Literal["cross-entropy", "soft-cross-entropy"] = "cross-entropy"
@@ -47,6 +51,10 @@ class TrainConfig(BaseModel):
 
     env_steps: int = Field(32_000, ge=1)
     """Environment steps per swarm (summed over its parallel environments): the training budget."""
+    budget_scale: Literal["trucks", "none"] = "trucks"
+    """How ``env_steps`` and ``buffer_size`` grow with the site: ``trucks`` multiplies both by (N/2)^2 for N > 2
+    trucks (1 at N <= 2, the study's two trucks: 2.25x at three trucks, 4x at four, 16x at eight), as each truck
+    has more partners to learn to predict and to yield to; ``none`` takes them as given."""
     envs_per_swarm: int = Field(8, ge=1)
     """Parallel environments each swarm collects experience from."""
     buffer_size: int = Field(32_000, ge=100)
@@ -118,6 +126,10 @@ class TrainConfig(BaseModel):
                              f"the replay holds n_step steps before the first sample) when batch_size is smaller, "
                              f"got learning_starts={self.learning_starts}, batch_size={self.batch_size}")
         return self
+
+    def budget_factor(self, n_trucks: int) -> float:
+        """The factor ``budget_scale`` puts on ``env_steps`` and ``buffer_size`` for a site of ``n_trucks``."""
+        return max(1.0, n_trucks / 2) ** 2 if self.budget_scale == "trucks" else 1.0
 
     def digest(self) -> str:
         return hashlib.sha256(json.dumps(self.model_dump(), sort_keys=True).encode()).hexdigest()[:16]

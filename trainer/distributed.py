@@ -121,13 +121,15 @@ def merge_groups(out: Path, dirs: list[Path], results: list[dict]) -> dict:
     torch.save({"actor": actor, "header": {**blobs[0]["header"], "seeds": seeds}}, out / "actors.pt")
     with open(out / "metrics.csv", "w", newline="") as f:
         writer = None
-        for d in dirs:
+        offset = 0  # a group's swarm i is the merged run's swarm offset + i, as in actors.pt and results.json
+        for d, m in zip(dirs, metas, strict=True):
             with open(d / "metrics.csv") as g:
                 for row in csv.DictReader(g):
                     if writer is None:
                         writer = csv.DictWriter(f, fieldnames=list(row))
                         writer.writeheader()
-                    writer.writerow(row)
+                    writer.writerow({**row, "swarm": str(offset + int(row["swarm"]))})
+            offset += len(m["seeds"])
     merged = {**results[0], "swarms": [s for r in results for s in r["swarms"]]}
     merged["finish_rate"] = sum(s["finished"] for s in merged["swarms"]) / len(merged["swarms"])
     (out / "results.json").write_text(json.dumps(merged, indent=2))

@@ -71,7 +71,7 @@ def evaluate_run(run_dir: Path, backend: str = "torch", bundle: Path | None = No
     elif backend == "onnx":
         if bundle is None:
             raise CoophaulError("--bundle: the onnx backend scores an exported bundle; pass --bundle BUNDLE")
-        from onboard.policy import onnx_policy
+        from onboard.decider.policy import onnx_policy
 
         swarm = check_bundle(bundle, run_dir, meta, public_key)["swarm"]
         policy: Callable[[np.ndarray], np.ndarray] = onnx_policy(bundle, meta["trucks"])

@@ -26,11 +26,11 @@ import torch
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from torch import nn
 
-from onboard.actions import action_names
 from onboard.bundle import MODEL_METADATA_KEYS, bundle_id, write_manifest
+from onboard.contract.actions import action_names
+from onboard.contract.observation import LAYOUT_VERSION, describe, site_obs_dim
+from onboard.contract.site import Site, load_site
 from onboard.errors import CoophaulError
-from onboard.observation import LAYOUT_VERSION, describe, site_obs_dim
-from onboard.site import Site, load_site
 from trainer.nets import BatchedMLP
 
 OPSET = 17
@@ -171,7 +171,7 @@ def export_onnx(module: nn.Module, path: Path, obs_dim: int, metadata: dict[str,
             dynamic_axes={"obs": {0: "batch"}, "probs": {0: "batch"}}, opset_version=OPSET, dynamo=False,
         )
     model = onnx.load(str(path))
-    model.doc_string = "coophaul truck actor: obs (onboard.observation layout) -> action probabilities"
+    model.doc_string = "coophaul truck actor: obs (onboard.contract.observation layout) -> action probabilities"
     del model.metadata_props[:]
     for key in MODEL_METADATA_KEYS:
         entry = model.metadata_props.add()

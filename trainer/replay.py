@@ -2,10 +2,10 @@
 
 All swarms step their environments in lock-step, so one ring of ``T`` time
 steps by ``B = swarms x envs_per_swarm`` environments holds them all; swarm
-``s`` samples only its own columns. A step stores each truck's cell, load and
+``s`` samples only its own columns, with its own generator. A step stores each truck's cell, load and
 service flag (and the loads delivered) before and after the step — a few bytes
 — and observations are rebuilt on sampling by the same
-:func:`onboard.observation.encode` the trucks run onboard.
+:func:`onboard.contract.observation.encode` the trucks run onboard.
 """
 
 from __future__ import annotations
@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from onboard.observation import encode
+from onboard.contract.observation import encode
 from trainer.env.vector import EnvState
 
 
@@ -75,16 +75,19 @@ class Replay:
         n, sm, d = obs.shape
         return obs.reshape(n, self.s, sm // self.s, d).transpose(1, 0, 2, 3).reshape(self.s * n, sm // self.s, d)
 
-    def sample(self, m: int, gamma: float, n_step: int, rng: np.random.Generator) -> Batch:
+    def sample(self, m: int, gamma: float, n_step: int, rngs: list[np.random.Generator]) -> Batch:
+        """``m`` transitions per network; swarm ``s`` draws its own from ``rngs[s]`` alone."""
         s, n = self.s, self.n
+        if len(rngs) != s:
+            raise ValueError(f"replay: {len(rngs)} generators for {s} swarms")
         filled = min(self.steps, self.t_cap)
         oldest = self.steps - filled
         span = filled - n_step + 1  # windows that fit in what is stored
         if span < 1:
             raise ValueError("replay: not enough steps stored to sample")
-        t0 = oldest + rng.integers(0, span, size=(s, m))
-        col = (np.arange(s)[:, None] * self.e + rng.integers(0, self.e, size=(s, m))).ravel()
-        t0 = t0.ravel()
+        draws = np.stack([g.integers(0, span * self.e, size=m) for g in rngs])  # (S, M): a (time, env) pair each
+        t0 = (oldest + draws // self.e).ravel()
+        col = (np.arange(s)[:, None] * self.e + draws % self.e).ravel()
         # n-step return of each truck's own reward; stop at the first episode end (eq. 6 target)
         ret = np.zeros((n, s * m), dtype=np.float32)
         alive = np.ones(s * m, dtype=bool)

@@ -17,8 +17,8 @@ from typing import Any
 
 import numpy as np
 
+from onboard.contract.site import load_site
 from onboard.errors import CoophaulError
-from onboard.site import load_site
 from trainer.baselines.dispatch import greedy_policy, random_policy
 from trainer.checkpoint import CheckpointError
 from trainer.config import load_config

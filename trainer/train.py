@@ -2,7 +2,14 @@
 
 Swarm ``s`` owns environments ``s*E .. s*E+E-1`` of one :class:`VectorEnv` and
 networks ``s*N .. s*N+N-1`` of the :class:`Learner`; nothing crosses between
-swarms, so 64 swarms are 64 independent runs that share kernel launches.
+swarms, so 64 swarms are 64 independent runs that share kernel launches. A
+swarm's run depends on its seed and the config alone, bit for bit: its
+episodes' starts, its exploration and its replay samples come from generators
+seeded from its own seed (:class:`SwarmStreams`), its networks from its own
+torch generators, every loss is a sum of per-network terms and the clipping is
+per network; a batched matrix multiply gives each network's slice the bits it
+gives alone (tests/trainer/test_reproducible.py trains a swarm alone, beside
+others and on Dask, and compares).
 
 A run directory holds ``run.json`` (config, seeds, site hash, versions),
 ``metrics.csv`` (one row per swarm per test evaluation), ``checkpoint.pt``
@@ -14,15 +21,20 @@ from __future__ import annotations
 
 import csv
 import json
+import signal
+import sys
+import threading
 import time
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
+from onboard.contract.site import load_site
 from onboard.errors import CoophaulError
-from onboard.site import load_site
 from trainer import checkpoint
 from trainer.config import TrainConfig
 from trainer.env.task import TaskConfig
@@ -55,10 +67,8 @@ def test_swarms(learner: Learner, cfg: TrainConfig, random_starts: int = 0,
     ``random_starts`` for every swarm: :func:`trainer.rollout.random_start_states`)."""
     s = learner.s
     task = TaskConfig(site=cfg.site, mode="test", fee=cfg.fee, step_cost=cfg.step_cost)
-    dummy = np.random.default_rng(0)
-
     def policy(obs: np.ndarray) -> np.ndarray:
-        return learner.act(obs, 0.0, dummy, greedy=True)
+        return learner.act(obs, 0.0, None, greedy=True)
 
     fixed = run_episodes(task, policy, batch=s, seed=seed)
     if random_starts == 0:
@@ -80,7 +90,49 @@ class Progress:
     env_steps: int = 0
     episodes: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
     learning_scores: list[list[int]] = field(default_factory=list)
-    last_losses: dict[str, float] = field(default_factory=dict)
+    last_losses: dict[str, np.ndarray] = field(default_factory=dict)  # name -> (S,), each swarm's own
+
+
+class SwarmStreams:
+    """One swarm's random streams, all spawned from its seed alone: episode starts, exploration, replay."""
+
+    def __init__(self, seed: int, task: TaskConfig, envs: int, site: object) -> None:
+        env_ss, act_ss, replay_ss = np.random.SeedSequence(seed).spawn(3)
+        # the swarm's own environments, used only to draw its episodes' starts
+        self.starts = VectorEnv(task, envs, site=site, seed=int(env_ss.generate_state(1)[0]))  # type: ignore[arg-type]
+        self.act = np.random.default_rng(act_ss)
+        self.replay = np.random.default_rng(replay_ss)
+
+    def state(self) -> dict:
+        return {"starts": self.starts._rng.bit_generator.state, "act": self.act.bit_generator.state,
+                "replay": self.replay.bit_generator.state}
+
+    def restore(self, state: dict) -> None:
+        self.starts._rng.bit_generator.state = state["starts"]
+        self.act.bit_generator.state = state["act"]
+        self.replay.bit_generator.state = state["replay"]
+
+
+@contextmanager
+def deferred_interrupt() -> Iterator[Callable[[], bool]]:
+    """Hold SIGINT and SIGTERM until the caller asks (``interrupted()``) at a point where its state is whole; a
+    second signal interrupts at once. Outside the main thread (a Dask worker) signals are left alone."""
+    if threading.current_thread() is not threading.main_thread():
+        yield lambda: False
+        return
+    caught: list[int] = []
+
+    def hold(signum: int, _frame: object) -> None:
+        if caught:
+            raise KeyboardInterrupt
+        caught.append(signum)
+
+    previous = {sig: signal.signal(sig, hold) for sig in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield lambda: bool(caught)
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)
 
 
 class SwarmTrainer:
@@ -99,18 +151,20 @@ class SwarmTrainer:
         s, e = len(seeds), cfg.envs_per_swarm
         self.s, self.e = s, e
         task = TaskConfig(site=cfg.site, mode="learn", fee=cfg.fee, step_cost=cfg.step_cost, start=cfg.start)
-        base = int(np.random.SeedSequence(seeds).generate_state(1)[0])
-        self.env = VectorEnv(task, s * e, site=self.site, autoreset=True, seed=base)
+        self.streams = [SwarmStreams(seed, task, e, self.site) for seed in seeds]
+        self.env = VectorEnv(task, s * e, site=self.site, seed=0)  # restarted here, each swarm from its own stream
+        for sw, st in enumerate(self.streams):
+            self.env.state.put(np.arange(sw * e, (sw + 1) * e), st.starts.state)
+        self.obs = self.env.observe()
         self.n = self.env.n_trucks
         self.learner = Learner(cfg, s, self.n, self.env.obs_dim, self.env.n_actions, seeds)
-        self.replay = Replay(s, e, self.n, max(cfg.buffer_size // e, cfg.n_step + 1), self.env.n_cells,
+        scale = cfg.budget_factor(self.n)  # the budget for this site's trucks (TrainConfig.budget_scale)
+        self.env_steps, buffer_size = round(cfg.env_steps * scale), round(cfg.buffer_size * scale)
+        self.replay = Replay(s, e, self.n, max(buffer_size // e, cfg.n_step + 1), self.env.n_cells,
                              self.env.task.target_loads)
-        self.rng = np.random.default_rng(base + 1)
-        torch.manual_seed(base + 2)
-        self.iterations = max(1, cfg.env_steps // e)
+        self.iterations = max(1, self.env_steps // e)
         self.it = 0
         self.update_credit = 0.0
-        self.obs = self.env.reset(seed=base)
         self.progress = Progress(episodes=np.zeros(s, dtype=np.int64), learning_scores=[[] for _ in range(s)])
         self.metrics: list[dict] = []
         self.best_key = np.full((s, 2), -np.inf)  # validation keys of the kept actors
@@ -133,9 +187,7 @@ class SwarmTrainer:
             "learner": self.learner.state_dict(),
             "replay": self.replay.state_dict(),
             "env_state": self.env.clone_state(),
-            "env_rng": self.env._rng.bit_generator.state,
-            "rng": self.rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(),
+            "streams": [st.state() for st in self.streams],
             "obs": self.obs,
             "progress": self.progress,
             "metrics": self.metrics,
@@ -152,9 +204,8 @@ class SwarmTrainer:
         self.learner.load_state_dict(p["learner"])
         self.replay.load_state_dict(p["replay"])
         self.env.restore_state(p["env_state"])
-        self.env._rng.bit_generator.state = p["env_rng"]
-        self.rng.bit_generator.state = p["rng"]
-        torch.set_rng_state(p["torch_rng"])
+        for st, saved in zip(self.streams, p["streams"], strict=True):
+            st.restore(saved)
         self.obs, self.progress, self.metrics = p["obs"], p["progress"], p["metrics"]
         self.best_key, self.best_actor = p["best_key"], p["best_actor"]
         return True
@@ -173,18 +224,29 @@ class SwarmTrainer:
 
     def _collect(self) -> None:
         before = self.env.clone_state()
-        actions = self.learner.act(self.obs, self._eps_per_env(), self.rng)
+        actions = self.learner.act(self.obs, self._eps_per_env(), [st.act for st in self.streams])
         self.obs, rew, term, trunc, info = self.env.step(actions)
-        after = info.get("final_state", self.env.state)
-        self.replay.add(before, actions, rew, term, trunc, after)
+        self.replay.add(before, actions, rew, term, trunc, self.env.state)  # copied in: the state reached
         done = np.flatnonzero(term | trunc)
-        fixed = done if self.cfg.start == "fixed" else done[done % 2 == 0] if self.cfg.start == "mixed" else done[:0]
+        self._restart(done)
+        # a swarm's fixed-start environments: all, or with mixed starts its even ones (TaskConfig.start)
+        local = done % self.e
+        fixed = done if self.cfg.start == "fixed" else done[local % 2 == 0] if self.cfg.start == "mixed" else done[:0]
         limit = self.env.step_limit
         for b in fixed:
             sw = b // self.e
             self.progress.episodes[sw] += 1
             steps = int(info["steps"][b])
             self.progress.learning_scores[sw].append(limit - steps if term[b] else 0)  # eq. 12
+
+    def _restart(self, done: np.ndarray) -> None:
+        """Fresh episodes in the environments ``done``, each swarm's drawn from its own stream."""
+        for sw in np.unique(done // self.e):
+            index = done[done // self.e == sw]
+            local = index - sw * self.e
+            starts = self.streams[sw].starts
+            self.obs[:, index] = starts.reset_envs(local)
+            self.env.state.put(index, starts.state.take(local))
 
     def _learn(self) -> None:
         cfg = self.cfg
@@ -194,7 +256,7 @@ class SwarmTrainer:
         self.learner.set_lr_scale(1.0 - (1.0 - cfg.lr_final) * self.it / self.iterations)
         while self.update_credit >= 1.0:
             self.update_credit -= 1.0
-            batch = self.replay.sample(cfg.batch_size, cfg.gamma, cfg.n_step, self.rng)
+            batch = self.replay.sample(cfg.batch_size, cfg.gamma, cfg.n_step, [st.replay for st in self.streams])
             self.progress.last_losses = self.learner.update(batch)
 
     def _evaluate(self, steps_per_s: float) -> TestResult:
@@ -215,7 +277,7 @@ class SwarmTrainer:
                 "test_score": 200 - int(res.steps[sw]) if finished else "",
                 "random_start_finish_rate": "" if np.isnan(res.random_finish[sw]) else float(res.random_finish[sw]),
                 "eps": round(self.epsilon(self.it), 4),
-                **{k: round(v, 6) for k, v in self.progress.last_losses.items() if k in METRIC_FIELDS},
+                **{k: round(float(v[sw]), 6) for k, v in self.progress.last_losses.items() if k in METRIC_FIELDS},
                 "steps_per_s": round(steps_per_s, 1),
             })
         if self.tb is not None:
@@ -225,7 +287,7 @@ class SwarmTrainer:
                 self.tb.add_scalar("test/median_score", float(200 - np.median(res.steps[fin])), env_steps)
             self.tb.add_scalar("validation/finish_rate", float(np.nanmean(res.random_finish)), env_steps)
             for k, v in self.progress.last_losses.items():
-                self.tb.add_scalar(f"loss/{k}", v, env_steps)
+                self.tb.add_scalar(f"loss/{k}", float(np.mean(v)), env_steps)
         return res
 
     def _keep_best(self, key: np.ndarray) -> None:
@@ -258,6 +320,7 @@ class SwarmTrainer:
             "config_digest": self.cfg.digest(),
             "code_version": checkpoint.CODE_VERSION,
             "trucks": self.n,
+            "env_steps": self.env_steps,  # the budget per swarm, budget_scale applied
             "obs_dim": self.env.obs_dim,
             "n_actions": self.env.n_actions,
         }, indent=2))
@@ -268,7 +331,7 @@ class SwarmTrainer:
         display = TrainDisplay(self.iterations, self.s, quiet=self.quiet, start=self.it)
         t0, it0 = time.perf_counter(), self.it
         last = None
-        with display:
+        with display, deferred_interrupt() as interrupted:
             while self.it < self.iterations:
                 self._collect()
                 self._learn()
@@ -280,8 +343,13 @@ class SwarmTrainer:
                 elif (self.it + 1) % 50 == 0:
                     display.update(self.it + 1, self.progress, last, rate)
                 self.it += 1
-                if self.it % ckpt_every == 0 or self.it == self.iterations:
+                if self.it % ckpt_every == 0 or self.it == self.iterations or interrupted():
                     self.save()
+                if interrupted():
+                    print(f"coophaul train: stopped at {self.it * self.e:,} of {self.iterations * self.e:,} env "
+                          f"steps per swarm; checkpoint in {self.checkpoint_path} (--resume continues)",
+                          file=sys.stderr, flush=True)
+                    raise KeyboardInterrupt
                 if stop_after is not None and self.it - it0 >= stop_after:
                     return {"stopped_at": self.it, "resumed": resumed}
         torch.save({"actor": self.learner.actor.state_dict(), "header": self.header}, self.out / "actors_last.pt")

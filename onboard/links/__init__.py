@@ -9,7 +9,6 @@
 * MAVLink: :mod:`~onboard.links.mavlink_mapping` (which standard message carries
   what), :mod:`~onboard.links.mavlink_codec` (framing, signing, checks),
   :mod:`~onboard.links.mavlink_link` (UDP port plan), :mod:`~onboard.links.mavlink_keys`.
-* :mod:`onboard.links.fuzz` — ``run_fuzz(cases, seed)`` for both decoders.
 
 Backends are a name -> (module, class) table, imported on first use, so a runtime
 on CAN never loads pymavlink and one on MAVLink never loads cantools.

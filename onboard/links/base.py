@@ -1,6 +1,6 @@
 """The one boundary every link implements: :class:`Link`, plus what all links share.
 
-A link moves :mod:`onboard.messages` dataclasses between nodes and says nothing
+A link moves :mod:`onboard.contract.messages` dataclasses between nodes and says nothing
 about the wire to its caller. What lives here, once, for every link:
 
 * ``recv`` semantics (timeout, a bounded drain when flooded, nothing raised for bad frames);
@@ -9,7 +9,7 @@ about the wire to its caller. What lives here, once, for every link:
 * :class:`LinkStats`: frames seen, messages delivered, valid-but-not-for-us, and
   rejections counted by :class:`~onboard.links.errors.Reason`;
 * :class:`Freshness`: when each (kind, truck) was last heard, judged by the
-  10x-period rule of :func:`onboard.messages.stale_after_s`.
+  10x-period rule of :func:`onboard.contract.messages.stale_after_s`.
 
 Subclasses override only ``_send``, ``_poll`` and ``_close`` (the python-can
 ``BusABC`` shape) and write down in ``guarantees`` what they promise.
@@ -26,8 +26,7 @@ from enum import StrEnum
 from types import TracebackType
 from typing import ClassVar, Self
 
-from onboard.links.errors import LinkClosedError, LinkDecodeError, Reason
-from onboard.messages import (
+from onboard.contract.messages import (
     ArmCommand,
     DriveCommand,
     EStop,
@@ -38,6 +37,7 @@ from onboard.messages import (
     stale_after_s,
     truck_of,
 )
+from onboard.links.errors import LinkClosedError, LinkDecodeError, Reason
 
 Clock = Callable[[], float]
 

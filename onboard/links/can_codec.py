@@ -16,11 +16,7 @@ from dataclasses import dataclass
 
 import cantools.database
 
-from onboard.links.base import Clock
-from onboard.links.can_schema import MAX_TRUCK, CanSchema, FrameSpec, load_schema
-from onboard.links.e2e import SequenceCheck, e2e_crc
-from onboard.links.errors import LinkDecodeError, LinkEncodeError, Reason
-from onboard.messages import (
+from onboard.contract.messages import (
     ArmCommand,
     DriveCommand,
     EStop,
@@ -30,6 +26,10 @@ from onboard.messages import (
     TruckState,
     truck_of,
 )
+from onboard.links.base import Clock
+from onboard.links.can_schema import MAX_TRUCK, CanSchema, FrameSpec, load_schema
+from onboard.links.e2e import SequenceCheck, e2e_crc
+from onboard.links.errors import LinkDecodeError, LinkEncodeError, Reason
 
 COUNTER_MODULO = 16
 DEFAULT_MAX_COUNTER_DELTA = 3  # up to two frames of one id may be lost in a row

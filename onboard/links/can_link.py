@@ -17,12 +17,12 @@ from typing import Any, ClassVar
 
 import can
 
+from onboard.contract.messages import Message
 from onboard.links.base import Link, Role
 from onboard.links.can_codec import DEFAULT_MAX_COUNTER_DELTA, CanDecoder, CanEncoder
 from onboard.links.can_schema import CanSchema, load_schema
 from onboard.links.errors import LinkError, LinkInitError, LinkSendError
 from onboard.links.slcan_bus import READ_TIMEOUT_S, SlcanBus
-from onboard.messages import Message
 
 # Interfaces refused outright: udp_multicast sends beyond 127.0.0.0/8, which coophaul never does.
 FORBIDDEN_INTERFACES = frozenset({"udp_multicast"})
@@ -74,7 +74,7 @@ class _FrameBuffer:
 
 
 class CanLink(Link):
-    """A node on a CAN bus: E2E-protected frames as laid out in ``onboard/coophaul.dbc``."""
+    """A node on a CAN bus: E2E-protected frames as laid out in ``onboard/contract/coophaul.dbc``."""
 
     guarantees: ClassVar[str] = (
         "Delivers each accepted message at most once; frames of one identifier in the order the bus "

@@ -1,7 +1,7 @@
-"""The CAN schema: ``onboard/coophaul.dbc`` read by cantools, checked against RATES, indexed by id.
+"""The CAN schema: ``onboard/contract/coophaul.dbc`` read by cantools, checked against RATES, indexed by id.
 
 The DBC is the single description of frame layouts; this module derives from it
-(and from :data:`onboard.messages.RATES`) everything a codec needs per frame:
+(and from :data:`onboard.contract.messages.RATES`) everything a codec needs per frame:
 identifier, DLC, E2E data id, period and staleness. It refuses a DBC that breaks
 the id scheme or disagrees with RATES, so the two cannot drift apart silently.
 """
@@ -15,8 +15,7 @@ from pathlib import Path
 import cantools
 import cantools.database
 
-from onboard.links.errors import LinkInitError
-from onboard.messages import (
+from onboard.contract.messages import (
     ArmCommand,
     DriveCommand,
     EStop,
@@ -26,15 +25,16 @@ from onboard.messages import (
     period_s,
     stale_after_s,
 )
+from onboard.links.errors import LinkInitError
 
-DBC_PATH = Path(__file__).resolve().parent.parent / "coophaul.dbc"
+DBC_PATH = Path(__file__).resolve().parent.parent / "contract" / "coophaul.dbc"
 
 KIND_SHIFT = 4  # id = (kind << 4) | truck
 TRUCK_MASK = 0x0F
 MAX_TRUCK = TRUCK_MASK
 MAX_STANDARD_ID = 0x7FF
 
-# DBC message name -> the onboard.messages kind it carries (TruckState takes two frames).
+# DBC message name -> the onboard.contract.messages kind it carries (TruckState takes two frames).
 FRAME_KINDS: dict[str, type] = {
     "EStop": EStop,
     "DriveCommand": DriveCommand,
@@ -54,7 +54,7 @@ class FrameSpec:
     base_id: int  # identifier for truck 0; truck t uses base_id | t
     length: int  # the only DLC accepted
     data_id: int  # E2EDataID; truck t's frames use data_id | t
-    kind: type  # the onboard.messages kind
+    kind: type  # the onboard.contract.messages kind
     period_s: float
     stale_after_s: float
     dbc: cantools.database.Message

@@ -26,13 +26,13 @@ import hmac
 import struct
 import time
 
+from onboard.contract.messages import Message, stale_after_s
 from onboard.links.base import Clock
 from onboard.links.e2e import SequenceCheck
 from onboard.links.errors import LinkDecodeError, Reason
 from onboard.links.mavlink_dialect import mavlink2 as mav
 from onboard.links.mavlink_keys import check_key, signing_time
 from onboard.links.mavlink_mapping import MavlinkAssembler, to_packets
-from onboard.messages import Message, stale_after_s
 
 V1, V2 = mav.PROTOCOL_MARKER_V1, mav.PROTOCOL_MARKER_V2
 SIGNED = mav.MAVLINK_IFLAG_SIGNED
@@ -87,14 +87,16 @@ class MavlinkEncoder:
         self.mav.seq = (self.mav.seq + 1) % 256
         return bytes(buf)
 
-    def encode(self, msg: Message) -> bytes:
-        """The datagram carrying ``msg`` (raises LinkEncodeError naming the field that cannot go)."""
+    def encode(self, msg: Message, *, heartbeat: bool = True) -> bytes:
+        """The datagram carrying ``msg`` (raises LinkEncodeError naming the field that cannot go); ``heartbeat``
+        False leaves a FirmwareStatus's HEARTBEAT out (:class:`~onboard.links.mavlink_mapping.FirmwareBeat`)."""
         packets = to_packets(
             msg,
             sysid=self.sysid,
             compid=self.mav.srcComponent,
             time_boot_ms=self.time_boot_ms(),
             time_usec=int(self._wall() * 1e6),
+            heartbeat=heartbeat,
         )
         return b"".join(self.pack(p) for p in packets)
 
@@ -209,6 +211,7 @@ class MavlinkDecoder:
         received = now if arrival is None else arrival
         msg = self.assembler.feed(m, sysid, compid, received)
         if msg is not None and now - received > stale_after_s(type(msg)):
+            self.assembler.refuse_stale(msg)
             raise LinkDecodeError(Reason.STALE, f"{type(msg).__name__} {now - received:.3f} s old")
         return msg
 

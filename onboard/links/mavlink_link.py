@@ -32,12 +32,21 @@ from dataclasses import dataclass, replace
 from enum import StrEnum
 from typing import ClassVar
 
+from onboard.contract.messages import FirmwareStatus, Message
 from onboard.links.base import Link, Role
-from onboard.links.errors import LinkInitError, LinkSendError
+from onboard.links.errors import LinkInitError, LinkSendError, Reason
 from onboard.links.mavlink_codec import DEFAULT_MAX_COUNTER_DELTA, MavlinkDecoder, MavlinkEncoder
 from onboard.links.mavlink_dialect import mavlink2 as mav
-from onboard.links.mavlink_mapping import AUTOPILOT, GCS_COMPID, GCS_SYSID, MAX_TRUCK, ONBOARD
-from onboard.messages import Message
+from onboard.links.mavlink_mapping import (
+    AUTOPILOT,
+    GCS_COMPID,
+    GCS_SYSID,
+    MAX_TRUCK,
+    ONBOARD,
+    CommandSeen,
+    FirmwareBeat,
+)
+from onboard.links.signature_watch import SignatureTally
 
 # Kernel receive timestamps (Linux SO_TIMESTAMPNS): a datagram's age counts from when it arrived,
 # not from when recv() got to it. Python does not export the constant; elsewhere we stamp at recv().
@@ -75,26 +84,38 @@ class MavlinkPorts:
         )
 
 
-def free_port_offset(trucks: int, rng: random.Random | None = None) -> int:
-    """An offset for :class:`MavlinkPorts` whose ports for ``trucks`` trucks are all free on 127.0.0.1 now."""
+def free_port_offset(trucks: int, rng: random.Random | None = None, prefer: int | None = None,
+                     gcs: bool = True) -> int:
+    """An offset for :class:`MavlinkPorts` whose ports for ``trucks`` trucks are all free on 127.0.0.1 now:
+    ``prefer`` where they are (0: the DESIGN.md ports), else one at random. ``gcs`` False leaves the
+    ground-station port out of the check at ``prefer``: a ground station already listening there is
+    what the trucks send to, not a clash."""
+    if prefer is not None and _ports_free(prefer, trucks, gcs):
+        return prefer
     rng = rng or random.Random()
     for _ in range(200):
         off = rng.randrange(1_000, 17_000)  # every port stays below Linux's ephemeral range (32768+)
-        ports = MavlinkPorts().shifted(off)
-        wanted = [ports.gcs] + [ports.firmware(t) for t in range(trucks)] + [ports.peer(t) for t in range(trucks)]
-        socks: list[socket.socket] = []
-        try:
-            for p in wanted:
-                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-                socks.append(s)
-                s.bind(("127.0.0.1", p))
-        except OSError:
-            continue
-        finally:
-            for s in socks:
-                s.close()
-        return off
+        if _ports_free(off, trucks):
+            return off
     raise LinkInitError("no free UDP port range on 127.0.0.1")
+
+
+def _ports_free(offset: int, trucks: int, gcs: bool = True) -> bool:
+    ports = MavlinkPorts().shifted(offset)
+    wanted = [ports.firmware(t) for t in range(trucks)] + [ports.peer(t) for t in range(trucks)]
+    wanted += [ports.gcs] if gcs else []
+    socks: list[socket.socket] = []
+    try:
+        for p in wanted:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            socks.append(s)
+            s.bind(("127.0.0.1", p))
+    except OSError:
+        return False
+    finally:
+        for s in socks:
+            s.close()
+    return True
 
 
 @dataclass(frozen=True)
@@ -106,7 +127,7 @@ class _SidePlan:
 
 
 _PLANS: dict[Side, _SidePlan] = {
-    # The firmware's HEARTBEAT is part of every FirmwareStatus it sends; it adds none of its own.
+    # The firmware's HEARTBEAT goes with a FirmwareStatus (FirmwareBeat); it adds none of its own.
     Side.FIRMWARE: _SidePlan(Role.FIRMWARE, AUTOPILOT, 0, None),
     Side.RUNTIME: _SidePlan(Role.RUNTIME, ONBOARD, 0, (mav.MAV_TYPE_ONBOARD_CONTROLLER, mav.MAV_AUTOPILOT_INVALID)),
     # A ground station lists each truck as a rover from this heartbeat.
@@ -165,10 +186,13 @@ class MavlinkLink(Link):
             max_counter_delta=max_counter_delta,
         )
         self.unrouted = 0  # datagrams a FIRMWARE link had nobody to send to yet
+        self.signatures = SignatureTally()  # per sender, for onboard.links.signature_watch
         self.reply_ttl_s = reply_ttl_s
         self._heartbeat = plan.heartbeat
         self._heartbeat_period = heartbeat_period_s
         self._last_heartbeat = -float("inf")
+        self._beat = FirmwareBeat(heartbeat_period_s) if side is Side.FIRMWARE and heartbeat_period_s else None
+        self._heard_by: set[tuple[str, int]] = set()  # who the firmware's last status went to
         self._replies: dict[tuple[str, int], float] = {}
         self._destinations = self._plan_destinations()
         self._sock = self._open_socket(rcvbuf_bytes, (self.ports.host, self._bind_port()))
@@ -236,6 +260,12 @@ class MavlinkLink(Link):
         return list(self._destinations)
 
     def _send(self, msg: Message) -> None:
+        if self._beat is not None and isinstance(msg, FirmwareStatus):
+            heard_by = set(self.destinations())
+            joined, self._heard_by = bool(heard_by - self._heard_by), heard_by
+            beat = bool(heard_by) and self._beat.due(msg, time.monotonic(), joined)
+            self.send_raw(self.encoder.encode(msg, heartbeat=beat))
+            return
         heartbeat = b""
         if self._heartbeat and self._heartbeat_period is not None:
             now = time.monotonic()
@@ -244,6 +274,17 @@ class MavlinkLink(Link):
                 heartbeat = self.encoder.heartbeat(*self._heartbeat)
         # Packed in wire order: signing timestamps and sequence numbers must rise along the datagram.
         self.send_raw(heartbeat + self.encoder.encode(msg))
+
+    def send_packets(self, packets: Iterable[mav.MAVLink_message]) -> None:
+        """Send standard MAVLink messages outside the mapping (a firmware's telemetry and COMMAND_ACKs for a
+        ground station) in one datagram, signed and sequenced like the link's own."""
+        self.send_raw(b"".join(self.encoder.pack(p) for p in packets))
+
+    def take_commands(self) -> list[CommandSeen]:
+        """FIRMWARE: the COMMAND_LONGs addressed to this truck received since the last call, to be acked."""
+        commands = self.decoder.assembler.commands
+        self.decoder.assembler.commands = []
+        return commands
 
     def send_raw(self, datagram: bytes) -> None:
         """Send bytes as one datagram to this link's destinations (tools and tests that craft packets)."""
@@ -273,8 +314,12 @@ class MavlinkLink(Link):
         arrival = self._arrival(anc)
         decoder = self.decoder
         passed = False
+        rejected = self.stats.rejected
         for pkt in decoder.packets(data):
-            passed |= self._take(lambda pkt=pkt: decoder.decode_packet(pkt, arrival))
+            bad = rejected[Reason.BAD_SIGNATURE]
+            ok = self._take(lambda pkt=pkt: decoder.decode_packet(pkt, arrival))
+            self.signatures.count(pkt, ok, rejected[Reason.BAD_SIGNATURE] > bad)
+            passed |= ok
         if passed and self.side is Side.FIRMWARE:
             # Learned from verified packets only, so with signing nobody can divert the firmware's replies.
             self._replies[addr[:2]] = time.monotonic()

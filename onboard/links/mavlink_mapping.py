@@ -11,10 +11,13 @@ TruckState       LOCAL_POSITION_NED (x = north = map y, y = east = map x, z = 0;
                  TRUCK_STATE_ARRAY_ID, time_usec = 1000 x the LOCAL_POSITION_NED time_boot_ms,
                  data = [heading_rad, speed_mps, cell, loaded, in_service, delivered, action]
                  (map-frame heading, counter-clockwise from +x; integers exact in float32).
-FirmwareStatus   SYS_STATUS (voltage_battery mV) + VFR_HUD (groundspeed = wheel speed) +
-                 ATTITUDE (yawspeed = yaw rate) + HEARTBEAT from component 1, MAV_TYPE_GROUND_ROVER,
-                 base_mode SAFETY_ARMED when armed, system_status MAV_STATE_EMERGENCY when
-                 e-stopped; the HEARTBEAT completes the message.
+FirmwareStatus   [HEARTBEAT] + SYS_STATUS (voltage_battery mV) + VFR_HUD (groundspeed = wheel
+                 speed) + ATTITUDE (yawspeed = yaw rate), from component 1; the ATTITUDE completes
+                 the message. The HEARTBEAT (MAV_TYPE_GROUND_ROVER, base_mode SAFETY_ARMED when armed,
+                 system_status MAV_STATE_EMERGENCY when e-stopped) goes with it once a second and
+                 whenever armed or e-stop changes (the firmware link decides, :class:`FirmwareBeat`),
+                 so a ground station sees the 1 Hz heartbeat it expects; armed and e-stop are read
+                 from the sender's last HEARTBEAT, which must be under HEARTBEAT_STALE_S old.
 PositionFix      VISION_POSITION_ESTIMATE (x north, y east; covariance[0] = covariance[6] = sigma^2).
 DriveCommand     SET_POSITION_TARGET_LOCAL_NED to (truck + 1, component 1), MAV_FRAME_BODY_NED:
                  vx = speed (negative reverses), yaw = steering angle (a body-relative heading
@@ -27,17 +30,20 @@ EStop            COMMAND_LONG MAV_CMD_DO_FLIGHTTERMINATION broadcast (target 0, 
 
 The truck of a TruckState, FirmwareStatus or PositionFix is its sender's system id
 minus one, so a signed link cannot speak for another truck. Packets of other types
-are valid but carry nothing here: the decoder returns ``None`` for them.
+are valid but carry nothing here: the decoder returns ``None`` for them. Parts join
+per sender (system and component), so a firmware's own LOCAL_POSITION_NED for a
+ground station never pairs with a runtime's TruckState.
+
+A firmware's assembler also keeps every COMMAND_LONG addressed to it (:attr:`MavlinkAssembler.commands`),
+handled or not, so the firmware can answer each with a COMMAND_ACK.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
-from onboard.links.errors import LinkDecodeError, LinkEncodeError, Reason
-from onboard.links.mavlink_dialect import mavlink2 as mav
-from onboard.messages import (
+from onboard.contract.messages import (
     ArmCommand,
     DriveCommand,
     EStop,
@@ -47,6 +53,8 @@ from onboard.messages import (
     TruckState,
     stale_after_s,
 )
+from onboard.links.errors import LinkDecodeError, LinkEncodeError, Reason
+from onboard.links.mavlink_dialect import mavlink2 as mav
 
 MAX_TRUCK = 253  # system ids 1..254; 255 is the ground station
 GCS_SYSID = 255
@@ -57,6 +65,9 @@ GCS_COMPID = mav.MAV_COMP_ID_MISSIONPLANNER
 TRUCK_STATE_ARRAY_NAME = "TRKSTATE"
 TRUCK_STATE_ARRAY_ID = 0xC0A1
 ROVER_MODE_GUIDED = 15  # ArduPilot Rover custom_mode number of GUIDED
+MAX_COMMANDS_KEPT = 64
+HEARTBEAT_PERIOD_S = 1.0  # the MAVLink convention
+HEARTBEAT_STALE_S = 3.0  # a GCS counts a link lost after about three missed heartbeats
 
 _TM = mav
 DRIVE_TYPE_MASK = (
@@ -98,10 +109,30 @@ def _own(where: str, truck: object, sysid: int) -> None:
         raise LinkEncodeError(f"{where}={truck}: this link speaks as truck {sysid - 1} (system id {sysid})")
 
 
+class FirmwareBeat:
+    """When a firmware's FirmwareStatus carries its HEARTBEAT: once a period, and at once on a change of
+    armed or e-stop (the decoder reads both from the last one)."""
+
+    def __init__(self, period_s: float = HEARTBEAT_PERIOD_S) -> None:
+        self.period_s = period_s
+        self._last = -math.inf
+        self._state: tuple[bool, bool] | None = None
+
+    def due(self, status: FirmwareStatus, now: float, listener_joined: bool = False) -> bool:
+        """Whether this status carries the HEARTBEAT; ``listener_joined``: someone new hears it (they get one
+        at once, not up to a period later)."""
+        state = (bool(status.armed), bool(status.estop))
+        if listener_joined or state != self._state or now - self._last >= self.period_s:
+            self._state, self._last = state, now
+            return True
+        return False
+
+
 def to_packets(
-    msg: Message, *, sysid: int, compid: int, time_boot_ms: int, time_usec: int
+    msg: Message, *, sysid: int, compid: int, time_boot_ms: int, time_usec: int, heartbeat: bool = True
 ) -> list[mav.MAVLink_message]:
-    """The MAVLink messages that carry ``msg``, in send order (see the module table)."""
+    """The MAVLink messages that carry ``msg``, in send order (see the module table); ``heartbeat`` False
+    leaves a FirmwareStatus's HEARTBEAT out."""
     if isinstance(msg, TruckState):
         _own("TruckState.truck", msg.truck, sysid)
         x, y = _finite("TruckState.x_m", msg.x_m), _finite("TruckState.y_m", msg.y_m)
@@ -135,16 +166,16 @@ def to_packets(
         if msg.armed:
             base_mode |= mav.MAV_MODE_FLAG_SAFETY_ARMED
         state = mav.MAV_STATE_EMERGENCY if msg.estop else mav.MAV_STATE_ACTIVE if msg.armed else mav.MAV_STATE_STANDBY
+        beat = [mav.MAVLink_heartbeat_message(mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_GENERIC, base_mode,
+                                              ROVER_MODE_GUIDED, state, 3)] if heartbeat else []
         return [
+            *beat,
             mav.MAVLink_sys_status_message(0, 0, 0, 0, round(volts * 1000), -1, -1, 0, 0, 0, 0, 0, 0),
             mav.MAVLink_vfr_hud_message(
                 0.0, _finite("FirmwareStatus.wheel_speed_mps", msg.wheel_speed_mps), 0, 0, 0.0, 0.0
             ),
             mav.MAVLink_attitude_message(
                 time_boot_ms, 0.0, 0.0, 0.0, 0.0, 0.0, _finite("FirmwareStatus.yaw_rate_rps", msg.yaw_rate_rps)
-            ),
-            mav.MAVLink_heartbeat_message(
-                mav.MAV_TYPE_GROUND_ROVER, mav.MAV_AUTOPILOT_GENERIC, base_mode, ROVER_MODE_GUIDED, state, 3
             ),
         ]
     if isinstance(msg, PositionFix):
@@ -204,11 +235,25 @@ def _int_of(v: float, where: str, hi: int) -> int:
     return int(v)
 
 
+@dataclass(frozen=True)
+class CommandSeen:
+    """A COMMAND_LONG addressed to this assembler's truck: who sent it, and what it asked."""
+
+    sysid: int
+    compid: int
+    command: int
+    message: Message | None  # what it decoded to; None: not a command this mapping carries
+    valid: bool  # False: a command this mapping carries, with parameters it refused
+    params: tuple[float, ...] = ()  # param1..param7
+    stale: bool = False  # it arrived too late to be obeyed (the decoder refused it as stale)
+
+
 @dataclass
 class _Parts:
     """The latest part-packets of one sender, with the wall time each was sent."""
 
     lpn: tuple[float, mav.MAVLink_message] | None = None
+    heartbeat: tuple[float, mav.MAVLink_message] | None = None
     sys_status: tuple[float, mav.MAVLink_message] | None = None
     vfr_hud: tuple[float, mav.MAVLink_message] | None = None
     attitude: tuple[float, mav.MAVLink_message] | None = None
@@ -225,13 +270,14 @@ class MavlinkAssembler:
 
     def __init__(self, local_truck: int | None) -> None:
         self.local_truck = local_truck
-        self._parts: dict[int, _Parts] = {}
+        self.commands: list[CommandSeen] = []  # with a local truck: taken by the firmware, which acks them
+        self._parts: dict[tuple[int, int], _Parts] = {}
 
     def feed(self, m: mav.MAVLink_message, sysid: int, compid: int, sent: float) -> Message | None:
         mid = m.id
-        parts = self._parts.get(sysid)
+        parts = self._parts.get((sysid, compid))
         if parts is None:
-            parts = self._parts[sysid] = _Parts()
+            parts = self._parts[(sysid, compid)] = _Parts()
         if mid == mav.MAVLINK_MSG_ID_LOCAL_POSITION_NED:
             parts.lpn = (sent, m)
         elif mid == mav.MAVLINK_MSG_ID_SYS_STATUS:
@@ -240,12 +286,14 @@ class MavlinkAssembler:
             parts.vfr_hud = (sent, m)
         elif mid == mav.MAVLINK_MSG_ID_ATTITUDE:
             parts.attitude = (sent, m)
+            if compid == AUTOPILOT and parts.heartbeat is not None:
+                return self._firmware_status(parts.heartbeat, sysid, parts, sent)
         elif mid == mav.MAVLINK_MSG_ID_DEBUG_FLOAT_ARRAY:
             if m.array_id == TRUCK_STATE_ARRAY_ID and m.name == TRUCK_STATE_ARRAY_NAME:
                 return self._truck_state(m, sysid, parts, sent)
         elif mid == mav.MAVLINK_MSG_ID_HEARTBEAT:
             if compid == AUTOPILOT and m.type == mav.MAV_TYPE_GROUND_ROVER and m.autopilot != mav.MAV_AUTOPILOT_INVALID:
-                return self._firmware_status(m, sysid, parts, sent)
+                parts.heartbeat = (sent, m)
         elif mid == mav.MAVLINK_MSG_ID_VISION_POSITION_ESTIMATE:
             var = m.covariance[0]
             if not (math.isfinite(var) and var >= 0):
@@ -260,8 +308,28 @@ class MavlinkAssembler:
             enable = not m.type_mask & mav.POSITION_TARGET_TYPEMASK_VX_IGNORE
             return DriveCommand(truck, _num(m.vx, "vx"), _num(m.yaw, "yaw"), enable)
         elif mid == mav.MAVLINK_MSG_ID_COMMAND_LONG:
-            return self._command(m, sysid)
+            return self._acked_command(m, sysid, compid)
         return None
+
+    def _acked_command(self, m: mav.MAVLink_message, sysid: int, compid: int) -> Message | None:
+        """:meth:`_command`, keeping a firmware's commands (its own or broadcast) for their COMMAND_ACK."""
+        mine = self.local_truck is not None and m.target_system in (0, self.local_truck + 1)
+        del self.commands[:-MAX_COMMANDS_KEPT]  # nobody taking them (a link without a firmware): keep the last few
+        params = (m.param1, m.param2, m.param3, m.param4, m.param5, m.param6, m.param7)
+        try:
+            msg = self._command(m, sysid)
+        except LinkDecodeError:
+            if mine:
+                self.commands.append(CommandSeen(sysid, compid, m.command, None, False, params))
+            raise
+        if mine:
+            self.commands.append(CommandSeen(sysid, compid, m.command, msg, True, params))
+        return msg
+
+    def refuse_stale(self, msg: Message) -> None:
+        """The decoder refused ``msg`` as stale: its command, if it was one, was not obeyed."""
+        if self.commands and self.commands[-1].message is msg:
+            self.commands[-1] = replace(self.commands[-1], stale=True)
 
     def _target(self, target_system: int) -> int | None:
         if target_system == 0:
@@ -307,15 +375,18 @@ class MavlinkAssembler:
             action=_int_of(d[6], "action", _FLOAT24),
         )
 
-    def _firmware_status(self, hb: mav.MAVLink_message, sysid: int, parts: _Parts, sent: float) -> FirmwareStatus:
+    def _firmware_status(self, beat: tuple[float, mav.MAVLink_message], sysid: int, parts: _Parts,
+                         sent: float) -> FirmwareStatus:
         status, hud, att = parts.sys_status, parts.vfr_hud, parts.attitude
         if (
             status is None
             or hud is None
             or att is None
-            or not all(self._fresh(p, sent, FirmwareStatus) for p in (status, hud, att))
+            or not all(self._fresh(p, sent, FirmwareStatus) for p in (status, hud))
+            or sent - beat[0] > HEARTBEAT_STALE_S
         ):
             raise LinkDecodeError(Reason.INCOMPLETE, f"FirmwareStatus of system {sysid}: a part is missing or old")
+        hb = beat[1]
         mv = status[1].voltage_battery
         return FirmwareStatus(
             truck=sysid - 1,

@@ -14,8 +14,12 @@ import serial
 from can.exceptions import error_check
 from can.interfaces.slcan import slcanBus
 
+from onboard.links.slcan_hub import FRAME_COMMANDS, valid_frame_line
+
 # an slcan line ends with CR (a frame, or OK) or BEL (the adapter refused a command)
 TERMINATORS = (b"\r", b"\a")
+# lines python-can parses as frames: ours, and CANDapter's "x" for an extended one
+PARSED_AS_FRAMES = FRAME_COMMANDS + b"x"
 # how long one read waits for the first byte of a line: the CAN link's reader polls its stop flag this often
 READ_TIMEOUT_S = 0.05
 
@@ -29,9 +33,12 @@ def line_end(buf: bytes | bytearray) -> int:
 class SlcanBus(slcanBus):
     """``can.interfaces.slcan.slcanBus`` with a reader that takes whatever the port holds in one read. The
     serial timeout defaults to :data:`READ_TIMEOUT_S` instead of 1 ms: it bounds only the wait for a first
-    byte, which returns as soon as one comes."""
+    byte, which returns as soon as one comes. A frame line that is not well formed (noise on the serial line: bad
+    hex, a wrong length) is dropped and counted in :attr:`malformed_lines`, where python-can's parser would raise
+    and end the bus."""
 
     def __init__(self, channel: str, *, timeout: float = READ_TIMEOUT_S, **kwargs: object) -> None:
+        self.malformed_lines = 0
         super().__init__(channel, timeout=timeout, **kwargs)  # type: ignore[arg-type]
 
     def _read(self, timeout: float | None) -> str | None:
@@ -41,9 +48,12 @@ class SlcanBus(slcanBus):
             while True:
                 n = line_end(buf)
                 if n:
-                    line = buf[:n].decode()
+                    raw = bytes(buf[:n])
                     del buf[:n]
-                    return line
+                    if raw[0] in PARSED_AS_FRAMES and not valid_frame_line(raw[:-1]):
+                        self.malformed_lines += 1
+                        continue
+                    return raw.decode("ascii", errors="replace")
                 chunk = port.read(max(1, port.in_waiting))  # what is there; else wait for one byte
                 if chunk:
                     buf.extend(chunk)

@@ -11,9 +11,11 @@ Run it::
     python -m onboard.links.slcan_hub --ports 3 [--link-dir /tmp/coophaul-can]
 
 It prints one JSON line, ``{"ports": ["/dev/pts/7", ...], "links": [...], "pid": N}``,
-then relays until SIGINT/SIGTERM (or, with ``--exit-with-parent``, until the
-process that started it is gone). ``--link-dir`` adds stable symlinks
-``DIR/can0``, ``DIR/can1``... to the ports.
+then relays until SIGINT/SIGTERM, or, with ``--exit-with-parent``, until the
+process that started it is gone, or, with ``--until-closed``, until its clients are
+done: every port that was opened has been closed again (slcan's ``C``, which
+python-can sends when a bus shuts down) and none has opened for ``CLOSED_GRACE_S``.
+``--link-dir`` adds stable symlinks ``DIR/can0``, ``DIR/can1``... to the ports.
 
 Semantics, as a bus: frames from one client reach the others in the order sent; a
 port receives only between its ``O`` (open; ``L`` = listen-only) and ``C`` commands;
@@ -32,12 +34,14 @@ import select
 import signal
 import sys
 import termios
+import time
 import tty
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
 FRAME_COMMANDS = b"tTrRdDbB"
+CLOSED_GRACE_S = 2.0  # a client's own set-up closes its port before it opens it (python-can's slcan: C, S6, O)
 _FD_LENGTHS = (0, 1, 2, 3, 4, 5, 6, 7, 8, 12, 16, 20, 24, 32, 48, 64)
 _HEX = frozenset(b"0123456789abcdefABCDEF")
 OK = b"\r"
@@ -86,6 +90,7 @@ class SlcanHub:
         self.max_backlog = max_backlog
         self.relayed = 0  # frames accepted from a client
         self.dropped = 0  # (frame, port) deliveries lost to a full backlog
+        self.opened = 0  # sessions clients opened (O or L)
         self._ports: list[_Port] = []
         for _ in range(ports):
             master, slave = os.openpty()
@@ -98,9 +103,13 @@ class SlcanHub:
     def paths(self) -> list[str]:
         return [p.path for p in self._ports]
 
-    def serve(self, *, exit_with_parent: bool = False) -> None:
-        """Relay until :meth:`stop` (e.g. from a signal handler) or, optionally, the parent exits."""
+    def serve(self, *, exit_with_parent: bool = False, until_closed: bool = False,
+              grace_s: float = CLOSED_GRACE_S) -> str:
+        """Relay until :meth:`stop` (e.g. from a signal handler) or, optionally, the parent exits or every client
+        that opened a port has closed it again (none open for ``grace_s``); returns which: ``stopped``,
+        ``parent_exited`` or ``closed``."""
         parent = os.getppid()
+        idle_since: float | None = None  # when the last open port closed (None: one is open, or none ever was)
         poller = select.poll()
         by_fd = {p.master: p for p in self._ports}
         while not self._stopping:
@@ -117,7 +126,15 @@ class SlcanHub:
                 if ev & select.POLLOUT and port.outbuf:
                     self._flush(port)
             if exit_with_parent and os.getppid() != parent:
-                break
+                return "parent_exited"
+            if until_closed and self.opened:
+                if any(p.is_open for p in self._ports):
+                    idle_since = None
+                elif idle_since is None:
+                    idle_since = time.monotonic()
+                elif time.monotonic() - idle_since >= grace_s:
+                    return "closed"
+        return "stopped"
 
     def stop(self) -> None:
         self._stopping = True
@@ -164,6 +181,7 @@ class SlcanHub:
             termios.tcflush(port.slave, termios.TCIFLUSH)
             port.outbuf.clear()
             port.is_open, port.listen_only = True, cmd == b"L"
+            self.opened += 1
             self._queue(port, OK)
         elif cmd == b"C":
             port.is_open = False
@@ -202,13 +220,18 @@ def _parse(argv: Sequence[str] | None) -> argparse.Namespace:
     ap = argparse.ArgumentParser(
         prog="python -m onboard.links.slcan_hub",
         description="A software CAN bus: N slcan pseudo-terminals relaying frames to each other. "
-        "Prints one JSON line with the port paths, then runs until SIGINT/SIGTERM.",
+        "Prints one JSON line with the port paths, then runs until SIGINT/SIGTERM (or --until-closed: until its "
+        "clients have closed their ports).",
     )
     ap.add_argument("--ports", type=int, default=2, help="number of slcan ports (clients) to create (1..64)")
     ap.add_argument("--link-dir", type=Path, help="also create symlinks DIR/can0, DIR/can1, ... to the ports "
                     "(a previous hub's links there are replaced, any other file refused)")
     ap.add_argument("--max-backlog", type=int, default=1 << 16, help="bytes queued per port before frames drop")
     ap.add_argument("--exit-with-parent", action="store_true", help="exit when the starting process exits")
+    ap.add_argument("--until-closed", action="store_true",
+                    help="exit once its clients are done: every port that was opened closed again (a client's bus "
+                    f"shut down) and none open for {CLOSED_GRACE_S:g} s; a client killed without closing its port "
+                    "keeps the hub up (SIGINT then)"),
     return ap.parse_args(argv)
 
 
@@ -268,7 +291,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         signal.signal(signal.SIGTERM, lambda *_: hub.stop())
         signal.signal(signal.SIGINT, lambda *_: hub.stop())
         print(json.dumps({"ports": hub.paths, "links": links, "pid": os.getpid()}), flush=True)
-        hub.serve(exit_with_parent=args.exit_with_parent)
+        why = hub.serve(exit_with_parent=args.exit_with_parent, until_closed=args.until_closed)
+        if why == "closed":
+            print(f"slcan_hub: every port closed again after {hub.opened} sessions, {hub.relayed} frames relayed; "
+                  "exiting", file=sys.stderr, flush=True)
     except HubError as exc:
         print(f"slcan_hub: error: {exc}", file=sys.stderr)
         return 2

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from onboard.site import load_site
+from onboard.contract.site import load_site
 from trainer.env.task import TaskConfig
 from trainer.env.vector import EnvState, VectorEnv
 

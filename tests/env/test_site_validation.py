@@ -5,15 +5,17 @@ from __future__ import annotations
 import copy
 import json
 import os
+import re
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 import pytest
 import yaml
 
+from onboard.contract.site import SHIPPED, load_site, parse_site, shipped_site_path
 from onboard.errors import SiteError
-from onboard.site import SHIPPED, load_site, parse_site, shipped_site_path
 
 REPO = Path(__file__).resolve().parents[2]
 
@@ -68,7 +70,8 @@ CASES = [
     ("task/haul", 1, "task.haul: unknown field"),
     ("scale_m", -1, "scale_m: must be a positive finite number, got -1"),
     ("name", DELETE, "name: missing"),
-    ("tasks", {"target_loads": 2}, "tasks: unknown field (a site has name, scale_m, nodes, edges, task, trucks)"),
+    ("tasks", {"target_loads": 2},
+     "tasks: unknown field (a site has name, scale_m, nodes, edges, task, trucks, origin)"),
     ("scale", 2.0, "scale: unknown field"),
     ("bogus", 3, "bogus: unknown field"),
     ("trucks/1/strat", "Q", "trucks[1].strat: unknown field"),
@@ -144,7 +147,7 @@ def test_cli_validate_bad_file_one_line(tmp_path) -> None:
 
 
 @pytest.mark.parametrize(("line", "message"), [
-    ("tasks: {target_loads: 2}", "tasks: unknown field (a site has name, scale_m, nodes, edges, task, trucks)"),
+    ("tasks: {target_loads: 2}", "tasks: unknown field (a site has name, scale_m, nodes, edges, task, trucks, origin)"),
     ("scale: 2.0", "scale: unknown field"),
     ("bogus: 3", "bogus: unknown field"),
 ])
@@ -159,7 +162,9 @@ def test_cli_validate_top_level_typo_one_line(tmp_path: Path, line: str, message
 
 def test_shipped_site_hashes_are_unchanged() -> None:
     assert {name: load_site(name).sha256[:16] for name in SHIPPED} == {
-        "default": "7e8e89258bb76e16", "three-trucks": "4daa031791e2cad5", "two-bottlenecks": "43eb04e77b41ed96"}
+        "default": "7e8e89258bb76e16", "three-trucks": "4daa031791e2cad5", "two-bottlenecks": "43eb04e77b41ed96",
+        "queue-3": "ee2ba5d64a32ac88", "queue-4": "3d55d9bbf2ebe3da", "reroute-3": "1c9d2bf6a6db876d",
+        "bottlenecks-4": "afa52fe36e661609", "large-pit-8": "5a0b3769c509ea69", "queue-8": "19dac57da832fb4a"}
 
 
 def test_cli_validate_not_yaml(tmp_path) -> None:
@@ -224,14 +229,41 @@ def test_cli_binary_site_or_config_is_one_line(tmp_path: Path, args: list[str], 
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([name, "bundle"])  # nothing written
 
 
-def test_load_site_of_an_unreadable_file_is_one_line(tmp_path: Path) -> None:
-    site = tmp_path / "site.yaml"
+NOBODY = 65534
+
+
+def _refused_unreadable(site: Path) -> bool:
+    try:
+        load_site(site)
+    except SiteError as exc:
+        return re.fullmatch(r".*site\.yaml: cannot read \(Permission denied\)", str(exc)) is not None
+    return False
+
+
+def test_load_site_of_an_unreadable_file_is_one_line() -> None:
+    """Root (as CI runs) reads every file: there the load runs in a child process that gave root up."""
+    with tempfile.TemporaryDirectory() as d:
+        os.chmod(d, 0o755)  # anyone may look inside (pytest's own tmp_path is root's alone), not read the file
+        _unreadable_site_is_refused(Path(d) / "site.yaml")
+
+
+def _unreadable_site_is_refused(site: Path) -> None:
     site.write_text(yaml.safe_dump(default_data()))
     site.chmod(0)
-    if os.access(site, os.R_OK):
-        pytest.skip("running as root: every file is readable")
-    with pytest.raises(SiteError, match=r"site\.yaml: cannot read \(Permission denied\)"):
-        load_site(site)
+    if not os.access(site, os.R_OK):
+        assert _refused_unreadable(site)
+        return
+    pid = os.fork()
+    if pid == 0:  # the child: never back into pytest
+        code = 2
+        try:
+            os.setgroups([])
+            os.setgid(NOBODY)
+            os.setuid(NOBODY)
+            code = 0 if _refused_unreadable(site) else 1
+        finally:
+            os._exit(code)
+    assert os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]) == 0
 
 
 def test_cli_validate_and_show_refuse_a_nan_coordinate(tmp_path: Path) -> None:
@@ -291,7 +323,7 @@ def test_cli_validate_a_directory_says_so(tmp_path: Path) -> None:
     proc = _site_cli("validate", "t0", cwd=tmp_path)
     assert proc.returncode == 2 and proc.stderr.splitlines() == [
         "coophaul site: error: t0: is a directory, not a site file (a YAML file, or one of: default, three-trucks, "
-        "two-bottlenecks)"], proc.stderr
+        "two-bottlenecks, queue-3, queue-4, reroute-3, bottlenecks-4, large-pit-8, queue-8)"], proc.stderr
 
 
 def test_cli_validate_prints_the_sha256_the_bundle_tools_ask_for(tmp_path: Path) -> None:

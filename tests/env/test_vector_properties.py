@@ -7,8 +7,8 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pettingzoo.test import parallel_api_test
 
-from onboard.observation import LAYOUT_VERSION, decode, encode
-from onboard.site import load_site
+from onboard.contract.observation import LAYOUT_VERSION, decode, encode
+from onboard.contract.site import load_site
 from trainer.baselines.dispatch import greedy_policy, shortest_path_policy
 from trainer.env import parallel_env
 from trainer.env.task import TaskConfig

@@ -15,9 +15,9 @@ from pathlib import Path
 import pytest
 import torch
 
-from onboard.actions import n_actions
-from onboard.observation import site_obs_dim
-from onboard.site import load_site
+from onboard.contract.actions import n_actions
+from onboard.contract.observation import site_obs_dim
+from onboard.contract.site import load_site
 from tools.commands.keys import load_signing_key, new_keypair
 from trainer.export import write_bundle
 from trainer.nets import BatchedMLP

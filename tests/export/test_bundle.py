@@ -12,12 +12,16 @@ from collections.abc import Callable
 from pathlib import Path
 
 import pytest
+from cryptography.hazmat.primitives import serialization
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 import onboard.bundle as ob
+import onboard.bundle.install as obi
 from onboard.bundle import BundleError, current_bundle, install_bundle, rollback, verify_bundle
-from onboard.observation import LAYOUT_VERSION, actor_io
+from onboard.bundle.format import MAX_MANIFEST_BYTES
+from onboard.contract.observation import LAYOUT_VERSION, actor_io
 from tests.export.conftest import SITE
+from tools.bench import flash_kills
 from tools.commands.keys import load_signing_key
 
 REPO = Path(__file__).resolve().parents[2]
@@ -55,8 +59,8 @@ def _stranger_signature(b: Path, _key: Ed25519PrivateKey) -> None:
 
 DAMAGE: dict[str, tuple[Callable[[Path, Ed25519PrivateKey], None], dict, str]] = {
     "model byte flipped": (lambda b, k: flip_byte(b / "truck_1.onnx"), {}, "truck_1.onnx: sha256 does not match"),
-    "model truncated": (lambda b, k: (b / "truck_0.onnx").write_bytes((b / "truck_0.onnx").read_bytes()[:-1]),
-                        {}, "truck_0.onnx: 12767 bytes"),
+    "model truncated": (lambda b, k: (b / "truck_0.onnx").write_bytes((b / "truck_0.onnx").read_bytes()[:1000]),
+                        {}, "truck_0.onnx: 1000 bytes"),
     "manifest byte flipped": (lambda b, k: flip_byte(b / "manifest.json"), {}, "signature does not verify"),
     "signature from another key": (_stranger_signature, {}, "signature does not verify"),
     "signature truncated": (lambda b, k: (b / "manifest.sig").write_bytes(b"\x00" * 10), {},
@@ -84,7 +88,7 @@ DAMAGE: dict[str, tuple[Callable[[Path, Ed25519PrivateKey], None], dict, str]] =
     "model is a symlink": (lambda b, k: ((b / "truck_0.onnx").unlink(),
                                          (b / "truck_0.onnx").symlink_to(b / "truck_1.onnx")), {},
                            "truck_0.onnx is not a regular file"),
-    "huge manifest": (lambda b, k: (b / "manifest.json").write_bytes(b" " * (ob.MAX_MANIFEST_BYTES + 1)), {},
+    "huge manifest": (lambda b, k: (b / "manifest.json").write_bytes(b" " * (MAX_MANIFEST_BYTES + 1)), {},
                       "more than"),
 }
 
@@ -187,7 +191,7 @@ def test_an_exception_mid_copy_leaves_the_previous_version(bundle: Path, other_b
                                                            monkeypatch: pytest.MonkeyPatch) -> None:
     root = tmp_path / "truck"
     install(bundle, root, keys)
-    real_copy, copied = ob._copy_file, []
+    real_copy, copied = obi._copy_file, []
 
     def power_cut(src: Path, dst: Path) -> None:
         if copied:
@@ -195,19 +199,19 @@ def test_an_exception_mid_copy_leaves_the_previous_version(bundle: Path, other_b
         real_copy(src, dst)
         copied.append(dst)
 
-    monkeypatch.setattr(ob, "_copy_file", power_cut)
+    monkeypatch.setattr(obi, "_copy_file", power_cut)
     with pytest.raises(RuntimeError, match="power cut"):
         install(other_bundle, root, keys)
     assert current_bundle(root) == root / "bundles" / bid(bundle)
     verify_bundle(root / "current", keys[1], 0, SITE.sha256)
     assert [p.name for p in (root / "bundles").iterdir()] == [bid(bundle)]  # the staging copy is gone
-    monkeypatch.setattr(ob, "_copy_file", real_copy)
+    monkeypatch.setattr(obi, "_copy_file", real_copy)
     assert install(other_bundle, root, keys).previous == bid(bundle)
 
 
 KILLER = """
 import os, signal, sys
-import onboard.bundle as ob
+import onboard.bundle.install as ob
 where, src, root, pub, sha = sys.argv[1:]
 real_copy, real_point = ob._copy_file, ob._point
 n = []
@@ -217,7 +221,7 @@ def copy(a, b):
     real_copy(a, b)
     n.append(b)
 def point(root_, name, target):
-    if where == "switch" and name == "current":
+    if where == "switch" and name == "current" and os.path.lexists(os.path.join(root_, "current")):
         os.kill(os.getpid(), signal.SIGKILL)
     real_point(root_, name, target)
 ob._copy_file, ob._point = copy, point
@@ -228,7 +232,8 @@ ob.install_bundle(src, root, 0, pub, sha)
 @pytest.mark.parametrize("where", ["copy", "switch"])
 def test_a_killed_install_leaves_the_previous_version(where: str, bundle: Path, other_bundle: Path,
                                                       keys: tuple[Path, Path], tmp_path: Path) -> None:
-    """SIGKILL (no cleanup handlers run) mid-copy, and just before the link switch."""
+    """SIGKILL (no cleanup handlers run) mid-copy, and between the two pointer switches; the next install
+    sweeps what it left, and a rollback after it goes back to the version before."""
     root = tmp_path / "truck"
     install(bundle, root, keys)
     proc = subprocess.run([sys.executable, "-c", KILLER, where, str(other_bundle), str(root), str(keys[1]),
@@ -236,11 +241,39 @@ def test_a_killed_install_leaves_the_previous_version(where: str, bundle: Path, 
     assert proc.returncode == -signal.SIGKILL, proc.stderr
     assert current_bundle(root) == root / "bundles" / bid(bundle)
     verify_bundle(root / "current", keys[1], 0, SITE.sha256)
-    if where == "copy":
-        assert any(p.name.startswith(".staging-") for p in (root / "bundles").iterdir())  # debris was left
+    left = debris(root)
+    assert left and all(".staging-" in name or ".tmp-" in name or name in (".switch", f"bundles/{bid(other_bundle)}")
+                        for name in left), left
     result = install(other_bundle, root, keys)  # the next install sweeps it and goes through
     assert result.previous == bid(bundle) and current_bundle(root) == root / "bundles" / bid(other_bundle)
     assert sorted(p.name for p in (root / "bundles").iterdir()) == sorted([bid(bundle), bid(other_bundle)])
+    assert debris(root) == []
+    assert rollback(root) == bid(bundle) and os.readlink(root / "previous") == f"bundles/{bid(other_bundle)}"
+
+
+def debris(root: Path) -> list[str]:
+    return flash_kills.debris(root)
+
+
+def test_a_rollback_with_previous_equal_to_current_says_there_is_nothing(bundle: Path, keys: tuple[Path, Path],
+                                                                          tmp_path: Path) -> None:
+    """A root left with previous = current (by an older install killed between its two switches)."""
+    root = tmp_path / "truck"
+    install(bundle, root, keys)
+    os.symlink(f"bundles/{bid(bundle)}", root / "previous")
+    proc = subprocess.run([sys.executable, "-m", "onboard.bundle", "rollback", "--root", str(root)], cwd=REPO,
+                          capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 2 and proc.stdout == ""
+    assert proc.stderr.count("\n") == 1 and "nothing to roll back to (previous is the current bundle" in proc.stderr
+    assert current_bundle(root) == root / "bundles" / bid(bundle)
+
+
+def test_kills_spread_through_an_install_leave_no_debris_and_an_honest_rollback() -> None:
+    """The flash-kills benchmark's check at 24 points (BENCHMARKS.md runs 200)."""
+    result = flash_kills.run(24)
+    assert result["killed"] == 24 and result["distinct_points"] == 24, result
+    assert result["left_debris_before_sweep"] > 0  # the kills did land where an install leaves things behind
+    assert (result["bricked"], result["debris_files"], result["dishonest_rollbacks"]) == (0, 0, 0), result
 
 
 def test_a_root_not_managed_by_coophaul_is_refused(bundle: Path, keys: tuple[Path, Path], tmp_path: Path) -> None:
@@ -251,7 +284,7 @@ def test_a_root_not_managed_by_coophaul_is_refused(bundle: Path, keys: tuple[Pat
 
 def test_rollback_without_previous_is_refused(bundle: Path, keys: tuple[Path, Path], tmp_path: Path) -> None:
     install(bundle, tmp_path, keys)
-    with pytest.raises(BundleError, match="no previous bundle"):
+    with pytest.raises(BundleError, match="nothing to roll back to \\(no previous bundle\\)"):
         rollback(tmp_path)
 
 
@@ -272,7 +305,7 @@ def test_onboard_bundle_cli_install_and_refusal(bundle: Path, bundle_copy: Path,
 
 def test_onboard_modules_stay_light() -> None:
     """The truck runtime must not pull torch, onnx or the trainer/tools/firmware_sim packages."""
-    code = ("import sys, onboard.bundle, onboard.policy; "
+    code = ("import sys, onboard.bundle, onboard.decider.policy; "
             "bad = sorted({m.split('.')[0] for m in sys.modules} & "
             "{'torch', 'onnx', 'trainer', 'tools', 'firmware_sim'}); print(bad); sys.exit(1 if bad else 0)")
     proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True)
@@ -322,7 +355,7 @@ def test_install_provisions_signing_pub_and_never_swaps_another_key(bundle: Path
 
     stranger = tmp_path / "stranger.pub"
     stranger.write_bytes(ob.load_public_key(Ed25519PrivateKey.generate().public_key()).public_bytes(
-        ob.serialization.Encoding.PEM, ob.serialization.PublicFormat.SubjectPublicKeyInfo))
+        serialization.Encoding.PEM, serialization.PublicFormat.SubjectPublicKeyInfo))
     pub.write_bytes(stranger.read_bytes())  # the truck trusts another key
     before = {p.name: os.readlink(p) if p.is_symlink() else None for p in root.iterdir()}
     one_line_error(onboard_bundle("install", other_bundle, *base, "--provision-pub"), "trusts another signing key",

@@ -14,8 +14,8 @@ import pytest
 
 from onboard.bundle import current_bundle, load_public_key, verify_bundle, write_manifest
 from onboard.links.mavlink_keys import load_key
-from onboard.runtime import load_actor
-from onboard.runtime_config import RuntimeConfig
+from onboard.runtime.config import RuntimeConfig
+from onboard.runtime.loop import load_actor
 from tests.export.conftest import SEEDS, SITE
 from tools.cli import main
 from tools.commands.keys import load_signing_key, new_keypair

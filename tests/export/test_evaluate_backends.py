@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import torch
 
-from onboard.policy import onnx_policy
+from onboard.decider.policy import onnx_policy
 from tests.export.conftest import SEEDS, make_run
 from tests.export.test_cli import coophaul, one_line_error
 from tools.commands.keys import load_signing_key, new_keypair

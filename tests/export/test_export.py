@@ -11,10 +11,10 @@ import onnx
 import pytest
 import torch
 
-from onboard.actions import action_names
 from onboard.bundle import MODEL_METADATA_KEYS
-from onboard.observation import LAYOUT_VERSION, describe, encode, site_obs_dim
-from onboard.policy import OnnxActor
+from onboard.contract.actions import action_names
+from onboard.contract.observation import LAYOUT_VERSION, describe, encode, site_obs_dim
+from onboard.decider.policy import OnnxActor
 from tests.export.conftest import SEEDS, SITE, make_run
 from tools.commands.keys import load_signing_key
 from trainer.export import ExportError, load_run, pick_swarm, write_bundle

@@ -24,7 +24,7 @@ import pytest
 
 from onboard.bundle import current_bundle, verify_bundle
 from onboard.links.mavlink_keys import generate_key, load_key, save_key
-from onboard.runtime import load_actor
+from onboard.runtime.loop import load_actor
 from tests.export.conftest import SITE
 from tools.commands.keys import new_keypair
 
@@ -101,7 +101,7 @@ def test_flash_over_ssh_installs_on_the_remote(sshd: Server, bundle: Path, other
                                                keys: tuple[Path, Path], tmp_path: Path) -> None:
     root = tmp_path / "truck root"  # a space: remote paths must be quoted
     target = f"ssh://{sshd.user}@127.0.0.1:{sshd.port}{root}"
-    common = ["--truck", "1", "--pub", keys[1], "--site", "default", "--remote-python", REMOTE_PYTHON,
+    common = ["--truck", "1", "--pub", keys[1], "--remote-python", REMOTE_PYTHON,  # --site: the default one
               *sshd.client_opts, "--json"]
     fleet_key = tmp_path / "fleet.key"
     save_key(fleet_key, generate_key())
@@ -112,10 +112,13 @@ def test_flash_over_ssh_installs_on_the_remote(sshd: Server, bundle: Path, other
     assert (root / "fleet.key").stat().st_mode & 0o777 == 0o600
     verify_bundle(current_bundle(root), keys[1], 1, SITE.sha256)
     assert load_actor(root, root / "signing.pub", 1, SITE)[1] == current_bundle(root).name  # the runtime's default
+    killed = root / "incoming" / "0123456789abcdef"  # the parcel of a flash killed mid-transfer two hours ago
+    (killed / "bundle").mkdir(parents=True)
+    os.utime(killed, (time.time() - 7200, time.time() - 7200))
     second = flash(other_bundle, target, *common)
     assert second.returncode == 0, second.stderr
     assert current_bundle(root).name == json.loads(second.stdout)["bundle_id"] != json.loads(first.stdout)["bundle_id"]
-    assert list((root / "incoming").iterdir()) == []  # the transfer copies were removed
+    assert list((root / "incoming").iterdir()) == []  # the transfer copies were removed, the old parcel swept
 
 
 def test_the_remote_refuses_with_its_own_key_and_keeps_the_version(sshd: Server, bundle: Path, other_bundle: Path,

@@ -17,10 +17,11 @@ import pytest
 from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
-from onboard.bundle import BundleError, BundleInfo, fuzz_bundle_loader, scratch_dir, verify_bundle
-from onboard.observation import actor_io
+from onboard.bundle import BundleError, BundleInfo, verify_bundle
+from onboard.contract.observation import actor_io
 from tests.export.conftest import SITE
 from tools.commands.keys import load_signing_key
+from tools.fuzz.bundles import fuzz_bundle_loader, scratch_dir
 
 # COOPHAUL_FUZZ_EXAMPLES=5000 for a longer search than CI's
 FUZZ = settings(max_examples=int(os.environ.get("COOPHAUL_FUZZ_EXAMPLES", "300")), deadline=None,

@@ -10,8 +10,8 @@ import pytest
 import torch
 
 from onboard.bundle import BundleError, install_bundle
-from onboard.observation import site_obs_dim
-from onboard.policy import OnnxActor, PolicyError, installed_actor, onnx_policy
+from onboard.contract.observation import site_obs_dim
+from onboard.decider.policy import OnnxActor, PolicyError, installed_actor, onnx_policy
 from tests.export.conftest import SITE
 from trainer.env.task import TaskConfig
 from trainer.env.vector import VectorEnv

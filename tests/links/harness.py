@@ -23,6 +23,7 @@ from pathlib import Path
 
 import can
 
+from onboard.contract.messages import ArmCommand, DriveCommand, EStop, FirmwareStatus, Message, PositionFix, TruckState
 from onboard.links.base import Link, Role
 from onboard.links.can_codec import DEFAULT_MAX_COUNTER_DELTA as CAN_MAX_DELTA
 from onboard.links.can_link import CanLink
@@ -33,7 +34,6 @@ from onboard.links.mavlink_codec import MavlinkEncoder
 from onboard.links.mavlink_dialect import mavlink2 as mav
 from onboard.links.mavlink_link import MavlinkLink, MavlinkPorts
 from onboard.links.mavlink_link import free_port_offset as mavlink_free_port_offset
-from onboard.messages import ArmCommand, DriveCommand, EStop, FirmwareStatus, Message, PositionFix, TruckState
 
 REPO = Path(__file__).resolve().parents[2]
 KEY = bytes(range(32))

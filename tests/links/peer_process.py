@@ -16,8 +16,8 @@ import json
 import sys
 import time
 
+from onboard.contract.messages import TruckState
 from onboard.links.base import Link, Role
-from onboard.messages import TruckState
 
 
 def state_of(truck: int, n: int) -> TruckState:

@@ -11,6 +11,18 @@ from collections import deque
 
 import pytest
 
+from onboard.contract.messages import (
+    KINDS,
+    ArmCommand,
+    DriveCommand,
+    EStop,
+    FirmwareStatus,
+    Message,
+    PositionFix,
+    TruckState,
+    stale_after_s,
+    truck_of,
+)
 from onboard.errors import CoophaulError
 from onboard.links import LINKS, link_class
 from onboard.links.base import Freshness, Link, LinkStats, Role, addressed_to
@@ -22,18 +34,6 @@ from onboard.links.errors import (
     LinkInitError,
     LinkSendError,
     Reason,
-)
-from onboard.messages import (
-    KINDS,
-    ArmCommand,
-    DriveCommand,
-    EStop,
-    FirmwareStatus,
-    Message,
-    PositionFix,
-    TruckState,
-    stale_after_s,
-    truck_of,
 )
 
 from .harness import REPO, SAMPLES
@@ -182,7 +182,7 @@ def test_error_tree() -> None:
 
 def test_links_import_nothing_they_must_not() -> None:
     code = (
-        "import sys, onboard.links, onboard.links.can_link, onboard.links.mavlink_link, onboard.links.fuzz, "
+        "import sys, onboard.links, onboard.links.can_link, onboard.links.mavlink_link, "
         "onboard.links.slcan_hub\n"
         "bad = [m for m in sys.modules if m.split('.')[0] in ('torch', 'trainer', 'firmware_sim', 'tools')]\n"
         "print(bad); sys.exit(1 if bad else 0)"

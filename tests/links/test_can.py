@@ -14,12 +14,12 @@ import cantools
 import pytest
 from crccheck.crc import Crc8SaeJ1850
 
+from onboard.contract.messages import RATES, DriveCommand, EStop, TruckState, period_s, stale_after_s
 from onboard.links.can_codec import LAYOUT, CanDecoder, CanEncoder
 from onboard.links.can_link import CanLink
 from onboard.links.can_schema import DBC_PATH, FRAME_KINDS, CanSchema, load_schema
 from onboard.links.e2e import SequenceCheck, crc8_j1850, e2e_crc
 from onboard.links.errors import LinkDecodeError, LinkEncodeError, LinkInitError, Reason
-from onboard.messages import RATES, DriveCommand, EStop, TruckState, period_s, stale_after_s
 
 from .harness import SAMPLES, assert_same_message
 

@@ -16,13 +16,13 @@ from collections.abc import Iterator
 
 import pytest
 
+from onboard.contract.messages import KINDS, DriveCommand, TruckState, stale_after_s
 from onboard.links.base import Link, Role
 from onboard.links.can_link import CanLink
 from onboard.links.errors import Reason
 from onboard.links.mavlink_codec import MavlinkEncoder
 from onboard.links.mavlink_dialect import mavlink2 as mav
 from onboard.links.mavlink_link import MavlinkLink
-from onboard.messages import KINDS, DriveCommand, TruckState, stale_after_s
 
 from .harness import (
     SAMPLES,

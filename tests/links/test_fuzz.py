@@ -10,15 +10,15 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from onboard.contract.messages import DriveCommand
 from onboard.links.can_codec import CanDecoder, CanEncoder
 from onboard.links.can_schema import load_schema
 from onboard.links.e2e import e2e_crc
 from onboard.links.errors import LinkDecodeError, Reason
-from onboard.links.fuzz import random_message, run_fuzz
 from onboard.links.mavlink_codec import MavlinkDecoder, MavlinkEncoder
 from onboard.links.mavlink_dialect import mavlink2 as mav
 from onboard.links.mavlink_mapping import AUTOPILOT
-from onboard.messages import DriveCommand
+from tools.fuzz.links import random_message, run_fuzz
 
 from .harness import KEY, OTHER_KEY
 

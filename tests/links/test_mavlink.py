@@ -13,6 +13,7 @@ import time
 
 import pytest
 
+from onboard.contract.messages import ArmCommand, DriveCommand, EStop, FirmwareStatus, PositionFix, TruckState
 from onboard.links.errors import LinkEncodeError, LinkInitError, Reason
 from onboard.links.mavlink_codec import MavlinkDecoder, MavlinkEncoder
 from onboard.links.mavlink_dialect import mavlink2 as mav
@@ -26,7 +27,6 @@ from onboard.links.mavlink_keys import (
 )
 from onboard.links.mavlink_link import MavlinkLink, MavlinkPorts, Side
 from onboard.links.mavlink_mapping import AUTOPILOT, ONBOARD
-from onboard.messages import ArmCommand, DriveCommand, EStop, FirmwareStatus, PositionFix, TruckState
 
 from .harness import KEY, SAMPLES, assert_same_message, collect, free_port_offset
 
@@ -83,8 +83,8 @@ def test_mapping_as_stock_pymavlink_sees_it() -> None:
     assert (lpn.vx, lpn.vy) == pytest.approx((0.0, 1.5))  # moving east
     assert arr.get_type() == "DEBUG_FLOAT_ARRAY" and arr.name == "TRKSTATE" and arr.time_usec == lpn.time_boot_ms * 1000
     types = [p.get_type() for p in _parse_stock(fw.encode(FirmwareStatus(2, True, True, 0.5, 0.25, 12.5)))]
-    assert types == ["SYS_STATUS", "VFR_HUD", "ATTITUDE", "HEARTBEAT"]
-    hb = _parse_stock(fw.encode(FirmwareStatus(2, True, True, 0.5, 0.25, 12.5)))[-1]
+    assert types == ["HEARTBEAT", "SYS_STATUS", "VFR_HUD", "ATTITUDE"]
+    hb = _parse_stock(fw.encode(FirmwareStatus(2, True, True, 0.5, 0.25, 12.5)))[0]
     assert hb.type == mav.MAV_TYPE_GROUND_ROVER and hb.base_mode & mav.MAV_MODE_FLAG_SAFETY_ARMED
     assert hb.system_status == mav.MAV_STATE_EMERGENCY
     (sp,) = _parse_stock(rt.encode(DriveCommand(2, 0.8, -0.2, True)))

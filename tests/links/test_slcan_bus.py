@@ -93,3 +93,13 @@ def test_a_burst_is_read_in_a_few_chunks_not_a_byte_at_a_time(adapter: tuple[int
     assert [m.arbitration_id for m in got if m is not None] == [0x100 + i for i in range(50)]
     assert sum(reads) == len(burst)
     assert len(reads) <= 5, reads  # python-can 4.6's own reader: one read per byte, 550 here
+
+
+def test_a_malformed_frame_line_is_dropped_and_counted_not_raised(adapter: tuple[int, SlcanBus]) -> None:
+    """Noise on the serial line (bad hex, a wrong length, a CANDapter 'x' line, bytes that are not ASCII) is what
+    python-can's parser would raise on, ending the bus; the reader drops each such line and reads on."""
+    master, bus = adapter
+    os.write(master, b"t5y5\r" + b"t1238AB\r" + b"xyz\r" + b"t12\xff1AA\r" + frame(4))
+    m = bus.recv(1.0)
+    assert m is not None and (m.arbitration_id, bytes(m.data)) == (0x104, b"\x00\x04")
+    assert bus.malformed_lines == 4

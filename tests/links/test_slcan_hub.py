@@ -152,8 +152,8 @@ def test_cli_prints_ports_makes_links_and_stops_on_sigterm(tmp_path: Path) -> No
         info = json.loads(proc.stdout.readline())
         assert len(info["ports"]) == 2 and info["links"] == [str(link_dir / "can0"), str(link_dir / "can1")]
         assert os.path.realpath(link_dir / "can1") == info["ports"][1]
+        from onboard.contract.messages import EStop
         from onboard.links.can_link import CanLink
-        from onboard.messages import EStop
 
         with (
             CanLink.open("slcan", info["links"][0], truck=0) as x,
@@ -207,6 +207,35 @@ def test_cli_replaces_a_previous_hubs_links(tmp_path: Path) -> None:
         assert os.readlink(tmp_path / "can0") == info["ports"][0]
         proc.send_signal(signal.SIGTERM)
         assert proc.wait(5) == 0
+        assert not os.path.lexists(tmp_path / "can0")
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
+def test_cli_until_closed_exits_once_its_last_client_closes_its_port(tmp_path: Path) -> None:
+    """A by-hand session's hub goes by itself: up while any client has its port open, gone once the last closed."""
+    from onboard.contract.messages import EStop
+    from onboard.links.can_link import CanLink
+
+    proc = subprocess.Popen([sys.executable, "-m", "onboard.links.slcan_hub", "--ports", "3", "--until-closed",
+                             "--link-dir", str(tmp_path)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, cwd=REPO,
+                            text=True)
+    try:
+        assert proc.stdout is not None
+        info = json.loads(proc.stdout.readline())
+        time.sleep(3.0)  # no client yet: it waits for one, however long
+        assert proc.poll() is None
+        with CanLink.open("slcan", info["links"][0], truck=0) as x:
+            with CanLink.open("slcan", info["links"][1], truck=1) as y:
+                x.send(EStop(0, True))
+                assert y.recv(2.0) == EStop(0, True)
+            time.sleep(3.0)  # one client gone, one still open: the bus stays
+            assert proc.poll() is None
+            x.send(EStop(0, False))
+        assert proc.wait(10) == 0
+        assert "every port closed again after 2 sessions, 2 frames relayed" in proc.stderr.read()
         assert not os.path.lexists(tmp_path / "can0")
     finally:
         if proc.poll() is None:

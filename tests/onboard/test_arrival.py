@@ -6,9 +6,9 @@ import math
 
 import pytest
 
-from onboard.arrival import after_stall, arrival_times, backlog_span_s, in_send_order
-from onboard.estimation import PoseFilter
-from onboard.messages import EStop, FirmwareStatus, PositionFix, TruckState, period_s
+from onboard.contract.arrival import after_stall, arrival_times, backlog_span_s, in_send_order
+from onboard.contract.messages import EStop, FirmwareStatus, PositionFix, TruckState, period_s
+from onboard.estimation.filters import PoseFilter
 
 ST = period_s(FirmwareStatus)
 

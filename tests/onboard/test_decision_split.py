@@ -1,17 +1,15 @@
-"""Where a decision's time went (onboard.runtime_stats.DecisionSplit): on the CPU, or off it — preempted,
-blocked, or taken by the host — each but the last made to happen for real on this thread: a spin, a spin
-sharing its CPU with two busy processes, a wait on a lock and on the interpreter held by another thread."""
+"""Where a decision's time went (onboard.runtime.stats.DecisionSplit): on the CPU, or off it — preempted,
+blocked, or taken by the host: a spin, a wait on a lock and on the interpreter held by another thread, made to
+happen for real on this thread, and the classification rule from given marks. (How often the host's scheduler
+preempts a spin is the host's, not a test of this code.)"""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 import threading
 import time
 from collections.abc import Callable
 
-from onboard.runtime_stats import DecisionSplit
+from onboard.runtime.stats import DecisionSplit
 
 
 def timed(split: DecisionSplit, work: Callable[[], object]) -> float:
@@ -67,28 +65,6 @@ def test_a_thread_holding_the_interpreter_blocks_the_decision() -> None:
     s = split.summary()
     assert s["over_budget"]["blocked"] >= 3, s  # ~5 ms each: the interpreter's switch interval
     assert s["off_cpu"]["max"] >= 2000.0
-
-
-def test_sharing_a_cpu_with_busy_processes_is_preempted() -> None:
-    cpu = sorted(os.sched_getaffinity(0))[0]
-    mine = os.sched_getaffinity(0)
-    code = f"import os; os.sched_setaffinity(0, {{{cpu}}})\nwhile True: pass"
-    hogs = [subprocess.Popen([sys.executable, "-c", code]) for _ in range(2)]
-    try:
-        time.sleep(0.3)  # both running on that CPU
-        os.sched_setaffinity(0, {cpu})
-        split = DecisionSplit(budget_us=1000.0)
-        for _ in range(5):
-            timed(split, lambda: spin(0.05))  # 50 ms of wall time, about a third of it ours
-    finally:
-        os.sched_setaffinity(0, mine)
-        for h in hogs:
-            h.kill()
-            h.wait()
-    s = split.summary()
-    assert s["over_budget"]["preempted"] >= 3, s
-    assert s["switches"]["involuntary"] >= 5
-    assert s["off_cpu"]["max"] >= 20_000.0
 
 
 def test_the_parts_add_up_to_the_wall_time_and_the_classes_follow_the_switches() -> None:

@@ -7,12 +7,11 @@ import math
 
 import numpy as np
 import pytest
-from filterpy.kalman import ExtendedKalmanFilter
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.estimation import PeerTracker, PoseFilter, PoseFilterConfig, chi2_quantile, wrap_angle
-from onboard.messages import PositionFix, TruckState, stale_after_s
+from onboard.contract.messages import PositionFix, TruckState, stale_after_s
+from onboard.estimation.filters import PeerTracker, PoseFilter, PoseFilterConfig, chi2_quantile, wrap_angle
 
 DT = 0.02  # 50 Hz control / odometry
 FIX_EVERY = 5  # 10 Hz fixes
@@ -61,64 +60,6 @@ def test_uninitialised_filter_is_not_confident_and_first_fix_places_it() -> None
     assert pf.is_confident(0.1)
 
 
-def random_covariance(rng: np.random.Generator, n: int = 4) -> np.ndarray:
-    """A random symmetric positive-definite matrix with strong correlations and a wide spread of scales."""
-    a = rng.normal(size=(n, n)) * np.exp(rng.uniform(-4.0, 1.0, size=n))[:, None]
-    return a @ a.T + 1e-6 * np.eye(n)
-
-
-@pytest.mark.parametrize("seed", range(40))
-def test_specialised_update_matches_filterpy_generic_update(seed: int) -> None:
-    """filterpy's own EKF update (Joseph form, generic H and R) is the reference for the written-out one."""
-    rng = np.random.default_rng(seed)
-    pf = PoseFilter()
-    pf.ekf.x = rng.normal(size=(4, 1)) * [[3.0], [3.0], [1.0], [0.5]]
-    pf.ekf.P = random_covariance(rng)
-    ref = ExtendedKalmanFilter(dim_x=4, dim_z=2)
-    ref.x, ref.P = pf.ekf.x.copy(), pf.ekf.P.copy()
-    H = np.array([[1.0, 0, 0, 0], [0, 1.0, 0, 0]])
-    z, r = tuple(ref.x[:2, 0] + rng.normal(size=2) * 0.1), float(rng.uniform(0.005, 0.2)) ** 2
-    ref.update(np.array([[z[0]], [z[1]]]), lambda x: H, lambda x: x[:2], R=np.eye(2) * r)
-    ref.x[2, 0] = wrap_angle(ref.x[2, 0])  # the specialised update also wraps the heading
-    pf.ekf.update_position(z[0], z[1], r)
-    scale = np.abs(ref.P).max()
-    np.testing.assert_allclose(pf.ekf.x, ref.x, rtol=1e-9, atol=1e-12)
-    np.testing.assert_allclose(pf.ekf.P, ref.P, rtol=1e-7, atol=1e-10 * scale)
-    np.testing.assert_array_equal(pf.ekf.P, pf.ekf.P.T)
-    for name in ("y", "S", "SI", "K"):  # filterpy's diagnostics of the last update, built on demand
-        np.testing.assert_allclose(getattr(pf.ekf, name), getattr(ref, name), rtol=1e-9, atol=1e-12)
-    assert pf.ekf.mahalanobis == pytest.approx(ref.mahalanobis)
-    assert pf.ekf.log_likelihood == pytest.approx(ref.log_likelihood)
-
-
-@pytest.mark.parametrize("seed", range(40))
-def test_specialised_predict_matches_filterpy_generic_predict(seed: int) -> None:
-    """The written-out covariance step against filterpy's ``F P F^T + Q``, for both Jacobian shapes the
-    pose filter uses (odometry: speed state replaced, ``F[3,3] = 0``; coasting: ``F[3,3] = 1``)."""
-    from filterpy.kalman import predict as kf_predict
-
-    rng = np.random.default_rng(100 + seed)
-    coast = bool(seed % 2)
-    f02, f03, f12, f13 = rng.normal(size=4) * 0.1
-    f = (f02, f03 if coast else 0.0, f12, f13 if coast else 0.0, 1.0 if coast else 0.0)
-    qm = random_covariance(rng) * 1e-3
-    q = tuple(qm[i, j] for i in range(4) for j in range(i, 4))
-    F = np.eye(4)
-    F[0, 2], F[0, 3], F[1, 2], F[1, 3], F[3, 3] = f
-    pf = PoseFilter()
-    pf.ekf.x = np.array([[1.0], [2.0], [0.3], [0.4]])
-    P0 = random_covariance(rng)
-    pf.ekf.P = P0
-    pf.ekf.propagate(0.5, 0.2, 0.02, coast, f, q)
-    _, expected = kf_predict(np.zeros((4, 1)), P0, F, qm)
-    np.testing.assert_allclose(pf.ekf.P, expected, rtol=1e-9, atol=1e-12 * np.abs(expected).max())
-    np.testing.assert_array_equal(pf.ekf.P, pf.ekf.P.T)
-    np.testing.assert_array_equal(pf.ekf.P_prior, pf.ekf.P)  # filterpy's record of the step
-    np.testing.assert_array_equal(pf.ekf.x_prior, pf.ekf.x)
-    with pytest.raises(ValueError, match="read-only"):  # the floats are the state: no writing behind them
-        pf.ekf.P[0, 0] = 1.0
-
-
 @pytest.mark.parametrize("coast", [False, True])
 def test_pose_filter_jacobian_is_the_unicycle_derivative(coast: bool) -> None:
     """The ``F`` the pose filter hands to its covariance step is the derivative of its state step
@@ -127,15 +68,13 @@ def test_pose_filter_jacobian_is_the_unicycle_derivative(coast: bool) -> None:
     pf.reset(0.0, 1.0, 2.0, 0.3, 0.4, sigma_xy_m=0.2, sigma_heading_rad=0.4)
     if not coast:
         pf.on_odometry(0.45, 0.3, 0.0)
-    dt = 1.0 if coast else 0.02
-    seen: list[tuple[tuple[float, ...], tuple[object, ...]]] = []
-    inner = pf.ekf.propagate
-    pf.ekf.propagate = lambda *a: (seen.append((a[4], (a[0], a[1], a[2], a[3]))), inner(*a))  # type: ignore
+    dt = 0.1 if coast else 0.02  # coasting: braking, not yet stopped
+    seen: list[tuple[np.ndarray, object]] = []
+    inner = pf.ekf.predict
+    pf.ekf.predict = lambda u=0, **kw: (seen.append((pf.ekf.F.copy(), u)), inner(u=u, **kw))  # type: ignore
     x0 = pf.ekf.x.copy()
     pf.predict(dt)
-    (f, u), = seen
-    F = np.eye(4)
-    F[0, 2], F[0, 3], F[1, 2], F[1, 3], F[3, 3] = f
+    (F, u), = seen
 
     def step(x: np.ndarray) -> np.ndarray:
         ekf = PoseFilter().ekf
@@ -155,8 +94,7 @@ def test_peer_estimate_matches_filterpy_get_prediction() -> None:
         tr.on_state(state(1, 0.4 * k * 0.1 + rng.normal(0, 0.02), 1.0 + rng.normal(0, 0.02), 0.2, 0.4), k * 0.1)
     kf = tr._peers[1].kf
     for age in (0.0, 0.05, 0.3, 2.0):
-        F, Q = tr._fill(age)
-        x, p = kf.get_prediction(F=F, Q=Q)
+        x, p = kf.get_prediction(F=tr._F_of(age), Q=tr._Q_of(age))
         est = tr.estimate(1, 1.1 + age)
         assert est is not None
         assert (est.x_m, est.y_m, est.vx_mps, est.vy_mps) == pytest.approx(tuple(x[:, 0]), rel=1e-12)
@@ -260,7 +198,11 @@ def test_lost_odometry_coasts_with_growing_noise() -> None:
     assert not coast.odometry_fresh(coast.time) and with_odo.odometry_fresh(with_odo.time)
     assert coast.position_sigma() > 3 * with_odo.position_sigma()
     assert all(b > a for a, b in itertools.pairwise(g_coast))  # growth accelerates
-    assert coast.pose[0] == pytest.approx(1.5, abs=0.1)  # 3 s at 0.5 m/s: coasted on at its last speed
+    # a silent firmware's drive brakes: 1 s at 0.5 m/s, the odometry's timeout on the last sample, then braked at
+    # 2 m/s² — and the 1.5 m it would have reached, had it driven on at 0.5 m/s, within 2 sigma
+    stopped = 0.5 + 0.5 * cfg.odo_timeout_s + 0.5**2 / (2 * cfg.coast_brake_mps2)
+    assert coast.pose[0] == pytest.approx(stopped, abs=0.1) and coast.pose[3] == 0.0
+    assert abs(1.5 - coast.pose[0]) < 2 * coast.position_sigma()
 
 
 @settings(max_examples=40, deadline=None)
@@ -382,8 +324,7 @@ def test_peer_filter_matches_filterpy_generic_predict_and_update() -> None:
         if k == 0:
             ref.x, ref.P = z.copy(), ref.R.copy()
             continue
-        F, Q = tr._fill(dt)
-        ref.predict(F=F, Q=Q)
+        ref.predict(F=tr._F_of(dt), Q=tr._Q_of(dt))
         ref.update(z)
         kf = tr._peers[1].kf
         np.testing.assert_allclose(kf.x, ref.x, rtol=1e-10, atol=1e-12)

@@ -9,8 +9,8 @@ import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
-from onboard.mapmatch import OFF_MAP, MapMatcher
-from onboard.site import SHIPPED, Site, load_site, parse_site
+from onboard.contract.site import SHIPPED, Site, load_site, parse_site
+from onboard.estimation.mapmatch import OFF_MAP, MapMatcher
 
 DEFAULT = load_site("default")
 SITES = {name: load_site(name) for name in SHIPPED}

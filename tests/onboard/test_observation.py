@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.observation import TruckObservation, encode, encode_for_truck
-from onboard.site import load_site
+from onboard.contract.observation import TruckObservation, encode, encode_for_truck
+from onboard.contract.site import load_site
 
 SITES = ("default", "three-trucks", "two-bottlenecks")
 

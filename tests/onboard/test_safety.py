@@ -16,11 +16,18 @@ from typing import ClassVar
 
 import pytest
 
-from onboard.estimation import PeerTracker, PoseFilter
-from onboard.mapmatch import OFF_MAP
-from onboard.messages import DriveCommand, EStop, FirmwareStatus, PositionFix, TruckState, stale_after_s
-from onboard.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer, Veto
-from onboard.site import load_site
+from onboard.contract.messages import DriveCommand, EStop, FirmwareStatus, PositionFix, TruckState, stale_after_s
+from onboard.contract.site import load_site
+from onboard.control.safety import (
+    OwnState,
+    SafetyConfig,
+    SafetyDecision,
+    SafetyLayer,
+    Veto,
+    silent_peer_limit_s,
+)
+from onboard.estimation.filters import PeerTracker, PoseFilter
+from onboard.estimation.mapmatch import OFF_MAP
 
 SITE = load_site("default")
 G = SITE.graph
@@ -294,7 +301,7 @@ class TestOffMap(VetoContract):
         """Seen in lockstep: a truck that had made way to 0.6 m off the line began its next move in reverse,
         swung out past the off-map distance and stood there for good. With the road's distance the layer
         lets a move go on whose arc ends nearer the nearest flow line and never swings farther out."""
-        from onboard.mapmatch import MapMatcher
+        from onboard.estimation.mapmatch import MapMatcher
 
         matcher = MapMatcher(SITE, off_map_m=0.8)
         w = self.world()
@@ -345,6 +352,48 @@ class TestPeerStale(VetoContract):
         w.layer.arm()
         w.heartbeat()
         assert not w.decide().vetoed
+
+
+def test_a_silent_peer_is_trusted_for_as_long_as_the_gap_lasts_at_the_closing_speed() -> None:
+    # 2.5 m of slack closing at 5 m/s: 0.5 s; within [0.3, 1.0]
+    assert silent_peer_limit_s(2.5, 5.0, 0.3, 1.0) == pytest.approx(0.5)
+    assert silent_peer_limit_s(0.5, 5.0, 0.3, 1.0) == 0.3  # a few periods at least, whatever the gap
+    assert silent_peer_limit_s(-1.0, 5.0, 0.3, 1.0) == 0.3
+    assert silent_peer_limit_s(20.0, 5.0, 0.3, 1.0) == 1.0  # never longer than the cap
+    assert silent_peer_limit_s(0.5, 0.0, 0.3, 1.0) == 1.0  # not closing: the cap
+    assert silent_peer_limit_s(0.5, -2.0, 0.3, 1.0) == 1.0
+
+
+class TestSilentPeerHeadOn:
+    """Both trucks at 2.5 m/s at each other, 3.3 m apart, braking at 72 m/s² (the drive at speed-up 6)."""
+
+    def world(self, ahead_m: float, peer_heading: float) -> World:
+        w = World()
+        w.layer = SafetyLayer(SITE, ME, SafetyConfig(brake_mps2=72.0, accel_mps2=36.0))
+        w.layer.arm()
+        w.heartbeat()
+        w.own = replace(w.own, speed_mps=2.5)
+        w.proposed = replace(w.proposed, speed_mps=2.5, steer_rad=0.0)
+        w.peer_state(NODE["J1"], speed=2.5, heading=peer_heading, at=(w.own.x_m + ahead_m, w.own.y_m))
+        return w
+
+    def test_a_peer_silent_for_a_few_periods_head_on_is_stale(self) -> None:
+        w = self.world(3.3, math.pi)
+        w.advance(0.2, peer=False)  # two periods: a lost message or two is no stop
+        assert not w.decide().vetoed
+        w.advance(0.15, peer=False)  # past 3 periods, and the gap would not last the 10
+        assert w.decide().reasons == (Veto.PEER_STALE,)
+        w.tracker.on_state(w.peer_msg, w.now)  # heard again
+        assert Veto.PEER_STALE not in w.decide().reasons
+
+    def test_a_peer_going_away_or_far_off_waits_the_ten_periods(self) -> None:
+        away = self.world(-3.3, math.pi)  # behind us, going the other way
+        far = self.world(40.0, math.pi)  # head-on but 40 m off: 8 s at the closing speed
+        for w in (away, far):
+            w.advance(0.6, peer=False)
+            assert not w.decide().vetoed
+            w.advance(stale_after_s(TruckState) - 0.6 + 0.05, peer=False)
+            assert w.decide().reasons == (Veto.PEER_STALE,)
 
 
 class TestMinSeparation(VetoContract):

@@ -5,13 +5,13 @@ from __future__ import annotations
 
 import math
 
-from onboard.control import FollowerConfig, TruckGeometry, arc_offset
-from onboard.estimation import PeerEstimate, PeerTracker
-from onboard.mapmatch import OFF_MAP, MapMatcher
-from onboard.messages import DriveCommand, TruckState
-from onboard.safety import OwnState, SafetyLayer
-from onboard.site import load_site
-from onboard.standoff import close_peers, escape_command, road_return_command
+from onboard.contract.messages import DriveCommand, TruckState
+from onboard.contract.site import load_site
+from onboard.control.pursuit import FollowerConfig, TruckGeometry, arc_offset
+from onboard.control.safety import OwnState, SafetyLayer
+from onboard.control.standoff import close_peers, escape_command, road_return_command
+from onboard.estimation.filters import PeerEstimate, PeerTracker
+from onboard.estimation.mapmatch import OFF_MAP, MapMatcher
 
 SITE = load_site("default")
 NODE = SITE.node_index

@@ -5,12 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from onboard.actions import WAIT
-from onboard.drive_profile import DriveProfile
-from onboard.messages import FirmwareStatus, PositionFix
-from onboard.site import load_site
-from onboard.standstill import STANDSTILL_DECISIONS, StandstillBreaker
-from onboard.truck_runtime import TruckRuntime
+from onboard.contract.actions import WAIT
+from onboard.contract.messages import FirmwareStatus, PositionFix
+from onboard.contract.site import load_site
+from onboard.control.drive_profile import DriveProfile
+from onboard.decider.standstill import STANDSTILL_DECISIONS, StandstillBreaker
+from onboard.runtime.truck import TruckRuntime
 
 PROBS = np.array([0.9, 0.06, 0.04, 0.0], dtype=np.float32)  # argmax: wait
 
@@ -74,7 +74,7 @@ def test_the_runtime_moves_out_of_a_standstill_its_actor_would_keep() -> None:
         if k % 5 == 0:
             core.on_message(PositionFix(0, 0.0, 0.0, 0.03), t)
         core.tick(t)
-        if core.action != WAIT and moved_at is None:
-            moved_at = core.decisions
-    assert core.standstill.draws >= 1
+        if core.controller.action != WAIT and moved_at is None:
+            moved_at = core.decider.decisions
+    assert core.decider.standstill.draws >= 1
     assert moved_at is not None and moved_at >= STANDSTILL_DECISIONS  # not before the standstill was seen

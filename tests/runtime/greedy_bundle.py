@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from onboard.actions import n_actions
-from onboard.observation import encode, site_obs_dim
-from onboard.site import Site, load_site
+from onboard.contract.actions import n_actions
+from onboard.contract.observation import encode, site_obs_dim
+from onboard.contract.site import Site, load_site
 from tools.commands.keys import load_signing_key, new_keypair
 from trainer.baselines.dispatch import greedy_policy
 from trainer.export import write_bundle

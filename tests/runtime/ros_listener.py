@@ -19,6 +19,7 @@ from nav_msgs.msg import Odometry
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from rclpy.signals import SignalHandlerOptions
 from std_msgs.msg import String
+from tf2_msgs.msg import TFMessage
 from visualization_msgs.msg import MarkerArray
 
 
@@ -27,7 +28,7 @@ def main(trucks: int, ready: str) -> None:
     signal.signal(signal.SIGTERM, lambda *_: stop.__setitem__(0, True))
     rclpy.init(signal_handler_options=SignalHandlerOptions.NO)
     node = rclpy.create_node("coophaul_test_listener")
-    out: dict[str, Any] = {"odom": {}, "actions": {}, "diagnostics": 0, "levels": {}, "markers": 0,
+    out: dict[str, Any] = {"odom": {}, "tf": {}, "actions": {}, "diagnostics": 0, "levels": {}, "markers": 0,
                            "marker_namespaces": [], "node_names": [],
                            "bbox": [math.inf, math.inf, -math.inf, -math.inf]}
 
@@ -40,6 +41,12 @@ def main(trucks: int, ready: str) -> None:
             b = out["bbox"]
             b[:] = [min(b[0], p.x), min(b[1], p.y), max(b[2], p.x), max(b[3], p.y)]
         return f
+
+    def on_tf(m: TFMessage) -> None:
+        for t in m.transforms:
+            p, q = t.transform.translation, t.transform.rotation
+            o = out["tf"].setdefault(t.child_frame_id, {"n": 0})
+            o.update(n=o["n"] + 1, parent=t.header.frame_id, x=p.x, y=p.y, z=p.z, yaw=2.0 * math.atan2(q.z, q.w))
 
     def on_action(truck: int) -> Any:
         return lambda m: out["actions"].setdefault(str(truck), []).append(m.data)
@@ -58,6 +65,7 @@ def main(trucks: int, ready: str) -> None:
     for t in range(trucks):
         node.create_subscription(Odometry, f"/truck_{t}/odom", on_odom(t), 50)
         node.create_subscription(String, f"/truck_{t}/action", on_action(t), 50)
+    node.create_subscription(TFMessage, "/tf", on_tf, 100)
     node.create_subscription(DiagnosticArray, "/diagnostics", on_diag, 10)
     node.create_subscription(MarkerArray, "/site/markers", on_markers,
                              QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL))

@@ -17,7 +17,7 @@ import pytest
 from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 
 from onboard.bundle import MANIFEST, SIGNATURE, BundleError, install_bundle, read_manifest, write_manifest
-from onboard.site import load_site
+from onboard.contract.site import load_site
 from tools.commands.keys import load_signing_key, new_keypair
 
 from .conftest import run_python

@@ -17,16 +17,16 @@ import pytest
 
 from firmware_sim.firmware import TruckFirmware
 from firmware_sim.world import World
-from onboard.actions import WAIT
-from onboard.capacity_hold import held
-from onboard.drive_profile import DriveProfile
+from onboard.contract.actions import WAIT
+from onboard.contract.messages import DriveCommand, FirmwareStatus, PositionFix, TruckState
+from onboard.contract.site import load_site
+from onboard.control.drive_profile import DriveProfile
+from onboard.decider.capacity_hold import held
+from onboard.decider.policy import OnnxActor
+from onboard.decider.task_belief import TaskBelief
 from onboard.links.base import Link, Role
 from onboard.links.can_link import CanLink
-from onboard.messages import DriveCommand, FirmwareStatus, PositionFix, TruckState
-from onboard.policy import OnnxActor
-from onboard.site import load_site
-from onboard.task_belief import TaskBelief
-from onboard.truck_runtime import TruckRuntime
+from onboard.runtime.truck import TruckRuntime
 from trainer.env.vector import VectorEnv
 
 SITE = load_site("default")
@@ -76,7 +76,7 @@ def test_one_truck_closed_loop_over_can_virtual(greedy_bundle: tuple[Path, Path,
         assert moved_before_arm == 0.0  # controls were off until the runtime armed the firmware
         assert core.task.delivered == 2 and world.delivered == 2  # belief and ground truth agree
         assert world.trucks[0].loaded == core.task.loaded
-        assert core.decisions >= 20 and fw.watchdog_trips == 0
+        assert core.decider.decisions >= 20 and fw.watchdog_trips == 0
         assert rt_link.stats.rejected_total == 0 and fw_link.stats.rejected_total == 0
     finally:
         fw_link.close()
@@ -117,7 +117,7 @@ def test_a_service_ends_with_nothing_done_when_a_decision_finds_the_truck_no_lon
 def test_a_truck_in_service_a_little_beyond_the_start_radius_is_still_served() -> None:
     """A service starts within 0.3 units of the node and goes on within 0.4 (the world's service radius):
     estimate noise at the edge does not abort it."""
-    from onboard.truck_runtime import AT_NODE_UNITS, STILL_AT_NODE_UNITS
+    from onboard.decider.decider import AT_NODE_UNITS, STILL_AT_NODE_UNITS
 
     ex = NODE["L"]
     core = TruckRuntime(SITE, 0, _Always(WAIT), DriveProfile(SITE), expected_peers=())
@@ -125,11 +125,11 @@ def test_a_truck_in_service_a_little_beyond_the_start_radius_is_still_served() -
     x, y = (float(v) for v in G.cell_xy[ex] * SITE.scale_m)
     core.task = TaskBelief(service_left=SITE.task.load_steps)
     r = 0.5 * (AT_NODE_UNITS + STILL_AT_NODE_UNITS) * SITE.scale_m
-    core.pose.reset(t, x + r, y, 0.0, sigma_xy_m=0.02, sigma_heading_rad=0.05)
+    core.controller.pose.reset(t, x + r, y, 0.0, sigma_xy_m=0.02, sigma_heading_rad=0.05)
     core.force_decision()
     assert core.tick(t + 0.02).decided
     assert core.task.in_service and core.task.aborted == 0
-    core.pose.reset(t + 0.02, x + 1.2 * STILL_AT_NODE_UNITS * SITE.scale_m, y, 0.0, sigma_xy_m=0.02,
+    core.controller.pose.reset(t + 0.02, x + 1.2 * STILL_AT_NODE_UNITS * SITE.scale_m, y, 0.0, sigma_xy_m=0.02,
                     sigma_heading_rad=0.05)
     core.force_decision()
     assert core.tick(t + 0.04).decided
@@ -153,8 +153,8 @@ def test_keep_right_puts_two_trucks_in_one_junction_side_by_side() -> None:
 def _core_with_peer(peer_cell: int, peer_action: int, me: int = 1) -> tuple[TruckRuntime, list]:
     core = TruckRuntime(SITE, me, _Waits(), DriveProfile(SITE))
     other = 1 - me
-    core.peers.on_state(TruckState(other, 0.0, 0.0, 0.0, 0.0, peer_cell, False, False, 0, peer_action), 10.0)
-    return core, core.peers.estimates(10.0)
+    core.controller.peers.on_state(TruckState(other, 0.0, 0.0, 0.0, 0.0, peer_cell, False, False, 0, peer_action), 10.0)
+    return core, core.controller.peers.estimates(10.0)
 
 
 def test_a_move_into_a_one_truck_cell_waits_while_it_is_occupied() -> None:
@@ -180,7 +180,7 @@ class _Waits:
 
 
 def test_an_estop_stops_the_runtime_and_it_says_why() -> None:
-    from onboard.messages import EStop, PositionFix
+    from onboard.contract.messages import EStop, PositionFix
 
     core = TruckRuntime(SITE, 0, _Waits(), DriveProfile(SITE), expected_peers=())
     t = 5.0
@@ -206,10 +206,10 @@ class _Always:
 def _operating_at(core: TruckRuntime, cell: int, heading: float, t: float) -> float:
     """Bring ``core`` up standing at ``cell``'s centre (armed, fixed, its peer heard); returns the time."""
     x, y = G.cell_xy[cell] * SITE.scale_m
-    core.start(t)  # (at its start node) then placed where the test wants it
-    core.pose.reset(t, float(x), float(y), heading, sigma_xy_m=0.02, sigma_heading_rad=0.05)
-    core.matcher.reset(cell)
-    core.cell = core.move_from = core.move_to = cell
+    core.controller.start(t)  # (at its start node) then placed where the test wants it
+    core.controller.pose.reset(t, float(x), float(y), heading, sigma_xy_m=0.02, sigma_heading_rad=0.05)
+    core.controller.matcher.reset(cell)
+    core.controller.cell = core.controller.move_from = core.controller.move_to = cell
     for _ in range(10):
         t += 0.02
         core.on_message(FirmwareStatus(core.truck, True, False, 0.0, 0.0, 7.4), t)
@@ -227,46 +227,25 @@ def test_a_move_under_way_into_a_one_truck_cell_becomes_a_wait_when_a_peer_gets_
     core = TruckRuntime(SITE, 0, _Always(to(j2, ex)), DriveProfile(SITE))
     qx, qy = G.cell_xy[q] * SITE.scale_m
     peer = TruckState(1, float(qx), float(qy), math.pi, 0.3, q, True, False, 0, to(q, ex))
-    core.peers.on_state(peer, 5.0)
+    core.controller.peers.on_state(peer, 5.0)
     t = _operating_at(core, j2, 0.0, 5.0)
-    core.peers.on_state(peer, t)
+    core.controller.peers.on_state(peer, t)
     core.force_decision()
     core.tick(t)
-    assert (core.move_from, core.move_to) == (j2, ex) and core.holds == 0  # entering is free: it goes
+    ctl = core.controller
+    assert (ctl.move_from, ctl.move_to) == (j2, ex) and core.counts()["holds"] == 0  # entering is free: it goes
     ex_x, ex_y = G.cell_xy[ex] * SITE.scale_m
-    core.peers.on_state(TruckState(1, float(ex_x), float(ex_y), math.pi, 0.0, ex, True, False, 0, to(ex, j2)), t)
+    ctl.peers.on_state(TruckState(1, float(ex_x), float(ex_y), math.pi, 0.0, ex, True, False, 0, to(ex, j2)), t)
     r = core.tick(t + 0.02)
-    assert core.aborted_moves == 1 and core.holds == 1
-    assert (core.move_from, core.move_to, core.action) == (j2, j2, WAIT)
+    assert core.controller.aborted_moves == 1 and core.counts()["holds"] == 1
+    assert (core.controller.move_from, core.controller.move_to, core.controller.action) == (j2, j2, WAIT)
     assert r.decision.command.speed_mps <= 0.0  # not on towards the excavator: standing, or backing to its spot
-    assert held(SITE, 0, j2, ex, core.peers.estimates(t + 0.02))  # the decision it will take again agrees
-
-
-def test_the_next_tick_is_foreseen_to_decide_when_a_wait_ends_or_a_decision_is_forced_and_not_mid_move() -> None:
-    """``decision_ahead`` is where the loop chooses how early to wake; it only asks (a forced decision stays)."""
-    j2, ex = NODE["J2"], NODE["L"]
-    to = lambda a, b: 1 + [int(c) for c in G.neighbors[a]].index(b)  # noqa: E731
-    waiting = TruckRuntime(SITE, 0, _Always(WAIT), DriveProfile(SITE), expected_peers=())
-    assert not waiting.decision_ahead(1.0)  # not started, nothing to decide yet
-    t = _operating_at(waiting, j2, 0.0, 5.0)
-    waiting.force_decision()
-    assert waiting.decision_ahead(t + 0.02) and waiting.decision_ahead(t + 0.02)
-    assert waiting.tick(t + 0.02).decided  # asking did not use the forced decision up
-    step = waiting.step_s
-    assert not waiting.decision_ahead(t + 0.02 + 0.9 * step) and waiting.decision_ahead(t + 0.02 + step)
-    moving = TruckRuntime(SITE, 0, _Always(to(j2, ex)), DriveProfile(SITE), expected_peers=())
-    t = _operating_at(moving, j2, 0.0, 5.0)
-    moving.force_decision()
-    assert moving.tick(t + 0.02).decided and moving.move_to == ex
-    assert not moving.decision_ahead(t + 0.04)  # a whole unit from its target, standing still
-    moving.task_done = True
-    moving.force_decision()
-    assert not moving.decision_ahead(t + 0.04)  # a truck whose task is over decides nothing
+    assert held(SITE, 0, j2, ex, core.controller.peers.estimates(t + 0.02))  # the decision it will take again agrees
 
 
 def test_a_waiting_truck_drives_to_its_waiting_spot_and_stays_on_the_road() -> None:
-    from onboard.capacity_hold import approach, hold_spot
-    from onboard.control import BicycleState, simulate_step
+    from onboard.control.pursuit import BicycleState, simulate_step
+    from onboard.decider.capacity_hold import approach, hold_spot
 
     profile = DriveProfile(SITE)
     f = profile.make_follower(0)
@@ -281,7 +260,7 @@ def test_a_waiting_truck_drives_to_its_waiting_spot_and_stays_on_the_road() -> N
     jx, jy = G.cell_xy[j2] * SITE.scale_m
     s = BicycleState(float(jx) - 0.25, float(jy) + 0.5, -1.1)
     matcher_dist = []
-    from onboard.mapmatch import MapMatcher
+    from onboard.estimation.mapmatch import MapMatcher
 
     m = MapMatcher(SITE)
     for _ in range(1500):  # 30 s at 50 Hz
@@ -294,8 +273,8 @@ def test_a_waiting_truck_drives_to_its_waiting_spot_and_stays_on_the_road() -> N
 
 
 def test_a_waiting_truck_makes_way_for_a_peer_that_wants_to_move_and_only_then() -> None:
-    from onboard.capacity_hold import make_way
-    from onboard.estimation import PeerTracker
+    from onboard.decider.capacity_hold import make_way
+    from onboard.estimation.filters import PeerTracker
 
     f = DriveProfile(SITE).make_follower(0)
     tracker = PeerTracker(0)
@@ -331,7 +310,7 @@ def test_a_move_vetoed_for_minimum_separation_backs_out_of_the_standoff_after_a_
     h = math.atan2(ey - y, ex - x)
     peer = TruckState(1, x + 0.45 * math.cos(h), y + 0.45 * math.sin(h), h, 0.0, j1, False, False, 0, to(j1, j13))
     qx, qy = (float(v) for v in G.cell_xy[NODE["Q"]] * SITE.scale_m)
-    core.peers.on_state(replace(peer, x_m=qx, y_m=qy, cell=NODE["Q"]), 5.0)  # far away while it comes up
+    core.controller.peers.on_state(replace(peer, x_m=qx, y_m=qy, cell=NODE["Q"]), 5.0)  # far away while it comes up
     t = _operating_at(core, j1, h, 5.0)
     core.force_decision()
     steps = int(core.step_s / 0.02)
@@ -339,7 +318,7 @@ def test_a_move_vetoed_for_minimum_separation_backs_out_of_the_standoff_after_a_
     for i in range(2 * steps):
         t += 0.02
         if i % 5 == 0:
-            core.peers.on_state(peer, t)
+            core.controller.peers.on_state(peer, t)
         gap = 0.45 - 0.02 * sum(backing)  # where it would be had it backed out at the commanded speed
         core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
         core.on_message(PositionFix(0, x - (gap - 0.45) * math.cos(h), y - (gap - 0.45) * math.sin(h), 0.02), t)
@@ -347,11 +326,11 @@ def test_a_move_vetoed_for_minimum_separation_backs_out_of_the_standoff_after_a_
         if r.decision.vetoed:
             assert not backing and r.decision.reasons == ("min_separation",)
             vetoed += 1
-        elif core.escape_ticks and r.drive.speed_mps != 0.0:
+        elif core.counts()["behaviour_ticks"]["standoff-escape"] and r.drive.speed_mps != 0.0:
             assert r.drive.enable and r.drive.speed_mps < 0.0  # reverse: away from the peer ahead
-            assert abs(r.drive.speed_mps) <= 0.25 * core.follower.config.nominal_speed_mps + 1e-9
+            assert abs(r.drive.speed_mps) <= 0.25 * core.controller.follower.config.nominal_speed_mps + 1e-9
             backing.append(r.drive.speed_mps)
-    assert vetoed >= steps - 1 and backing and core.escapes >= 1
+    assert vetoed >= steps - 1 and backing and core.counts()["standoff_escapes"] >= 1
 
 
 @pytest.mark.parametrize("junction, mover, waiter", [
@@ -366,8 +345,8 @@ def test_a_truck_making_way_from_the_start_of_a_peers_lane_swings_off_it_and_the
     along its heading, north, until the road ends, 0.6 m out, beside the start of truck 0's lane. Truck 0's
     move was vetoed, backed out, came back, for good. Now truck 1 swings off truck 0's path on an arc, and
     truck 0 goes. Both runtimes in one process, each with its own filters, exchanging their broadcasts."""
-    from onboard.control import BicycleState, simulate_step
-    from onboard.mapmatch import MapMatcher
+    from onboard.control.pursuit import BicycleState, simulate_step
+    from onboard.estimation.mapmatch import MapMatcher
 
     j = NODE[junction]
     west = min((int(c) for c in G.neighbors[j] if c >= 0), key=lambda c: G.cell_xy[c][0])
@@ -378,10 +357,10 @@ def test_a_truck_making_way_from_the_start_of_a_peers_lane_swings_off_it_and_the
     matcher = MapMatcher(SITE)
     t = 5.0
     for core, s in zip(cores, sims, strict=True):
-        core.start(t)
-        core.pose.reset(t, s.x_m, s.y_m, s.heading_rad, sigma_xy_m=0.02, sigma_heading_rad=0.05)
-        core.matcher.reset(j)
-        core.cell = core.move_from = core.move_to = j
+        core.controller.start(t)
+        core.controller.pose.reset(t, s.x_m, s.y_m, s.heading_rad, sigma_xy_m=0.02, sigma_heading_rad=0.05)
+        core.controller.matcher.reset(j)
+        core.controller.cell = core.controller.move_from = core.controller.move_to = j
         core.task = TaskBelief(loaded=True)
     left, closest = None, math.inf
     for i in range(int(40 * cores[0].step_s / 0.02)):  # 40 decision steps (J1: truck 0 backs out a few times first)
@@ -394,15 +373,15 @@ def test_a_truck_making_way_from_the_start_of_a_peers_lane_swings_off_it_and_the
             results.append(core.tick(t))
         for k, r in enumerate(results):
             if r.state is not None:
-                cores[1 - k].peers.on_state(r.state, t + 0.02)
-            sims[k] = simulate_step(sims[k], r.drive, 0.02, cores[k].follower.geometry)
+                cores[1 - k].controller.peers.on_state(r.state, t + 0.02)
+            sims[k] = simulate_step(sims[k], r.drive, 0.02, cores[k].controller.follower.geometry)
         closest = min(closest, math.hypot(sims[0].x_m - sims[1].x_m, sims[0].y_m - sims[1].y_m))
         assert matcher.locate(sims[1].x_m, sims[1].y_m).distance_m < 0.8 * SITE.scale_m  # the waiter stays on the road
-        if cores[0].cell == west:
+        if cores[0].controller.cell == west:
             left = i
             break
-    assert left is not None, (sims, [(c.escapes, c.made_way_ticks, c.off_path_ticks) for c in cores])
-    assert cores[1].off_path_ticks > 0
+    assert left is not None, (sims, [c.counts() for c in cores])
+    assert cores[1].counts()["made_way_off_path_ticks"] > 0
     assert closest > 0.5  # never nearer than the separation less the estimate margins
 
 
@@ -411,36 +390,37 @@ def test_a_truck_off_the_map_drives_slowly_back_onto_the_road() -> None:
     vetoed off the map, and a waiting truck's command is to stand. Now it drives the slow arc that ends
     nearest the road, each tick, judged by the safety layer, until it is well back on the road (half a map
     unit from the line, not just over the map's edge), and then decides again where it is."""
-    from onboard.control import BicycleState, simulate_step
-    from onboard.truck_runtime import RETURN_UNTIL_UNITS
+    from onboard.control.behaviours import RETURN_UNTIL_UNITS
+    from onboard.control.pursuit import BicycleState, simulate_step
 
     d = NODE["D"]
     core = TruckRuntime(SITE, 0, _Always(WAIT), DriveProfile(SITE), expected_peers=())
     t = _operating_at(core, d, 0.0, 5.0)
     x, y = (float(v) for v in G.cell_xy[d] * SITE.scale_m)
     s = BicycleState(x + 0.3, y + 0.85, 0.0)  # 0.85 m north of D-J1, facing along it
-    core.pose.reset(t, s.x_m, s.y_m, s.heading_rad, sigma_xy_m=0.02, sigma_heading_rad=0.05)
-    slow = 0.25 * core.follower.config.nominal_speed_mps + 1e-9
-    decisions, returning, back = core.decisions, 0, False
+    core.controller.pose.reset(t, s.x_m, s.y_m, s.heading_rad, sigma_xy_m=0.02, sigma_heading_rad=0.05)
+    slow = 0.25 * core.controller.follower.config.nominal_speed_mps + 1e-9
+    decisions, returning, back = core.decider.decisions, 0, False
     for _ in range(500):  # 10 s at 50 Hz
         t += 0.02
         core.on_message(FirmwareStatus(0, True, False, s.speed_mps, 0.0, 7.4), t)
         core.on_message(PositionFix(0, s.x_m, s.y_m, 0.02), t)
-        before = core.road_return_ticks
+        before = core.counts()["behaviour_ticks"]["road-return"]
         r = core.tick(t)
-        if core.road_return_ticks == before:  # no longer driving back
+        if core.counts()["behaviour_ticks"]["road-return"] == before:  # no longer driving back
             back = True
             break
         assert r.decision.reasons in ((), ("off_map",)), r.decision.reasons
-        if core.cell < 0:
-            assert core.decisions == decisions  # none off the map
-        decisions = core.decisions
+        if core.controller.cell < 0:
+            assert core.decider.decisions == decisions  # none off the map
+        decisions = core.decider.decisions
         if not r.decision.vetoed:
             assert 0.0 < abs(r.drive.speed_mps) <= slow  # moving, slowly
             returning += 1
-        s = simulate_step(s, r.drive, 0.02, core.follower.geometry)
-    assert back and core.cell >= 0 and returning > 0, (s, core.road_return_ticks)
-    assert core.matcher.locate(s.x_m, s.y_m).distance_m <= RETURN_UNTIL_UNITS * SITE.scale_m + 0.02  # well on it
+        s = simulate_step(s, r.drive, 0.02, core.controller.follower.geometry)
+    assert back and core.controller.cell >= 0 and returning > 0, (s, core.counts()["behaviour_ticks"]["road-return"])
+    on_road = core.controller.matcher.locate(s.x_m, s.y_m).distance_m
+    assert on_road <= RETURN_UNTIL_UNITS * SITE.scale_m + 0.02  # well on it
     assert core.tick(t + 0.02).decided  # and at the next tick it decides again, from where it is now
 
 
@@ -452,8 +432,8 @@ def test_a_truck_waiting_to_be_served_off_the_service_node_drives_onto_it_and_is
     waiting there to dump — but a service starts only within 0.3 units, so it never did, and its peer, held
     for the one-truck cell, waited behind it for good. A move may end 0.4 units off the line, and a move
     re-decided on the way out leaves the truck wherever it stopped. Now it drives onto the centre, and dumps."""
-    from onboard.control import BicycleState, simulate_step
-    from onboard.truck_runtime import AT_NODE_UNITS
+    from onboard.control.pursuit import BicycleState, simulate_step
+    from onboard.decider.decider import AT_NODE_UNITS
 
     d = NODE["D"]
     core = TruckRuntime(SITE, 0, _Always(WAIT), DriveProfile(SITE), expected_peers=())
@@ -461,21 +441,22 @@ def test_a_truck_waiting_to_be_served_off_the_service_node_drives_onto_it_and_is
     core.task = TaskBelief(loaded=True)
     cx, cy = (float(v) for v in G.cell_xy[d] * SITE.scale_m)
     s = BicycleState(cx + dx, cy + dy, heading)
-    core.pose.reset(t, s.x_m, s.y_m, s.heading_rad, sigma_xy_m=0.02, sigma_heading_rad=0.05)
+    core.controller.pose.reset(t, s.x_m, s.y_m, s.heading_rad, sigma_xy_m=0.02, sigma_heading_rad=0.05)
     events = []
     for _ in range(int(4 * core.step_s / 0.02)):  # four decision steps
         t += 0.02
         core.on_message(FirmwareStatus(0, True, False, s.speed_mps, s.yaw_rate_rps, 7.4), t)
         core.on_message(PositionFix(0, s.x_m, s.y_m, 0.02), t)
+        serving = core.task.in_service  # a decision drives from the tick after it
         r = core.tick(t)
         assert not r.decision.vetoed, r.decision.reasons
-        assert core.cell == d  # it never leaves the fill's cell on the way
+        assert core.controller.cell == d  # it never leaves the fill's cell on the way
         events.append(r.event)
-        if core.task.in_service:
+        if serving:
             assert r.drive.speed_mps == 0.0  # standing while it dumps
-        s = simulate_step(s, r.drive, 0.02, core.follower.geometry)
+        s = simulate_step(s, r.drive, 0.02, core.controller.follower.geometry)
     assert "dumped" in events and core.task.delivered == 1 and not core.task.loaded, events
-    assert core.settle_ticks > 0
+    assert core.counts()["behaviour_ticks"]["settle"] > 0
     assert math.hypot(s.x_m - cx, s.y_m - cy) <= AT_NODE_UNITS * SITE.scale_m
 
 
@@ -499,14 +480,14 @@ def test_the_state_broadcast_goes_out_at_once_when_the_speed_changes() -> None:
 
     run([0.0] * 5)
     steady = run([0.0] * 50)
-    assert sum(steady) == 10 and core.state_updates == 0  # 10 Hz
+    assert sum(steady) == 10 and core.controller.state_updates == 0  # 10 Hz
     ramp = run([0.72 * k for k in range(1, 5)])  # 0 -> 2.9 m/s in four ticks
-    assert sum(ramp) >= 3 and core.state_updates >= 2
+    assert sum(ramp) >= 3 and core.controller.state_updates >= 2
     stop = run([0.72 * k for k in range(3, -1, -1)])  # and back to a stand
     assert sum(stop) >= 3
     run([0.0] * 10)  # the filter's speed settles
-    early = core.state_updates
-    assert sum(run([0.0] * 40)) == 8 and core.state_updates == early  # 10 Hz again
+    early = core.controller.state_updates
+    assert sum(run([0.0] * 40)) == 8 and core.controller.state_updates == early  # 10 Hz again
 
 
 class _WantsIn:
@@ -533,16 +514,17 @@ def test_a_move_held_on_an_unchanging_observation_is_a_standstill_and_a_draw_bre
     core = TruckRuntime(SITE, 0, _WantsIn(to(j2, ex), other), DriveProfile(SITE))
     ex_x, ex_y = G.cell_xy[ex] * SITE.scale_m
     peer = TruckState(1, float(ex_x), float(ex_y), math.pi, 0.0, ex, False, True, 0, WAIT)
-    core.peers.on_state(peer, 5.0)
+    core.controller.peers.on_state(peer, 5.0)
     t = _operating_at(core, j2, 0.0, 5.0)
     for _ in range(12):
-        core.peers.on_state(peer, t)
+        core.controller.peers.on_state(peer, t)
         core.force_decision()
         core.tick(t)
         t += core.step_s
-        core.pose.reset(t, float(G.cell_xy[j2, 0]), float(G.cell_xy[j2, 1]), 0.0, sigma_xy_m=0.02)  # it stays put
+        # it stays put
+        core.controller.pose.reset(t, float(G.cell_xy[j2, 0]), float(G.cell_xy[j2, 1]), 0.0, sigma_xy_m=0.02)
         core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
-        if core.move_to not in (j2, ex):
+        if core.controller.move_to not in (j2, ex):
             break
-    assert core.holds >= 5 and core.standstill.draws >= 1
-    assert core.move_to not in (j2, ex)  # drawn: the other exit, taken
+    assert core.counts()["holds"] >= 5 and core.decider.standstill.draws >= 1
+    assert core.controller.move_to not in (j2, ex)  # drawn: the other exit, taken

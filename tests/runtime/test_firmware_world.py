@@ -15,10 +15,10 @@ import pytest
 from firmware_sim.firmware import FirmwareConfig, TruckFirmware
 from firmware_sim.server import WorldServer
 from firmware_sim.world import World
-from onboard.control import BicycleState
-from onboard.drive_profile import DriveProfile
-from onboard.messages import ArmCommand, DriveCommand, EStop
-from onboard.site import load_site
+from onboard.contract.messages import ArmCommand, DriveCommand, EStop
+from onboard.contract.site import load_site
+from onboard.control.drive_profile import DriveProfile
+from onboard.control.pursuit import BicycleState
 
 SITE = load_site("default")
 REPO = Path(__file__).resolve().parents[2]

@@ -1,6 +1,6 @@
 """The runtime is the leaf: it never loads torch, the trainer, the firmware simulation or the tools.
 
-Three checks of increasing strength: importing :mod:`onboard.runtime` leaves them out of
+Three checks of increasing strength: importing :mod:`onboard.runtime.loop` leaves them out of
 ``sys.modules``; a runtime process in which importing any of them *fails* still verifies its bundle,
 drives its loop and refuses a bad bundle; and, when ``COOPHAUL_ONBOARD_PYTHON`` names the
 interpreter of an onboard-only install (``pip install .[onboard]`` into a fresh venv, no torch),
@@ -18,8 +18,8 @@ from pathlib import Path
 import pytest
 
 from onboard.bundle import install_bundle
-from onboard.runtime_stats import FORBIDDEN_PACKAGES
-from onboard.site import load_site
+from onboard.contract.site import load_site
+from onboard.runtime.stats import FORBIDDEN_PACKAGES
 
 from .conftest import run_python
 
@@ -33,14 +33,14 @@ class Block(importlib.abc.MetaPathFinder):
             raise ImportError(f'blocked in the onboard runtime: {{name}}')
         return None
 sys.meta_path.insert(0, Block())
-from onboard.runtime import main
+from onboard.runtime.loop import main
 sys.exit(main({argv!r}))
 """
 
 
 def test_importing_the_runtime_loads_none_of_the_other_packages() -> None:
-    code = ("import sys, json; import onboard.runtime, onboard.links.can_link, onboard.links.mavlink_link, "
-            "onboard.policy, onboard.bundle; print(json.dumps(sorted(m for m in sys.modules)))")
+    code = ("import sys, json; import onboard.runtime.loop, onboard.links.can_link, onboard.links.mavlink_link, "
+            "onboard.decider.policy, onboard.bundle; print(json.dumps(sorted(m for m in sys.modules)))")
     proc = run_python(["-c", code])
     assert proc.returncode == 0, proc.stderr
     loaded = {m.split(".")[0] for m in json.loads(proc.stdout)}
@@ -51,7 +51,7 @@ def test_importing_the_runtime_loads_none_of_the_other_packages() -> None:
 LAZY_FILTERPY = """
 import json, sys
 import numpy as np
-import onboard.runtime
+import onboard.runtime.loop
 held = sorted(m for m in ("scipy.stats", "scipy.ndimage") if m in sys.modules)
 from filterpy.kalman import KalmanFilter
 kf = KalmanFilter(dim_x=2, dim_z=1)
@@ -64,7 +64,7 @@ print(json.dumps({"held": held, "ll": kf.log_likelihood, "stats_now": "scipy.sta
 
 
 def test_filterpy_loads_without_scipy_stats_and_stays_whole() -> None:
-    """The runtime keeps scipy.stats and scipy.ndimage out (onboard.filterpy_lazy), yet filterpy's
+    """The runtime keeps scipy.stats and scipy.ndimage out (onboard.estimation.filterpy_lazy), yet filterpy's
     every function still works: the stand-ins load the real modules on first use."""
     proc = run_python(["-c", LAZY_FILTERPY])
     assert proc.returncode == 0, proc.stderr
@@ -73,7 +73,7 @@ def test_filterpy_loads_without_scipy_stats_and_stays_whole() -> None:
     assert got["stats_now"]  # log_likelihood needed it, and loaded it
     assert got["normalize"] == [0.25, 0.75]
     # the same filter with filterpy imported the ordinary way gives the same log-likelihood
-    plain = run_python(["-c", LAZY_FILTERPY.replace("import onboard.runtime", "import filterpy")])
+    plain = run_python(["-c", LAZY_FILTERPY.replace("import onboard.runtime.loop", "import filterpy")])
     assert plain.returncode == 0, plain.stderr
     assert got["ll"] == json.loads(plain.stdout)["ll"]
     assert json.loads(plain.stdout)["held"] == ["scipy.ndimage", "scipy.stats"]  # what is being avoided
@@ -107,7 +107,7 @@ def test_the_runtime_runs_where_the_other_packages_cannot_be_imported(root: Path
 
 def test_the_blocker_itself_blocks() -> None:
     """The control: the same finder does stop an import of torch (so the test above can fail)."""
-    code = BLOCKED_MAIN.split("from onboard.runtime")[0].format(blocked=FORBIDDEN_PACKAGES) + "import torch\n"
+    code = BLOCKED_MAIN.split("from onboard.runtime.loop")[0].format(blocked=FORBIDDEN_PACKAGES) + "import torch\n"
     proc = run_python(["-c", code])
     assert proc.returncode != 0 and "blocked in the onboard runtime: torch" in proc.stderr
 
@@ -129,7 +129,6 @@ def test_the_runtime_runs_in_an_onboard_only_install(root: Path, tmp_path: Path,
     assert proc.returncode == 0, proc.stderr
     ran = json.loads(summary.read_text())
     assert ran["ticks"] > 20
-    assert ran["decision_path"] == ("interpreted" if os.environ.get("COOPHAUL_COMPILE") == "0" else "compiled")
     where = subprocess.run([python, "-c", "import onboard; print(onboard.__file__)"],
                            capture_output=True, text=True, env=env, cwd="/").stdout.strip()
     assert Path(where).parent.parent.name == "site-packages"  # the installed copy, not this checkout's
@@ -155,15 +154,11 @@ def test_python_m_onboard_runtime_help_explains_itself() -> None:
     assert sys.executable  # the same interpreter the fixtures use
 
 
-needs_onboard_install = pytest.mark.skipif(
-    not os.environ.get("COOPHAUL_ONBOARD_PYTHON") or os.environ.get("COOPHAUL_COMPILE") == "0",
-    reason="set COOPHAUL_ONBOARD_PYTHON to the python of a compiled onboard-only install (make test does)")
-
-
-@needs_onboard_install
-def test_the_compiled_runtimes_deliver_the_task_in_the_loop(greedy_bundle: tuple[Path, Path, Path]) -> None:
-    """The truck's install, its decision path compiled by mypyc (setup.py), drives the whole test task: the
-    world and its firmware from this checkout, the two runtimes from that install (sim --runtime-python)."""
+@pytest.mark.skipif(not os.environ.get("COOPHAUL_ONBOARD_PYTHON"),
+                    reason="set COOPHAUL_ONBOARD_PYTHON to the python of an onboard-only install (make test does)")
+def test_the_installed_runtimes_deliver_the_task_in_the_loop(greedy_bundle: tuple[Path, Path, Path]) -> None:
+    """The truck's install drives the whole test task: the world and its firmware from this checkout, the two
+    runtimes from that install (sim --runtime-python)."""
     from firmware_sim.sil import SilConfig, run_sil
 
     bundle, _, pub = greedy_bundle
@@ -171,56 +166,4 @@ def test_the_compiled_runtimes_deliver_the_task_in_the_loop(greedy_bundle: tuple
                           timeout_s=150.0))
     assert r["finished"] and r["loads_delivered"] == r["target_loads"], r
     assert r["collisions"] == 0
-    assert [x["decision_path"] for x in r["runtimes"]] == ["compiled", "compiled"]
     assert all(x["forbidden_modules"] == [] for x in r["runtimes"])
-
-
-@needs_onboard_install
-def test_the_compiled_decision_executes_a_fraction_of_the_bytecodes(greedy_bundle: tuple[Path, Path, Path],
-                                                                     tmp_path: Path) -> None:
-    """Load-independent, like the budget in test_decision_bench.py: in the truck's install the interpreter runs
-    what is left interpreted (the policy and onnxruntime's wrapper), under a fifteenth of the interpreted
-    decision's bytecodes, and the decisions are the same ones."""
-    bundle, _, _ = greedy_bundle
-    args = ["-m", "tools.bench.decision_latency", "--model", str(bundle / "truck_0.onnx"), "--decisions", "50",
-            "--bytecodes", "100"]
-    from firmware_sim.sil import installed_env
-
-    compiled = subprocess.run([os.environ["COOPHAUL_ONBOARD_PYTHON"], *args], capture_output=True, text=True,
-                              env=installed_env(), cwd=tmp_path, timeout=120)
-    interpreted = run_python(args, timeout=120)
-    assert compiled.returncode == 0 and interpreted.returncode == 0, compiled.stderr + interpreted.stderr
-    c, i = json.loads(compiled.stdout), json.loads(interpreted.stdout)
-    assert (c["decision_path"], i["decision_path"]) == ("compiled", "interpreted")
-    # under a fifteenth: the records a tick builds have compiled __init__s (a generated one would add ~200)
-    assert c["bytecodes"]["per_decision"] < i["bytecodes"]["per_decision"] / 15, (c["bytecodes"], i["bytecodes"])
-    assert c["ticks_without_a_decision"] == i["ticks_without_a_decision"]
-
-
-@needs_onboard_install
-def test_the_compiled_messages_are_read_only(tmp_path: Path) -> None:
-    """In the truck's install a message's fields (``Final``) refuse assignment at run time."""
-    from firmware_sim.sil import installed_env
-
-    code = ("from onboard.messages import DriveCommand\n"
-            "c = DriveCommand(0, 1.0, 0.0, True)\n"
-            "try:\n    c.speed_mps = 2.0\nexcept AttributeError as e:\n    print('refused', e)\n"
-            "print(c)")
-    done = subprocess.run([os.environ["COOPHAUL_ONBOARD_PYTHON"], "-c", code], capture_output=True, text=True,
-                          env=installed_env(), cwd=tmp_path, timeout=60)
-    assert done.returncode == 0, done.stderr
-    assert done.stdout.startswith("refused"), done.stdout
-    assert "speed_mps=1.0" in done.stdout
-
-
-def test_a_runtime_python_without_the_runtime_is_refused_in_one_line(tmp_path: Path) -> None:
-    """sim --runtime-python and bench --onboard-python take only an interpreter that has the runtime installed."""
-    from firmware_sim.sil import SilError, installed_python
-
-    with pytest.raises(SilError, match=r"^--runtime-python: cannot run '/nonexistent/python'"):
-        installed_python("/nonexistent/python")
-    bare = Path(sys.base_prefix) / "bin" / "python3"  # this venv's base interpreter: no coophaul there
-    with pytest.raises(SilError, match=r"has no onboard runtime installed \(tools/setup.sh --onboard"):
-        installed_python(str(bare), "--onboard-python")
-    assert installed_python(sys.executable) == sys.executable  # this venv's (editable) install has it
-

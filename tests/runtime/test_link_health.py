@@ -12,11 +12,11 @@ from pathlib import Path
 import pytest
 
 from onboard.bundle import install_bundle
-from onboard.link_health import LinkHealth
+from onboard.contract.messages import TruckState
+from onboard.contract.site import load_site
 from onboard.links.base import Role
 from onboard.links.can_link import CanLink
-from onboard.messages import TruckState
-from onboard.site import load_site
+from onboard.runtime.link_health import LinkHealth
 
 from .conftest import REPO
 
@@ -88,6 +88,6 @@ def test_a_runtime_hearing_its_peer_signed_with_another_fleet_key_says_so(root: 
     finally:
         if proc.poll() is None:
             proc.kill()
-    assert proc.returncode == 0, lines
+    assert proc.returncode == 1, lines  # none of its peer's frames ever verified (onboard.links.signature_watch)
     (line,) = [ln for ln in lines if "bad_signature" in ln]
     assert line.startswith("onboard truck 0: link peers: ") and "a fleet key other than this truck's" in line

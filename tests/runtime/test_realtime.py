@@ -1,5 +1,5 @@
-"""--rt-priority: the loop's thread at SCHED_FIFO in a real runtime process, the readers left as they were;
-refused in one line where the process may not, and for a priority out of range."""
+"""--rt-priority: the loop's thread at SCHED_FIFO in a real runtime process by default, the readers left as they
+were; where the process may not, a one-line notice and the normal scheduler; a priority out of range refused."""
 
 from __future__ import annotations
 
@@ -15,7 +15,7 @@ from pathlib import Path
 import pytest
 
 from onboard.errors import CoophaulError
-from onboard.realtime import check_priority, loop_policy, use_fifo
+from onboard.runtime.realtime import check_priority, loop_policy, use_fifo
 
 from .conftest import REPO, run_python
 from .test_bundle_refusal import _root_with
@@ -64,15 +64,14 @@ def test_a_thread_set_to_fifo_says_so_and_the_others_are_left_alone() -> None:
     assert loop_policy() == "other"  # this thread: another one's policy is its own
 
 
-def test_the_runtime_runs_its_loop_at_fifo(tmp_path: Path, greedy_bundle: tuple[Path, Path, Path]) -> None:
+def test_the_runtime_runs_its_loop_at_fifo_by_default(tmp_path: Path, greedy_bundle: tuple[Path, Path, Path]) -> None:
     if not _may_use_fifo():
         pytest.skip("this process may not use SCHED_FIFO (not root, no CAP_SYS_NICE, no rtprio limit)")
     bundle, _, pub = greedy_bundle
     root = _root_with(bundle, tmp_path / "root", 0, pub)
     summary = tmp_path / "summary.json"
     proc = run_python(["-m", "onboard.runtime", "--root", str(root), "--truck", "0", "--pub", str(pub), "--link", "can",
-                       "--can-interface", "virtual", "--max-seconds", "1", "--summary", str(summary),
-                       "--rt-priority", "10"])
+                       "--can-interface", "virtual", "--max-seconds", "1", "--summary", str(summary)])
     assert proc.returncode == 0, proc.stderr
     s = json.loads(summary.read_text())
     assert s["loop_policy"] == "fifo 10" and s["ticks"] > 10
@@ -88,15 +87,18 @@ def _without_rt_rights() -> None:
 
 
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root, to take CAP_SYS_NICE away from the runtime")
-def test_a_runtime_that_may_not_is_refused_in_one_line(tmp_path: Path,
-                                                       greedy_bundle: tuple[Path, Path, Path]) -> None:
+def test_a_runtime_that_may_not_says_so_in_one_line_and_runs_at_the_normal_scheduler(
+        tmp_path: Path, greedy_bundle: tuple[Path, Path, Path]) -> None:
     bundle, _, pub = greedy_bundle
     root = _root_with(bundle, tmp_path / "root", 0, pub)
+    summary = tmp_path / "summary.json"
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.run([sys.executable, "-m", "onboard.runtime", "--root", str(root), "--truck", "0", "--pub",
                            str(pub), "--link", "can", "--can-interface", "virtual", "--max-seconds", "1",
-                           "--rt-priority", "10"], capture_output=True, text=True, timeout=60, cwd=REPO, env=env,
+                           "--summary", str(summary)], capture_output=True, text=True, timeout=60, cwd=REPO, env=env,
                           preexec_fn=_without_rt_rights)
-    lines = [ln for ln in proc.stderr.splitlines() if ln.strip()]
-    assert proc.returncode == 2, proc.stderr
-    assert len(lines) == 1 and "--rt-priority 10: not permitted" in lines[-1] and "CAP_SYS_NICE" in lines[-1], lines
+    assert proc.returncode == 0, proc.stderr
+    notices = [ln for ln in proc.stderr.splitlines() if "--rt-priority" in ln]
+    assert len(notices) == 1 and "not permitted" in notices[0] and "normal scheduler" in notices[0], proc.stderr
+    s = json.loads(summary.read_text())
+    assert s["loop_policy"] == "other" and s["ticks"] > 10

@@ -13,6 +13,7 @@ import contextlib
 import json
 import math
 import os
+import re
 import signal
 import socket
 import subprocess
@@ -33,11 +34,11 @@ from mcap_ros2.decoder import DecoderFactory
 from rclpy.signals import SignalHandlerOptions
 
 from firmware_sim.sil import Sil, SilConfig
-from onboard.actions import action_names
+from onboard.contract.actions import action_names
+from onboard.contract.messages import TruckState, stale_after_s
+from onboard.contract.site import load_site
 from onboard.links.base import Role
 from onboard.links.can_link import CanLink
-from onboard.messages import TruckState, stale_after_s
-from onboard.site import load_site
 from tools.monitor import ros_convert as rc
 from tools.monitor.mcap_record import McapRecorder, msg_definition
 from tools.monitor.node import FleetMonitor
@@ -98,6 +99,11 @@ def test_the_monitor_shows_the_fleet_to_another_ros_node_and_records_it(greedy_b
         assert odom["n"] >= 50 and odom["frame"] == "map" and odom["child"] == f"truck_{t}/base_link"
         # where the other process last saw the truck is where the world left it (both stand at the end)
         assert math.hypot(odom["x"] - final[t]["x_m"], odom["y"] - final[t]["y_m"]) < 0.3, (odom, final[t])
+        # the transform tree: map -> truck_<t>/base_link for every state, where the odometry puts the truck
+        tf = heard["tf"][f"truck_{t}/base_link"]
+        assert tf["parent"] == "map" and tf["n"] >= 50 and tf["z"] == 0.0
+        assert (tf["x"], tf["y"], tf["yaw"]) == pytest.approx((odom["x"], odom["y"], odom["yaw"]), abs=1e-6)
+        assert mon["published"]["/tf"] == sum(mon["published"][f"/truck_{k}/odom"] for k in range(site.n_trucks))
         acts = heard["actions"][str(t)]
         assert set(acts) <= names and len(set(acts)) >= 2
         assert heard["levels"][f"coophaul/truck_{t}"][0] == 0  # OK while the fleet ran
@@ -114,6 +120,12 @@ def test_the_monitor_shows_the_fleet_to_another_ros_node_and_records_it(greedy_b
     assert mon["recorded"]["messages"] == sum(mon["published"].values())
     last = recorded["/truck_0/pose"][-1]
     assert math.hypot(last.pose.position.x - final[0]["x_m"], last.pose.position.y - final[0]["y_m"]) < 0.3
+    frames = {(tr.header.frame_id, tr.child_frame_id) for m in recorded["/tf"] for tr in m.transforms}
+    assert frames == {("map", f"truck_{t}/base_link") for t in range(site.n_trucks)}
+    last_tf = next(tr for m in reversed(recorded["/tf"]) for tr in m.transforms
+                   if tr.child_frame_id == "truck_0/base_link")
+    assert (last_tf.transform.translation.x, last_tf.transform.translation.y) == (last.pose.position.x,
+                                                                                  last.pose.position.y)
 
 
 def _world(sil: Sil) -> list[dict[str, Any]]:
@@ -185,6 +197,10 @@ def test_a_truck_that_falls_silent_turns_stale_and_one_never_heard_is_stale_from
         ground.close()
     rec = _recorded(tmp_path / "m.mcap")
     assert len(rec["/truck_0/odom"]) == 10 and "/truck_1/odom" not in rec
+    tfs = [tr for m in rec["/tf"] for tr in m.transforms]
+    assert [(tr.header.frame_id, tr.child_frame_id) for tr in tfs] == [("map", "truck_0/base_link")] * 10
+    assert tfs[-1].transform.translation.x == pytest.approx(1.45, abs=0.01)
+    assert 2.0 * math.atan2(tfs[-1].transform.rotation.z, tfs[-1].transform.rotation.w) == pytest.approx(0.3, abs=1e-3)
     assert [m.data for m in rec["/truck_0/action"]] == ["exit_0", "exit_1"]  # only when it changes
     assert rec["/truck_0/odom"][-1].pose.pose.position.x == pytest.approx(1.45, abs=0.01)  # CAN's resolution
 
@@ -271,6 +287,41 @@ def test_a_recording_is_never_replaced_unasked_and_its_directory_is_made(tmp_pat
     assert record.read_bytes().startswith(b"\x89MCAP") and record.read_bytes() != recorded  # a new recording
 
 
+@pytest.mark.parametrize("same_key", [False, True])
+def test_a_monitor_whose_key_fails_every_frame_of_a_truck_says_so_and_its_bounded_run_fails(
+        same_key: bool, tmp_path: Path, ros_domain: int) -> None:
+    from onboard.links.mavlink_keys import generate_key, save_key
+    from onboard.links.mavlink_link import MavlinkLink, MavlinkPorts, free_port_offset
+
+    fleet = generate_key()
+    key = save_key(tmp_path / "monitor.key", fleet if same_key else generate_key())
+    offset = free_port_offset(2)
+    monitor = subprocess.Popen([sys.executable, "-m", "tools", "monitor", "--link", "mavlink", "--key", str(key),
+                                "--port-offset", str(offset), "--max-seconds", "6", "--json"],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO,
+                               env={**os.environ, "PYTHONPATH": str(REPO)})
+    try:
+        with MavlinkLink.peer(0, [0, 1], fleet, ports=MavlinkPorts().shifted(offset)) as truck:
+            while monitor.poll() is None:  # truck 0's states at 10 Hz, to the ground-station port, as it runs
+                truck.send(_state(0, 1.0, False, 1))
+                time.sleep(0.1)
+        out, err = monitor.communicate(timeout=30)
+    finally:
+        if monitor.poll() is None:
+            monitor.kill()
+    said = [ln for ln in err.splitlines() if "signature check" in ln]
+    if same_key:
+        assert monitor.returncode == 0 and said == [], err
+        assert json.loads(out)["trucks_heard"] == [0]
+        return
+    # said while it ran, then again as the one-line error it ends with
+    live, verdict = said
+    assert re.fullmatch(r"monitor: all \d+ frames from truck 0 failed the signature check: wrong --key\?", live), err
+    assert re.fullmatch(r"coophaul monitor: error: all \d+ frames from truck 0 failed the signature check: "
+                        r"wrong --key\?", verdict), err
+    assert monitor.returncode == 2 and json.loads(out)["trucks_heard"] == [], err
+
+
 def _bound(pid: int) -> list[tuple[str, str]]:
     """(protocol, local address) of every IPv4/IPv6 socket process ``pid`` holds."""
     inodes = set()
@@ -303,8 +354,11 @@ def test_the_monitor_runs_for_its_max_seconds_on_a_bus_with_nobody_and_binds_onl
     monitor = subprocess.Popen([sys.executable, "-m", "tools", "monitor", "--can-interface", "virtual",
                                 "--max-seconds", "4", "--json", "--record", str(tmp_path / "empty.mcap")],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, cwd=REPO, env=env)
-    time.sleep(3.0)  # rclpy up, its participant's sockets open
-    bound = _bound(monitor.pid)
+    deadline = time.monotonic() + 30.0  # rclpy up, its participant's sockets open (however long its start takes)
+    while not _bound(monitor.pid) and monitor.poll() is None and time.monotonic() < deadline:
+        time.sleep(0.1)
+    time.sleep(0.5)  # and any the participant opens after its first
+    bound = _bound(monitor.pid) if monitor.poll() is None else []
     out, err = monitor.communicate(timeout=30)
     assert monitor.returncode == 0, err
     # DDS's sockets all on 127.0.0.1: rmw_fastrtps's own LOCALHOST mode also binds 0.0.0.0 and the host's address

@@ -19,6 +19,8 @@ import pytest
 
 from firmware_sim.sil import Sil, SilConfig, run_sil
 
+from .test_realtime import _may_use_fifo
+
 SPEEDUP = 6.0  # 0.33 s per decision step: a test task in about half a minute
 LINKS = ["can", "mavlink"]
 
@@ -52,14 +54,12 @@ def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[
         parts = rt["rss_parts_mb"]  # its own memory, and shared libraries' pages
         assert parts["anon"] > 10 and parts["file"] > 10 and abs(parts["anon"] + parts["file"] - rt["rss_mb"]) < 5
         assert rt["send_errors"] == 0
-        # a decision rehearsed before most ticks while it could decide (two at most each: onboard.pacing)
-        assert rt["decisions"] < rt["rehearsals"] <= 2 * result["wall_s"] * 50, rt
-        # most decisions foreseen a tick ahead, so woken --decision-spin-ms early (lockstep: all of them)
-        foresight = rt["foresight"]
-        assert foresight["decisions_foreseen"] >= 0.75 * rt["decisions"], rt
-        assert foresight["foreseen_ticks"] <= 4 * rt["decisions"], rt
+        # every tick timed from reading the links to the command sent, the decisions after it
+        assert rt["tick_us"]["n"] > rt["decision_us"]["n"] > 0, rt
+        assert {k: v["n"] for k, v in rt["tick_parts_us"].items()} == dict.fromkeys(("read", "control", "send"),
+                                                                                  rt["tick_us"]["n"]), rt
         # where each decision's time went, every decision split; the slow ones sorted by the part that took most
-        assert rt["loop_policy"] == "other"  # the normal scheduler unless --rt-priority (test_realtime.py)
+        assert rt["loop_policy"].startswith("fifo") == _may_use_fifo(), rt  # real-time by default where it may
         split = rt["decision_split_us"]
         assert split["switches_counted"] is True
         assert split["on_cpu"]["n"] == split["off_cpu"]["n"] == rt["decision_us"]["n"]
@@ -114,7 +114,7 @@ def test_estop_stops_every_truck_and_a_dead_peer_stops_the_other(greedy_bundle: 
 def test_trucks_whose_computers_stall_still_finish(greedy_bundle: tuple[Path, Path, Path], link: str,
                                                    tmp_path: Path) -> None:
     """Every 0.5-1.5 s one runtime, at random, is stopped for 100 ms (its firmware drives on the last command);
-    what it reads afterwards is a backlog, which it must feed at the times it was sent (onboard.arrival).
+    what it reads afterwards is a backlog, which it must feed at the times it was sent (onboard.contract.arrival).
 
     At this level the task also finished with read-time stamps (4 of 4 runs), so what this test shows is that
     the loop survives stalls and that the backlog path is taken; what the send times are worth shows at

@@ -40,13 +40,13 @@ def test_losses_fall_on_a_tiny_task(tmp_path: Path) -> None:
     for _ in range(200):
         tr._collect()
     tr.cfg = tr.cfg.model_copy(update={"learning_starts": 0})
-    batch = tr.replay.sample(256, cfg.gamma, cfg.n_step, np.random.default_rng(0))
+    batch = tr.replay.sample(256, cfg.gamma, cfg.n_step, [np.random.default_rng(0)])
     first = tr.learner.update(batch)
     for _ in range(300):
         last = tr.learner.update(batch)  # the same batch: a fitting problem, the losses must fall
-    assert last["critic_loss"] < 0.5 * first["critic_loss"]
-    assert last["partner_loss"] < first["partner_loss"]
-    assert last["actor_loss"] < first["actor_loss"]
+    assert last["critic_loss"][0] < 0.5 * first["critic_loss"][0]
+    assert last["partner_loss"][0] < first["partner_loss"][0]
+    assert last["actor_loss"][0] < first["actor_loss"][0]
 
 
 def _metrics(path: Path) -> str:
@@ -100,6 +100,29 @@ def test_resume_after_kill_matches_uninterrupted(tmp_path: Path) -> None:
     assert _strip_rate(_metrics(tmp_path / "cut")) == _strip_rate(_metrics(tmp_path / "full"))
 
 
+def test_ctrl_c_writes_a_checkpoint_that_resume_continues(tmp_path: Path) -> None:
+    steps = 4_000
+    cmd = [*_train_cmd(tmp_path / "cut", steps), f"--set=checkpoint_every={steps}"]  # no checkpoint but Ctrl-C's
+    full = subprocess.run([*_train_cmd(tmp_path / "full", steps), f"--set=checkpoint_every={steps}"],
+                          capture_output=True, text=True, timeout=600)
+    assert full.returncode == 0, full.stderr
+    victim = subprocess.Popen(cmd, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 300
+    while not (tmp_path / "cut" / "run.json").exists() and time.time() < deadline:
+        time.sleep(0.05)
+    time.sleep(1.0)  # inside the training loop
+    victim.send_signal(signal.SIGINT)
+    _, err = victim.communicate(timeout=120)
+    assert victim.returncode == 130, err
+    assert not (tmp_path / "cut" / "results.json").exists(), "the run finished before Ctrl-C"
+    assert (tmp_path / "cut" / "checkpoint.pt").is_file()
+    assert "--resume continues" in err and "interrupted" in err
+    resumed = subprocess.run([*cmd, "--resume"], capture_output=True, text=True, timeout=600)
+    assert resumed.returncode == 0, resumed.stderr
+    assert json.loads(resumed.stdout) == json.loads(full.stdout)
+    assert _strip_rate(_metrics(tmp_path / "cut")) == _strip_rate(_metrics(tmp_path / "full"))
+
+
 def test_corrupt_or_mismatched_checkpoint_is_refused(tmp_path: Path) -> None:
     cfg = load_config("maximum-fee0", env_steps=800, **FAST)
     SwarmTrainer(cfg, [0], tmp_path / "run", quiet=True).run()
@@ -115,6 +138,7 @@ def test_corrupt_or_mismatched_checkpoint_is_refused(tmp_path: Path) -> None:
     proc = subprocess.run([*_train_cmd(tmp_path / "run", 800), "--resume"], capture_output=True, text=True,
                           timeout=120)
     assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1
+    assert "corrupt checkpoint" in proc.stderr and "--force" in proc.stderr  # it says what to do
 
 
 def test_train_refuses_an_out_holding_a_run_unless_resume_or_force(tmp_path: Path) -> None:
@@ -264,3 +288,34 @@ def test_reproduce_only_one_setup_says_what_was_not_compared_and_refuses_other_s
         assert lines[0].startswith(f"coophaul reproduce: error: --out: {tmp_path / 'rp' / 'iddpg'} was trained with "
                                    f"{what}") and lines[0].endswith("or choose a new --out"), lines[0]
         assert {p: p.read_bytes() for p in (tmp_path / "rp").rglob("*") if p.is_file()} == files
+
+
+def test_the_progress_line_fits_80_columns() -> None:
+    import io
+
+    from rich.console import Console
+
+    from trainer.progress import TrainDisplay
+    from trainer.train import Progress, TestResult
+
+    buf = io.StringIO()
+    console = Console(file=buf, width=80, force_terminal=True, color_system=None, legacy_windows=False)
+    display = TrainDisplay(125_000, 64, console=console)
+    widest = Progress(env_steps=10**6, episodes=np.full(64, 123_456), learning_scores=[[9999]] * 64)
+    test = TestResult(np.full(64, 199), np.full(64, 1.0), np.full(64, 199.0))
+    display.update(124_999, widest, test, 1_234_567.0)
+    console.print(display._bar.get_renderable())
+    lines = buf.getvalue().splitlines()
+    status = TrainDisplay.status(widest, test, 1_234_567.0)
+    assert len(status) <= 41
+    assert len(lines) == 1 and status in lines[0] and len(lines[0]) <= 80, lines
+
+
+def test_the_budget_scales_with_the_trucks(tmp_path: Path) -> None:
+    cfg = load_config("maximum-fee0")
+    assert [cfg.budget_factor(n) for n in (1, 2, 3, 4, 8)] == [1.0, 1.0, 2.25, 4.0, 16.0]
+    assert cfg.model_copy(update={"budget_scale": "none"}).budget_factor(8) == 1.0
+    pit = str(Path(__file__).parent / "sites" / "queue-pit-3.yaml")
+    tr = SwarmTrainer(load_config("maximum-fee0", site=pit, env_steps=800, buffer_size=400), [0], tmp_path / "r",
+                      quiet=True)
+    assert (tr.env_steps, tr.iterations, tr.replay.t_cap) == (1800, 225, 112)  # 2.25x, E = 8 envs

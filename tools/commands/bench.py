@@ -7,9 +7,9 @@ import json
 import math
 from pathlib import Path
 
-from onboard.drive_profile import check_speedup
+from onboard.control.drive_profile import check_speedup
 from onboard.errors import CoophaulError
-from onboard.realtime import check_priority
+from onboard.runtime.realtime import check_priority
 from tools.cli import stop_on_signals
 
 REPO = Path(__file__).resolve().parents[2]
@@ -28,11 +28,12 @@ def register(sub: argparse._SubParsersAction) -> None:
         description="Benchmarks, each measured against its baseline in the same run. env: agent-steps/s of the "
         "vectorized environment at B = 1, 64, 1024, 4096 against the PettingZoo wrapper stepping one environment "
         "at a time. train: seconds per training iteration for 1 and 64 batched swarms, and one swarm trained to "
-        "the default budget. onboard: the truck runtime's decision latency (fix update + observation + ONNX actor + "
-        "safety check, p50/p99 over --decisions decisions back to back and --paced decisions paced like the runtime's "
-        "loop, and the bytecodes a decision executes: a load-independent figure), its 50 Hz loop jitter and resident "
-        "memory measured in real runtime processes of a SIL left running --jitter-seconds (with --onboard-python, "
-        "in a truck's install against this checkout), and with --fuzz the "
+        "the default budget. onboard: the truck runtime's tick (the inputs fed in, then the command: filters, "
+        "behaviours, pure pursuit, safety check; the decision excluded) and its decision (observation + ONNX actor + "
+        "capacity hold), p50/p99 over --decisions back to back and --paced one control period apart, and the "
+        "bytecodes each executes (a load-independent figure); its 50 Hz loop jitter and resident memory measured in "
+        "real runtime processes of a SIL left running --jitter-seconds (with --onboard-python, in a truck's "
+        "install); and with --fuzz the "
         "link decoders and the bundle loader under fuzzing. sim: one SIL test task per link (wall time, decision "
         "steps, vetoes).",
     )
@@ -41,25 +42,25 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--seconds", type=float, default=2.0, help="seconds per measured point")
     p.add_argument("--config", default="maximum-fee0", help="training config for the train benchmark")
     p.add_argument("--quick", action="store_true", help="train: skip the full one-swarm training run")
-    p.add_argument("--decisions", type=int, default=10_000, help="onboard: decisions to time (default 10000)")
+    p.add_argument("--decisions", type=int, default=10_000,
+                   help="onboard: ticks and decisions to time back to back (default 10000)")
     p.add_argument("--paced", type=int, default=300, metavar="N",
-                   help="onboard: decisions to time paced like the runtime's loop, one per 5 control periods "
-                   "(default 300; 0: none)")
+                   help="onboard: ticks and decisions to time one control period apart, as the runtime's loop "
+                   "takes them (default 300; 0: none)")
     p.add_argument("--jitter-seconds", type=float, default=30.0, help="onboard: seconds of loop to measure")
     p.add_argument("--link", choices=("can", "mavlink"), help="onboard: the SIL's link (default mavlink); "
                    "sim: only this link (default both)")
     p.add_argument("--fuzz", action="store_true", help="onboard: also fuzz the link decoders and the bundle loader")
     p.add_argument("--onboard-python", metavar="PY",
-                   help="onboard: time the decision in a truck's install, PY its python (tools/setup.sh --onboard: "
-                   "the decision path compiled), alternating --rounds rounds with this checkout's interpreted code "
-                   "as the same-run baseline; decision_us is the truck's, and the jitter SIL runs the runtimes "
-                   f"there. Default: this checkout's {ONBOARD_VENV}/bin/python where it exists (make test and make "
+                   help="onboard: time the tick and the decision in a truck's install, PY its python "
+                   "(tools/setup.sh --onboard), and run the jitter SIL's runtimes there. Default: this checkout's "
+                   f"{ONBOARD_VENV}/bin/python where it exists (make test and make "
                    "bench-onboard build it; make bench-onboard rebuilds it first when the code has changed), else "
                    "none; 'none': this checkout's code only")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
+    p.add_argument("--rt-priority", type=int, metavar="N",
                    help="onboard: the jitter SIL's runtimes with their loops at SCHED_FIFO priority N (coophaul "
-                   "onboard --rt-priority; needs root or CAP_SYS_NICE; default 0: the normal scheduler)")
-    p.add_argument("--rounds", type=int, default=4, help="onboard, with --onboard-python: rounds (default 4)")
+                   "onboard --rt-priority; default: the runtime's own, real-time where the process may; 0: the "
+                   "normal scheduler)")
     p.add_argument("--bundle", type=Path, help="sim: the bundle to drive with (default: a random-weight actor)")
     p.add_argument("--pub", type=Path, help="sim: the bundle's signing.pub")
     p.add_argument("--speedup", type=float, default=6.0, help="sim: drive profile speed-up (default 6)")
@@ -71,7 +72,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 # the suites each option is for (not --site and --json: every suite's); one given to another suite is refused
 OPTION_SUITES = {"seconds": ("env",), "config": ("train",), "quick": ("train",), "decisions": ("onboard",),
                  "paced": ("onboard",), "jitter_seconds": ("onboard",), "fuzz": ("onboard",),
-                 "onboard_python": ("onboard",), "rounds": ("onboard",), "rt_priority": ("onboard",),
+                 "onboard_python": ("onboard",), "rt_priority": ("onboard",),
                  "link": ("onboard", "sim"), "bundle": ("sim",), "pub": ("sim",), "speedup": ("sim",)}
 
 
@@ -97,15 +98,11 @@ def cmd_bench(args: argparse.Namespace) -> int:
         raise CoophaulError(f"--decisions: must be >= 1, got {args.decisions}")
     if args.paced < 0:
         raise CoophaulError(f"--paced: must be >= 0, got {args.paced}")
-    if args.rounds < 1:
-        raise CoophaulError(f"--rounds: must be >= 1, got {args.rounds}")
     check_speedup(args.speedup)
-    check_priority(args.rt_priority)
+    if args.rt_priority is not None:
+        check_priority(args.rt_priority)
     if args.suite == "onboard":
         args.onboard_python = onboard_python(args.onboard_python)
-        if args.rounds != 4 and args.onboard_python is None:
-            raise CoophaulError(f"--rounds: only with a truck's install to compare (--onboard-python, or this "
-                                f"checkout's {ONBOARD_VENV}); it would be ignored")
     stop_on_signals()  # a SIGTERM unwinds through the SILs' and the temporary directories' clean-up
     from rich.console import Console
 
@@ -118,7 +115,7 @@ def cmd_bench(args: argparse.Namespace) -> int:
                 result = onboard_bench.run(site=args.site, decisions=args.decisions,
                                            jitter_seconds=args.jitter_seconds, link=args.link or "mavlink",
                                            with_fuzz=args.fuzz, progress=status.update, paced=args.paced,
-                                           onboard_python=args.onboard_python, rounds=args.rounds,
+                                           onboard_python=args.onboard_python,
                                            rt_priority=args.rt_priority)
             else:
                 result = onboard_bench.run_sim(args.bundle, args.pub, (args.link,) if args.link else ("can", "mavlink"),

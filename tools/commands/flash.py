@@ -1,4 +1,4 @@
-"""``coophaul flash BUNDLE --target DIR|ssh://host/path --truck ID --pub KEY --site SITE``: install on a truck.
+"""``coophaul flash BUNDLE --target DIR|ssh://host/path --truck ID --pub KEY [--site SITE]``: install on a truck.
 
 The bundle is verified here first (nothing is sent that the truck would refuse), then installed by
 :func:`onboard.bundle.install_bundle` — in a local directory directly, or on a remote truck over
@@ -29,10 +29,11 @@ from pathlib import Path
 from urllib.parse import urlsplit
 
 from onboard.bundle import FLEET_KEY_NAME, PUB_NAME, check_fleet_key, install_bundle, load_public_key, verify_bundle
+from onboard.bundle.install import INCOMING_NAME
+from onboard.contract.observation import actor_io
+from onboard.contract.site import load_site
 from onboard.errors import CoophaulError
 from onboard.links.mavlink_keys import save_key
-from onboard.observation import actor_io
-from onboard.site import load_site
 from tools.cli import check_dir_path
 
 SSH_TIMEOUT_S = 300  # one ssh/scp step; a bundle is a few hundred KB
@@ -95,8 +96,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--target", required=True, metavar="DIR|ssh://host/path", help="the truck's bundle root")
     p.add_argument("--truck", type=int, required=True, metavar="ID", help="the id of the truck being flashed")
     p.add_argument("--pub", type=Path, required=True, metavar="KEY", help="signing.pub to verify the bundle with")
-    p.add_argument("--site", required=True, metavar="SITE",
-                   help="the site the truck works on (shipped name or YAML path); the bundle must be for it")
+    p.add_argument("--site", default="default", metavar="SITE",
+                   help="the site the truck works on (shipped name or YAML path; default: default); the bundle "
+                   "must be for it")
     p.add_argument("--replace-pub", action="store_true",
                    help=f"replace a ROOT/{PUB_NAME} that holds another key (the truck's trust anchor; its "
                    "previous bundle, signed with the old key, stops verifying)")
@@ -269,7 +271,7 @@ def flash_ssh(args: argparse.Namespace, target: SshTarget, site_sha256: str, say
     port = [str(target.port)] if target.port else []
     root = target.path.rstrip("/") or "/"
     token = secrets.token_hex(8)
-    incoming = f"{root}/incoming/{token}"
+    incoming = f"{root}/{INCOMING_NAME}/{token}"  # swept by a later install should this flash be killed
     q = shlex.quote
     with tempfile.TemporaryDirectory(prefix="coophaul-flash-") as tmp:
         parcel = Path(tmp) / token  # what lands at ROOT/incoming/<token>: bundle/ and, by default, signing.pub

@@ -1,4 +1,4 @@
-"""``coophaul onboard --root DIR --truck ID``: the truck runtime itself (see :mod:`onboard.runtime`)."""
+"""``coophaul onboard --root DIR --truck ID``: the truck runtime itself (see :mod:`onboard.runtime.loop`)."""
 
 from __future__ import annotations
 
@@ -6,7 +6,7 @@ import argparse
 
 
 def register(sub: argparse._SubParsersAction) -> None:
-    from onboard.runtime_config import add_arguments
+    from onboard.runtime.config import add_arguments
 
     p = sub.add_parser(
         "onboard",
@@ -23,7 +23,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 
 def cmd_onboard(args: argparse.Namespace) -> int:
-    from onboard.runtime import run
-    from onboard.runtime_config import config_from_args
+    from onboard.runtime.config import config_from_args
+    from onboard.runtime.loop import run
 
     return run(config_from_args(args))

@@ -43,19 +43,28 @@ def _check_reproduce_out(out: Path, setups: tuple) -> None:
                         "(no report.json, no setup's run); choose a new --out")
 
 
+def select_setups(only: list[str]) -> tuple:
+    """The learned setups ``--only`` names (all of them when it names none); an unknown one is refused."""
+    from onboard.errors import CoophaulError
+    from trainer.reproduce import LEARNED_BASELINES, SETUPS
+
+    setups = SETUPS + LEARNED_BASELINES
+    if only:
+        known = {s.name: s for s in setups}
+        bad = [n for n in only if n not in known]
+        if bad:
+            raise CoophaulError(f"--only {bad[0]}: unknown setup (have: {', '.join(known)})")
+        setups = tuple(known[n] for n in only)
+    return setups
+
+
 def cmd_reproduce(args: argparse.Namespace) -> int:
     from onboard.errors import CoophaulError
     from trainer.reproduce import LEARNED_BASELINES, SETUPS, reproduce
 
     if args.swarms < 1:
         raise CoophaulError(f"--swarms: must be >= 1, got {args.swarms}")
-    setups = SETUPS + LEARNED_BASELINES
-    if args.only:
-        known = {s.name: s for s in setups}
-        bad = [n for n in args.only if n not in known]
-        if bad:
-            raise CoophaulError(f"--only {bad[0]}: unknown setup (have: {', '.join(known)})")
-        setups = tuple(known[n] for n in args.only)
+    setups = select_setups(args.only)
     check_dir_path(args.out, "--out")
     _check_reproduce_out(args.out, SETUPS + LEARNED_BASELINES)
     check_dask_address(args.dask)

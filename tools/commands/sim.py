@@ -12,7 +12,7 @@ from typing import TYPE_CHECKING, Any
 from tools.cli import stop_on_signals
 
 if TYPE_CHECKING:
-    from onboard.site import Site
+    from onboard.contract.site import Site
 
 TIMEOUT_STEPS = 540  # the default --timeout, in decision steps (a finished test task takes 70-150 of them)
 
@@ -40,7 +40,9 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--speedup", type=float, default=6.0, metavar="K",
                    help="drive K times faster than the nominal RC truck, same paths (default 6: 0.33 s per "
                    "decision step on the default site)")
-    p.add_argument("--port-offset", type=int, metavar="N", help="MAVLink port shift (default: a free range)")
+    p.add_argument("--port-offset", type=int, metavar="N",
+                   help="MAVLink port shift (default: 0, the DESIGN.md ports, the ground station on 127.0.0.1:14550, "
+                   "where the trucks' ports are free; else a free range); printed, and in --json")
     p.add_argument("--fix-dropout", type=float, default=0.0, metavar="P", help="chance a position fix is lost")
     p.add_argument("--stall-ms", type=float, default=0.0, metavar="MS",
                    help="stall the truck runtimes: every --stall-every seconds (0.5-1.5x, at random) stop one, drawn "
@@ -60,14 +62,15 @@ def register(sub: argparse._SubParsersAction) -> None:
     p.add_argument("--lockstep", type=int, metavar="SEEDS",
                    help="instead of processes and links, run the fleet in one process on a simulated clock "
                    "(firmware_sim.lockstep: deterministic, ~100x real time) for SEEDS sensor-noise seeds from "
-                   "--seed, and print each run and the finish rate; --pub is required, --timeout is simulated "
-                   "seconds")
+                   "--seed, and print each run, the finish rate and where the trucks' time went (time_s: driving, "
+                   "slowing, capped, held, wait, service, ..., adding up to the run's sim_s); --pub is required, "
+                   "--timeout is simulated seconds")
     p.add_argument("--runtime-python", metavar="PY",
                    help="run the truck runtimes with PY, the python of a truck's install (tools/setup.sh --onboard: "
-                   "its own copy of onboard, the decision path compiled) instead of this checkout's code")
-    p.add_argument("--rt-priority", type=int, default=0, metavar="N",
-                   help="run each truck runtime's loop thread at SCHED_FIFO priority N (coophaul onboard "
-                   "--rt-priority; needs root or CAP_SYS_NICE; default 0: the normal scheduler)")
+                   "its own copy of onboard) instead of this checkout's code")
+    p.add_argument("--rt-priority", type=int, metavar="N",
+                   help="the truck runtimes' loops at SCHED_FIFO priority N (coophaul onboard --rt-priority; default: "
+                   "the runtime's own, real-time where the process may; 0: the normal scheduler)")
     p.add_argument("--seed", type=int, default=0, metavar="S", help="first seed of --lockstep (default 0)")
     p.add_argument("--json", action="store_true", help="print the result as one JSON line")
     p.set_defaults(func=cmd_sim)
@@ -76,7 +79,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 def checked_options(args: argparse.Namespace, site: Site) -> float:
     """Validate the options both modes share, in one line each, before anything starts; returns the timeout (s),
     defaulted by decision steps on ``site``."""
-    from onboard.drive_profile import DriveProfile, check_speedup
+    from onboard.control.drive_profile import DriveProfile, check_speedup
     from onboard.errors import CoophaulError
 
     if not 0.0 <= args.fix_dropout <= 1.0:
@@ -111,7 +114,7 @@ def checked_options(args: argparse.Namespace, site: Site) -> float:
     if args.port_offset is not None and args.link != "mavlink":
         raise CoophaulError(f"--port-offset: only with --link mavlink, not {args.link} (it would be ignored)")
     if args.port_offset is not None and args.link == "mavlink":
-        from onboard.runtime_config import check_port_offset
+        from onboard.runtime.config import check_port_offset
 
         check_port_offset(args.port_offset)
     check_speedup(args.speedup)
@@ -126,12 +129,12 @@ def checked_options(args: argparse.Namespace, site: Site) -> float:
 def cmd_lockstep(args: argparse.Namespace) -> int:
     from firmware_sim.firmware import FirmwareConfig
     from firmware_sim.lockstep import LockstepResult, bundle_actors, run_seeds
+    from onboard.contract.site import load_site
     from onboard.errors import CoophaulError
-    from onboard.site import load_site
 
     if args.lockstep < 1:
         raise CoophaulError(f"--lockstep: {args.lockstep} seeds; give at least 1")
-    if args.rt_priority:
+    if args.rt_priority is not None:
         raise CoophaulError("--rt-priority: only for the runtime processes of the SIL, not --lockstep "
                             "(it would be ignored)")
     if args.pub is None:
@@ -157,19 +160,30 @@ def cmd_sim(args: argparse.Namespace) -> int:
     if args.lockstep is not None:
         return cmd_lockstep(args)
     from firmware_sim.sil import SilConfig, run_sil
-    from onboard.realtime import check_priority
-    from onboard.site import load_site
+    from onboard.contract.site import load_site
+    from onboard.runtime.realtime import check_priority
 
     stop_on_signals()  # unwinds through the SIL's clean-up, which stops every process it started
 
-    timeout_s = checked_options(args, load_site(args.site))
-    check_priority(args.rt_priority)
+    site = load_site(args.site)
+    timeout_s = checked_options(args, site)
+    if args.rt_priority is not None:
+        check_priority(args.rt_priority)
+    if args.link == "mavlink" and args.port_offset is None:
+        from onboard.links.mavlink_link import MavlinkPorts, free_port_offset
+
+        # a ground station already on 14550 is welcome; the ROS monitor (--ros) binds it itself
+        args.port_offset = free_port_offset(args.trucks or site.n_trucks, prefer=0, gcs=args.ros)
+        gcs = MavlinkPorts().shifted(args.port_offset).gcs
+        print(f"coophaul sim: MAVLink port offset {args.port_offset}: the trucks report to a ground station on "
+              f"127.0.0.1:{gcs}" + ("" if args.port_offset == 0 else " (the default ports were taken)"),
+              file=sys.stderr, flush=True)
     config = SilConfig(bundle=args.bundle, site=args.site, link=args.link, trucks=args.trucks, pub=args.pub,
                        timeout_s=timeout_s, speedup=args.speedup, port_offset=args.port_offset,
                        fix_dropout=args.fix_dropout, workdir=args.keep, stall_ms=args.stall_ms,
                        stall_every_s=args.stall_every, stall_target=args.stall_target, ros_monitor=args.ros,
                        ros_record=args.record, runtime_python=args.runtime_python,
-                       runtime_args=("--rt-priority", str(args.rt_priority)) if args.rt_priority else ())
+                       runtime_args=() if args.rt_priority is None else ("--rt-priority", str(args.rt_priority)))
     result = run_sil(config, progress=lambda msg: print(f"coophaul sim: {msg}", file=sys.stderr, flush=True))
     print(json.dumps(result) if args.json else json.dumps(result, indent=2))
     print(f"coophaul sim: {verdict(result)}", file=sys.stderr, flush=True)

@@ -1,4 +1,4 @@
-"""``coophaul site optimal|show|validate|baselines SITE``: checks, a picture, the exact optimum."""
+"""``coophaul site list | optimal|show|validate|baselines SITE``: checks, a picture, the optimum or its bounds."""
 
 from __future__ import annotations
 
@@ -7,8 +7,8 @@ import json
 import sys
 from pathlib import Path
 
+from onboard.contract.site import SHIPPED, load_site
 from onboard.errors import CoophaulError
-from onboard.site import SHIPPED, load_site
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -35,15 +35,36 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     o = actions.add_parser(
         "optimal",
-        help="fewest steps to finish the test task, by exact search",
+        help="fewest steps to finish the test task: exact search, or CP-SAT bounds beyond it",
         description="Breadth-first search over the joint state of all trucks for the fewest steps that "
-        "finish the test task; prints the plan. Where the state space is too large it says so and "
-        'prints bounds ("exact": false).',
+        "finish the test task. Where the state space is larger than --max-states, a centralised CP-SAT "
+        "planner (a time-expanded model of the same rules, hinted with the best rule's plan) gives a proven "
+        "lower bound and the best plan it finds within --time-limit, with their gap; its plan is replayed "
+        'through the environment as a check ("replayed"). --json: method bfs|cp-sat, lower_bound, '
+        "upper_bound, gap, the rules' steps and the plan.",
     )
     o.add_argument("site", metavar="SITE")
     o.add_argument("--max-states", type=int, default=4_000_000, help="give up exact search past this many states")
+    o.add_argument("--time-limit", type=float, default=120.0, metavar="S",
+                   help="seconds for CP-SAT beyond exact search (default: 120)")
+    o.add_argument("--workers", type=int, default=None,
+                   help="CP-SAT search workers (default: the CPU count, at most 8)")
+    o.add_argument("--record", action="store_true",
+                   help="keep the result as the site's recorded limit (coophaul site list; a shipped site's "
+                   "hardness test reads it)")
     o.add_argument("--json", action="store_true")
     o.set_defaults(func=cmd_optimal)
+
+    li = actions.add_parser(
+        "list",
+        help="every shipped site: trucks, cells, rules, the optimum or its bounds, hard or not",
+        description="Every shipped site with its trucks, cells, every rule's test steps, the best rule, "
+        "the recorded optimum (bfs) or bounds (cp-sat), and whether it is hard: the best rule needs at least "
+        "1.15x the optimum or the planner's best plan ('not shown': not so, but at least 1.15x the lower "
+        "bound, so the bounds leave it open; '?': no limit recorded, see coophaul site optimal --record).",
+    )
+    li.add_argument("--json", action="store_true")
+    li.set_defaults(func=cmd_list)
 
     b = actions.add_parser(
         "baselines", help="random, shortest-path and greedy dispatcher test steps next to the optimum"
@@ -56,7 +77,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
 def _world_refuses(site: object) -> str | None:
     """Why the physical world (firmware_sim, coophaul sim) cannot run ``site`` though training can, or None."""
-    from onboard.drive_profile import DriveProfile
+    from onboard.control.drive_profile import DriveProfile
 
     try:
         DriveProfile(site).check_starts()  # type: ignore[arg-type]
@@ -119,25 +140,79 @@ def cmd_show(args: argparse.Namespace) -> int:
 
 
 def cmd_optimal(args: argparse.Namespace) -> int:
-    from trainer.env.task import TaskConfig
-    from trainer.planning.optimal import solve
-
     if args.max_states < 1:
         raise CoophaulError(f"--max-states: must be >= 1, got {args.max_states}")
+    if not args.time_limit > 0:
+        raise CoophaulError(f"--time-limit: must be > 0 seconds, got {args.time_limit}")
+    if args.workers is not None and args.workers < 1:
+        raise CoophaulError(f"--workers: must be >= 1, got {args.workers}")
     load_site(args.site)  # validate first: a clear error before any search
     from rich.console import Console
 
-    with Console(stderr=True).status(f"searching the exact optimum of {args.site} (breadth-first, up to "
-                                     f"{args.max_states:,} states)..."):
-        result = solve(TaskConfig(site=args.site), max_states=args.max_states)
+    from trainer.planning.bounds import site_limit
+
+    console = Console(stderr=True)
+    with console.status(f"{args.site}: ...") as live:
+        def status(text: str) -> None:
+            live.update(f"{args.site}: {text}")
+
+        def progress(event: dict) -> None:
+            console.log(f"CP-SAT {event['seconds']:7.1f} s  lower bound {event['lower_bound']}  "
+                        f"best plan {event['upper_bound']}")
+
+        result = site_limit(args.site, max_states=args.max_states, time_limit_s=args.time_limit,
+                            workers=args.workers, progress=progress, status=status)
+    if args.record:
+        from trainer.planning.suite import record_limit
+
+        record_limit(result)
     if args.json:
-        print(json.dumps(result.as_json()))
-    elif result.exact:
-        print(f"{result.site}: optimal {result.optimal_steps} steps (exact, {result.states_explored} states, "
-              f"{result.seconds:.1f} s)")
+        print(json.dumps(result))
+        return 0
+    rules = ", ".join(f"{k} {v if v else 'did not finish'}" for k, v in result["rules"].items())
+    if result["method"] == "bfs":
+        print(f"{result['site']}: optimal {result['optimal_steps']} steps (exact, breadth-first search, "
+              f"{result['states_explored']:,} states, {result['seconds']:.1f} s); rules: {rules}")
     else:
-        print(f"{result.site}: exact search out of reach: more than --max-states {args.max_states:,} states "
-              f"({result.states_explored:,} explored); lower bound {result.lower_bound} steps")
+        upper = result["upper_bound"]
+        gap = f", gap {result['gap']:.1%}" if result["gap"] is not None else ""
+        check = {True: "replayed: ok", False: "replay FAILED", None: "no plan"}[result["replayed"]]
+        print(f"{result['site']}: exact search out of reach: more than --max-states {args.max_states:,} states "
+              f"({result['bfs_states_explored']:,} explored); CP-SAT {result['status']}: lower bound "
+              f"{result['lower_bound']}, best plan "
+              f"{upper if upper else 'none'} steps{gap} ({result['seconds']:.1f} s, {result['workers']} workers, "
+              f"{check}); rules: {rules}")
+    if result.get("replayed") is False:
+        raise CoophaulError(f"{args.site}: the CP-SAT plan did not replay in the environment in its steps")
+    return 0
+
+
+def cmd_list(args: argparse.Namespace) -> int:
+    from rich.console import Console
+
+    from trainer.planning.suite import load_limits, site_row
+
+    limits = load_limits()
+    rows = []
+    with Console(stderr=True).status("running every rule on every shipped site...") as live:
+        for name in SHIPPED:
+            live.update(f"running the rules on {name}...")
+            rows.append(site_row(name, limits))
+    if args.json:
+        print(json.dumps(rows))
+        return 0
+    print(f"{'site':15s} {'trucks':>6s} {'cells':>5s}  {'best rule':17s} {'optimum / bounds':22s} {'ratio':>6s}  hard")
+    for r in rows:
+        best = f"{r['best_rule']} {r['best_rule_steps']}" if r["best_rule"] else "none finishes"
+        if r["method"] is None:
+            limit = "not recorded"
+        elif r["exact"]:
+            limit = f"{r['upper_bound']} ({r['method']})"
+        else:
+            limit = f"{r['lower_bound']}-{r['upper_bound']} ({r['method']})"
+        ratio = f"{r['ratio_best_rule']:.2f}" if r["ratio_best_rule"] else "-"
+        hard = "?" if r["hard"] is None else "yes" if r["hard"] else "not shown" if r["undecided"] else "no"
+        print(f"{r['site']:15s} {r['trucks']:6d} {r['cells']:5d}  {best:17s} {limit:22s} {ratio:>6s}  {hard}")
     return 0
 
 

@@ -1,11 +1,13 @@
 """The monitor's ROS 2 node: every truck state heard on the link, published (and recorded) as it comes.
 
-Per state: ``/truck_<id>/odom`` and ``/truck_<id>/pose``; ``/truck_<id>/action`` when the action changes. At
+Per state: ``/truck_<id>/odom``, ``/truck_<id>/pose`` and its transform ``map`` → ``truck_<id>/base_link`` on
+``/tf`` (tf2_msgs/TFMessage, as a tf2 broadcaster sends it), so that RViz (fixed frame ``map``) and Foxglove can
+follow a truck; ``/truck_<id>/action`` when the action changes. At
 ``fleet_hz`` (and once at start): ``/site/markers`` and ``/diagnostics``. The markers' topic keeps its last
 message for late subscribers (transient local), so RViz or Foxglove opened later still draws the site.
 
 With ``estop`` the node also listens on ``/fleet/estop`` (std_msgs/Bool): true engages the e-stop on every
-truck (:class:`~onboard.messages.EStop` from the monitor's own source, ``estop_source``), false releases it —
+truck (:class:`~onboard.contract.messages.EStop` from the monitor's own source, ``estop_source``), false releases it —
 only that source's latch: a truck's own, the operator console's (15) or another station's e-stop stays. An
 engaged e-stop is sent again at ``fleet_hz`` while it lasts (a lost frame, a truck restarted meanwhile), a
 release three times; ``/diagnostics`` carries its state.
@@ -24,16 +26,18 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile
 from std_msgs.msg import String
 
+from onboard.contract.messages import MONITOR_ESTOP_SOURCE, EStop, TruckState, stale_after_s
+from onboard.contract.site import Site
 from onboard.errors import CoophaulError
 from onboard.links.base import Link
-from onboard.messages import MONITOR_ESTOP_SOURCE, EStop, TruckState, stale_after_s
-from onboard.site import Site
 
 from . import ros_convert as rc
 from .mcap_record import McapRecorder
 
 MARKERS_TOPIC = "/site/markers"
 DIAGNOSTICS_TOPIC = "/diagnostics"
+TF_TOPIC = "/tf"
+TF_QOS_DEPTH = 100  # tf2_ros's TransformBroadcaster's
 ESTOP_TOPIC = "/fleet/estop"
 RELEASE_REPEATS = 3
 
@@ -47,6 +51,7 @@ class FleetMonitor:
         from diagnostic_msgs.msg import DiagnosticArray
         from geometry_msgs.msg import PoseStamped
         from nav_msgs.msg import Odometry
+        from tf2_msgs.msg import TFMessage
         from visualization_msgs.msg import MarkerArray
 
         self.node, self.link, self.site, self.trucks = node, link, site, list(trucks)
@@ -62,7 +67,9 @@ class FleetMonitor:
             MARKERS_TOPIC: node.create_publisher(MarkerArray, MARKERS_TOPIC,
                                                  QoSProfile(depth=1, durability=DurabilityPolicy.TRANSIENT_LOCAL)),
             DIAGNOSTICS_TOPIC: node.create_publisher(DiagnosticArray, DIAGNOSTICS_TOPIC, 10),
+            TF_TOPIC: node.create_publisher(TFMessage, TF_TOPIC, TF_QOS_DEPTH),
         }
+        self._tf_message = TFMessage
         for truck in self.trucks:
             for leaf, msg_type in self._types.items():
                 topic = rc.truck_topic(truck, leaf)
@@ -106,6 +113,7 @@ class FleetMonitor:
         self.states[s.truck], self.heard_at[s.truck] = s, t_s
         self._publish(rc.truck_topic(s.truck, "odom"), rc.odometry(s, t_s), t_s)
         self._publish(rc.truck_topic(s.truck, "pose"), rc.pose(s, t_s), t_s)
+        self._publish(TF_TOPIC, self._tf_message(transforms=[rc.transform(s, t_s)]), t_s)
         if self._actions.get(s.truck) != s.action:
             self._actions[s.truck] = s.action
             self._publish(rc.truck_topic(s.truck, "action"), rc.action(self.drawing, s), t_s)

@@ -12,14 +12,14 @@ from dataclasses import dataclass
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus, KeyValue
-from geometry_msgs.msg import Point, PoseStamped, Quaternion
+from geometry_msgs.msg import Point, PoseStamped, Quaternion, TransformStamped
 from nav_msgs.msg import Odometry
 from std_msgs.msg import ColorRGBA, Header, String
 from visualization_msgs.msg import Marker, MarkerArray
 
-from onboard.actions import action_names
-from onboard.messages import TruckState
-from onboard.site import Site
+from onboard.contract.actions import action_names
+from onboard.contract.messages import TruckState
+from onboard.contract.site import Site
 
 MAP_FRAME = "map"
 LOADED_RGBA = (0.55, 0.35, 0.15, 1.0)  # soil brown
@@ -61,6 +61,16 @@ def odometry(state: TruckState, t_s: float) -> Odometry:
     msg.pose.pose.position = Point(x=state.x_m, y=state.y_m, z=0.0)
     msg.pose.pose.orientation = yaw_quaternion(state.heading_rad)
     msg.twist.twist.linear.x = state.speed_mps
+    return msg
+
+
+def transform(state: TruckState, t_s: float) -> TransformStamped:
+    """``map`` → ``truck_<id>/base_link``: where the truck stands and which way it faces, for ``/tf``."""
+    msg = TransformStamped()
+    msg.header = Header(stamp=stamp(t_s), frame_id=MAP_FRAME)
+    msg.child_frame_id = base_frame(state.truck)
+    msg.transform.translation.x, msg.transform.translation.y = state.x_m, state.y_m
+    msg.transform.rotation = yaw_quaternion(state.heading_rad)
     return msg
 
 

@@ -17,6 +17,9 @@ id), exactly as it would onboard.
   priority into a cell that holds one truck (the excavator, the fill area). A
   truck that still finds itself face to face on a
   single-lane edge with a partner that has priority, both inside it, backs off.
+
+The fleet-dispatch rules (``queue-aware``, ``reroute``) are in :mod:`trainer.baselines.fleet`; they keep
+this yield rule (:func:`yield_moves`) and choose the goal and route differently.
 """
 
 from __future__ import annotations
@@ -26,8 +29,8 @@ from itertools import pairwise
 
 import numpy as np
 
-from onboard.observation import decode
-from onboard.site import UNLIMITED, Site
+from onboard.contract.observation import decode
+from onboard.contract.site import UNLIMITED, Site
 
 Policy = Callable[[np.ndarray], np.ndarray]
 
@@ -72,7 +75,7 @@ class RouteTables:
 
 
 def random_policy(site: Site, seed: int = 0) -> Policy:
-    from onboard.actions import n_actions
+    from onboard.contract.actions import n_actions
 
     rng = np.random.default_rng(seed)
     a = n_actions(site)
@@ -92,6 +95,41 @@ def shortest_path_policy(site: Site) -> Policy:
     return act
 
 
+def yield_moves(rt: RouteTables, i: int, cells: np.ndarray, loaded: np.ndarray, intents: np.ndarray,
+                limited: np.ndarray) -> np.ndarray:
+    """Truck ``i``'s action: its intended move, or a wait or back-off by the yield rule (module docstring).
+
+    ``cells``, ``loaded``, ``intents``: ``(N, B)`` in the observer's order (itself first); ``intents[j]``
+    is the move listed truck ``j`` is expected to make; ``limited``: the cells that hold a limited number.
+    """
+    n = rt.n_trucks
+    c, mine = cells[0], loaded[0]
+    a = intents[0]
+    nxt = rt.nbr_ext[c, a]
+    lane = rt.link_edge[c, a]
+    on_single = (lane >= 0) & rt.edge_single[np.maximum(lane, 0)]
+    entering = rt.is_node[c] & on_single
+    inside = ~rt.is_node[c] & on_single
+    wait = np.zeros_like(entering)
+    back = np.zeros_like(entering)
+    for j in range(1, n):
+        pc, pl, pa = cells[j], loaded[j], intents[j]
+        pn = rt.nbr_ext[pc, pa]
+        partner_first = (pl & ~mine) | ((pl == mine) & ((i + j) % n < i))
+        on_lane = rt.cell_edge[pc] == lane
+        coming = rt.distance[pn, c] <= rt.distance[pc, c]  # heading to (or standing before) me
+        at_far_end = pc == rt.far_end[c, a]
+        entering_too = rt.link_edge[pc, pa] == lane
+        wait |= entering & ((on_lane & coming) | (at_far_end & entering_too & partner_first))
+        # racing into a one-truck cell: a node (excavator, fill area) or a lane cell from the same place
+        race = limited[nxt] & (nxt != c) & (pn == nxt) & (pc != nxt) & (rt.is_node[nxt] | (pc == c))
+        wait |= race & partner_first
+        back |= inside & ~rt.is_node[pc] & (pc == nxt) & (pn == c) & partner_first
+    a = np.where(wait, 0, a)
+    back_action = np.where(rt.nbr_ext[c, 1] == nxt, 2, 1)  # the other exit of an interior cell
+    return np.where(back, back_action, a)
+
+
 def greedy_policy(site: Site) -> Policy:
     rt = RouteTables(site)
     n = rt.n_trucks
@@ -101,32 +139,8 @@ def greedy_policy(site: Site) -> Policy:
         out = np.zeros(obs.shape[:2], dtype=np.int64)
         for i in range(obs.shape[0]):
             cells, loaded, _, _ = decode(obs[i], rt.n_cells, n)
-            c, mine = cells[0], loaded[0]
-            a = rt.next_action[mine.astype(np.int64), c]
-            nxt = rt.nbr_ext[c, a]
-            lane = rt.link_edge[c, a]
-            on_single = (lane >= 0) & rt.edge_single[np.maximum(lane, 0)]
-            entering = rt.is_node[c] & on_single
-            inside = ~rt.is_node[c] & on_single
-            wait = np.zeros_like(entering)
-            back = np.zeros_like(entering)
-            for j in range(1, n):
-                pc, pl = cells[j], loaded[j]
-                pa = rt.next_action[pl.astype(np.int64), pc]
-                pn = rt.nbr_ext[pc, pa]
-                partner_first = (pl & ~mine) | ((pl == mine) & ((i + j) % n < i))
-                on_lane = rt.cell_edge[pc] == lane
-                coming = rt.distance[pn, c] <= rt.distance[pc, c]  # heading to (or standing before) me
-                at_far_end = pc == rt.far_end[c, a]
-                entering_too = rt.link_edge[pc, pa] == lane
-                wait |= entering & ((on_lane & coming) | (at_far_end & entering_too & partner_first))
-                # racing into a one-truck cell: a node (excavator, fill area) or a lane cell from the same place
-                race = limited[nxt] & (nxt != c) & (pn == nxt) & (pc != nxt) & (rt.is_node[nxt] | (pc == c))
-                wait |= race & partner_first
-                back |= inside & ~rt.is_node[pc] & (pc == nxt) & (pn == c) & partner_first
-            a = np.where(wait, 0, a)
-            back_action = np.where(rt.nbr_ext[c, 1] == nxt, 2, 1)  # the other exit of an interior cell
-            out[i] = np.where(back, back_action, a)
+            intents = rt.next_action[loaded.astype(np.int64), cells]
+            out[i] = yield_moves(rt, i, cells, loaded, intents, limited)
         return out
 
     return act

@@ -4,11 +4,15 @@ from __future__ import annotations
 
 import numpy as np
 
-from onboard.site import load_site
-from trainer.baselines.dispatch import POLICIES
+from onboard.contract.site import load_site
+from trainer.baselines.dispatch import POLICIES as SIMPLE
+from trainer.baselines.fleet import FLEET_POLICIES
 from trainer.env.task import TaskConfig
 from trainer.planning.optimal import solve
 from trainer.rollout import run_episodes
+
+RULES = ("greedy", "queue-aware", "reroute")  # the rules a learned swarm must beat; the best of them is the bar
+POLICIES = {"greedy": SIMPLE["greedy"], **FLEET_POLICIES, **{k: v for k, v in SIMPLE.items() if k != "greedy"}}
 
 
 def baseline_report(site: str = "default", random_episodes: int = 64, seed: int = 0) -> dict:

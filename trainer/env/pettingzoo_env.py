@@ -9,7 +9,7 @@ import numpy as np
 from gymnasium import spaces
 from pettingzoo import ParallelEnv
 
-from onboard.actions import action_names
+from onboard.contract.actions import action_names
 from trainer.env.task import TaskConfig
 from trainer.env.vector import EnvState, VectorEnv
 

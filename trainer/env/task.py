@@ -6,8 +6,8 @@ import dataclasses
 from dataclasses import dataclass
 from typing import Any, Literal
 
+from onboard.contract.site import Site, Task, load_site
 from onboard.errors import CoophaulError
-from onboard.site import Site, Task, load_site
 
 
 @dataclass(frozen=True)

@@ -3,7 +3,7 @@
 One step, for every environment of the batch (all trucks decide at once):
 
 1. A truck in service (being loaded, or dumping) waits, whatever it chose.
-2. Every other truck's action names a target cell (:mod:`onboard.actions`);
+2. Every other truck's action names a target cell (:mod:`onboard.contract.actions`);
    an exit the cell lacks is a wait.
 3. Conflicts are resolved by one symmetric rule, repeated until nothing
    changes: a move is blocked if, after all moves not yet blocked, its target
@@ -36,9 +36,9 @@ from typing import Any
 
 import numpy as np
 
-from onboard.actions import n_actions
-from onboard.observation import encode, obs_dim
-from onboard.site import Site
+from onboard.contract.actions import n_actions
+from onboard.contract.observation import encode, obs_dim
+from onboard.contract.site import Site
 from trainer.env.task import TaskConfig
 
 

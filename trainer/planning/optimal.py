@@ -106,17 +106,35 @@ def lower_bound(env: VectorEnv) -> int:
             return 0
         return int(to_load[i]) + k * (service + d_ld) + (k - 1) * d_dl
 
-    best = np.iinfo(np.int64).max
     n, target = env.n_trucks, task.target_loads
-    for split in itertools.product(range(target + 1), repeat=n - 1):
-        rest = target - sum(split)
-        if rest < 0:
-            continue
-        best = min(best, max(alone(i, k) for i, k in enumerate((*split, rest))))
-    bound = int(best)
-    if load.sum() == 1 and g.capacity[np.flatnonzero(load)[0]] == 1:  # one excavator, one truck at a time
-        bound = max(bound, int(to_load.min()) + target * task.load_steps + d_ld + task.dump_steps)
-    return bound
+    # the fewest steps T by which the trucks, each alone, can deliver target loads between them: each truck
+    # delivers the most loads it can by T (alone(i, k) grows with k), the smallest T whose sum reaches target
+    bound = 0
+    while sum(max((k for k in range(target + 1) if alone(i, k) <= bound), default=0) for i in range(n)) < target:
+        bound += 1
+    return max(bound, _excavator_bound(env))
+
+
+def _excavator_bound(env: VectorEnv) -> int:
+    """The excavators' throughput: an excavator holding ``c`` trucks starts at most ``c`` loadings every
+    ``load_steps + 1`` steps (a truck leaves the step after it is loaded, the next one arrives then), from
+    the first step a truck can be there; each load then still needs the drive to the nearest fill area and
+    the dump. Nothing bounds an excavator that holds every truck at once (0 then)."""
+    g = env.site.graph
+    task = env.task
+    loads = np.flatnonzero(g.load_cells)
+    if (g.capacity[loads] >= env.n_trucks).any():
+        return 0
+    starts = env.state.cell[:, 0]
+    first = np.maximum(1, g.distance[starts][:, loads].min(axis=0))  # a truck starting there begins at step 1
+    tail = task.load_steps + g.distance[np.ix_(loads, np.flatnonzero(g.dump_cells))].min(axis=1) + task.dump_steps
+    period = task.load_steps + 1
+    bound = int((first + tail).min())
+    while True:  # the fewest steps by which the excavators can have loaded and delivered target loads
+        rounds = np.maximum(0, (bound - first - tail) // period + 1)
+        if int((g.capacity[loads] * rounds).sum()) >= task.target_loads:
+            return bound
+        bound += 1
 
 
 def solve(
@@ -128,7 +146,11 @@ def solve(
     config = (config or TaskConfig()).with_overrides(mode="test")
     started = time.perf_counter()
     env = VectorEnv(config, batch=1)
-    keys = _Keys(env)
+    try:
+        keys = _Keys(env)
+    except ValueError:  # too many trucks and cells for a packed key: far beyond exact search anyway
+        return OptimalResult(env.site.name, None, [], False, lower_bound(env), upper_bound, 0,
+                             time.perf_counter() - started)
     n, a = env.n_trucks, env.n_actions
     joint = np.asarray(list(itertools.product(range(a), repeat=n)), dtype=np.int64).T  # (N, A^N)
     target = env.task.target_loads

@@ -1,0 +1,112 @@
+"""Probes behind the campaign's findings, for whoever fixes them: a lockstep row with its fault on one path only,
+or with the peer tracker's settings changed for the run, and the CAN counter check under replays.
+
+    python -m firmware_sim.faults.probe --bundle B --pub P --row latency-50 --seeds 4 --only peer
+    python -m firmware_sim.faults.probe --bundle B --pub P --row loss-30 --tracker accel_sigma_mps2=18
+    python -m firmware_sim.faults.probe --replay-check
+
+``--tracker`` replaces :class:`onboard.estimation.filters.PeerTrackerConfig` fields in every runtime of the run
+(a what-if, never a setting the runtime offers). Prints one JSON line per row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import random
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+from firmware_sim.faults.lockstep_faults import FaultWire, run_row_lockstep
+from firmware_sim.faults.rows import BY_NAME, FaultRow
+from firmware_sim.lockstep import FIRMWARE
+from onboard.contract.messages import Message
+
+PATHS = ("peer", "firmware", "command")
+
+
+class OnePathWire(FaultWire):
+    """The row's fault on one path only: the peers' states, the firmware's reports, or the runtime's commands."""
+
+    path = "peer"
+
+    def _carry(self, to: int, stream: tuple[int, int], msg: Message, now: float, crossings: int) -> None:
+        kind = "command" if to < 0 else "firmware" if stream[0] == FIRMWARE else "peer"
+        if kind == self.path:
+            super()._carry(to, stream, msg, now, crossings)
+            return
+        row, self.row = self.row, BY_NAME["baseline"]
+        try:
+            super()._carry(to, stream, msg, now, crossings)
+        finally:
+            self.row = row
+
+
+def replay_check(frames: int = 10_000, replays_per_frame: int = 9, seed: int = 0) -> dict[str, int]:
+    """One CAN id's genuine frames, each followed by replays of its last 64, through the receiver's counter check."""
+    from onboard.links.can_codec import DEFAULT_MAX_COUNTER_DELTA
+    from onboard.links.e2e import SequenceCheck
+    from onboard.links.errors import LinkDecodeError
+
+    rng, check, seen = random.Random(seed), SequenceCheck(16, DEFAULT_MAX_COUNTER_DELTA), []
+    out = {"genuine_accepted": 0, "genuine_refused": 0, "replays_accepted": 0, "replays_refused": 0}
+    for k in range(frames):
+        t, counter = 0.1 * k, (k + 1) % 16
+        for value, kind in [(counter, "genuine"), *((None, "replays") for _ in range(replays_per_frame))]:
+            c = counter if value is not None else rng.choice(seen)
+            try:
+                check.check("id", c, t, 1.0)
+                out[f"{kind}_accepted"] += 1
+            except LinkDecodeError:
+                out[f"{kind}_refused"] += 1
+            if value is not None:
+                seen = [*seen, c][-64:]
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m firmware_sim.faults.probe", description=__doc__.split("\n\n")[0])
+    p.add_argument("--bundle", type=Path)
+    p.add_argument("--pub", type=Path)
+    p.add_argument("--row", choices=sorted(BY_NAME), default="loss-30")
+    p.add_argument("--seeds", type=int, default=6)
+    p.add_argument("--only", choices=PATHS, help="the fault on this path only")
+    p.add_argument("--tracker", metavar="FIELD=VALUE,...", help="PeerTrackerConfig fields for every runtime")
+    p.add_argument("--replay-check", action="store_true", help="only the CAN counter check under replays")
+    args = p.parse_args(argv)
+    if args.replay_check:
+        print(json.dumps(replay_check()))
+        return 0
+    if args.bundle is None or args.pub is None:
+        p.error("--bundle and --pub are needed for a row")
+    import onboard.estimation.filters as est
+    from firmware_sim.lockstep import bundle_actors
+    from onboard.contract.site import load_site
+
+    if args.tracker:
+        changes = {k: float(v) for k, v in (kv.split("=") for kv in args.tracker.split(","))}
+        plain = est.PeerTracker.__init__
+
+        def changed(self: est.PeerTracker, own_truck: int, config: est.PeerTrackerConfig | None = None) -> None:
+            plain(self, own_truck, dataclasses.replace(config or est.PeerTrackerConfig(), **changes))
+
+        est.PeerTracker.__init__ = changed  # type: ignore[method-assign]
+    site = load_site("default")
+    actors = bundle_actors(args.bundle, site, args.pub)
+    row: FaultRow = BY_NAME[args.row]
+    runs = []
+    wire_class = type("OnePath", (OnePathWire,), {"path": args.only}) if args.only else FaultWire
+    for seed in range(args.seeds):
+        runs.append(run_row_lockstep(site, actors, row, seed, wire_class=wire_class))
+    print(json.dumps({"row": row.name, "only": args.only, "tracker": args.tracker,
+                      "finished": sum(r.finished for r in runs), "runs": len(runs),
+                      "collisions": [r.collisions for r in runs], "min_distance_m": [r.min_distance_m for r in runs],
+                      "brake_s": [r.brake_s for r in runs], "drive_on_m": [r.drive_on_m for r in runs],
+                      "lost": [r.lost for r in runs], "double": [r.double for r in runs]}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

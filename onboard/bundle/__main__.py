@@ -1,0 +1,5 @@
+import sys
+
+from onboard.bundle.cli import main
+
+sys.exit(main())

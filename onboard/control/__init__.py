@@ -1,0 +1,1 @@
+"""Control, every tick: the Controller, its behaviour table, path following."""

@@ -1,0 +1,1 @@
+"""The decision, once per decision step: the Decider and what passes between it and the Controller."""
