@@ -18,6 +18,9 @@ from onboard.errors import CoophaulError
 from onboard.runtime.realtime import DEFAULT_RT_PRIORITY, check_priority
 
 LINK_NAMES = ("can", "mavlink")
+DONE_LINGER_S = 2.0
+"""With ``--until-done``: how long a truck that knows the task is done goes on broadcasting (braked) before it
+stops: 20 of its state periods, so that a peer that lost a few of them still hears the last count."""
 
 
 @dataclass(frozen=True)
@@ -61,6 +64,9 @@ class RuntimeConfig:
     """Log every decision on stderr, not only vetoes and service events."""
     exit_with_parent: bool = False
     """Stop (brake, disarm) when the process that started this one goes away (the SIL's children)."""
+    until_done: bool = False
+    """Stop (brake, disarm, last summary, exit 0) once the task is done by the truck's own and its peers' counts,
+    :data:`DONE_LINGER_S` later, so that every peer hears the truck's last count before it goes quiet."""
 
     @property
     def pub_path(self) -> Path:
@@ -105,6 +111,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--summary", type=Path, metavar="FILE",
                    help="write a JSON summary (decisions, vetoes, loop jitter, memory) every second and at exit")
     p.add_argument("--max-seconds", type=float, metavar="S", help="stop after S seconds (default: run until signalled)")
+    p.add_argument("--until-done", action="store_true",
+                   help="stop once the task is done (no load left by this truck's and its peers' counts): "
+                   f"broadcast {DONE_LINGER_S:g} s more so the peers hear the last count, then brake, disarm and "
+                   "exit 0")
     p.add_argument("--verbose", action="store_true", help="log every decision, not only vetoes and service events")
     p.add_argument("--exit-with-parent", action="store_true",
                    help="stop (brake and disarm) when the starting process exits (used by coophaul sim)")
@@ -195,4 +205,5 @@ def config_from_args(args: argparse.Namespace) -> RuntimeConfig:
         max_seconds=args.max_seconds,
         verbose=args.verbose,
         exit_with_parent=args.exit_with_parent,
+        until_done=args.until_done,
     )

@@ -42,7 +42,7 @@ from onboard.control.drive_profile import DriveProfile
 from onboard.decider.decision import Decision
 from onboard.errors import CoophaulError
 from onboard.links.signature_watch import SignatureWatch
-from onboard.runtime.config import RuntimeConfig, add_arguments, config_from_args
+from onboard.runtime.config import DONE_LINGER_S, RuntimeConfig, add_arguments, config_from_args
 from onboard.runtime.link_health import LinkHealth
 from onboard.runtime.pacing import sleep_until
 from onboard.runtime.realtime import loop_policy, use_fifo
@@ -186,6 +186,7 @@ class RuntimeLoop:
         self.catch_ups = 0  # drains after a stall that read on until the links were quiet
         self._t_drain = -math.inf
         self._stop = False
+        self.done_at: float | None = None  # when the Decider first found the task done (--until-done stops after)
         self._t0_wall = time.time()
         self.health = LinkHealth()
 
@@ -211,6 +212,10 @@ class RuntimeLoop:
                 now = time.monotonic()
                 if cfg.max_seconds is not None and now - t_start >= cfg.max_seconds:
                     break
+                if cfg.until_done and self.done_at is not None and now - self.done_at >= DONE_LINGER_S:
+                    _log(f"onboard truck {cfg.truck}: the task is done (delivered {core.decider.task.delivered} "
+                         "here); stopping")
+                    break
                 t_read = time.perf_counter()
                 now = self._drain(now)
                 t_control = time.perf_counter()
@@ -222,7 +227,10 @@ class RuntimeLoop:
                 self.tick_parts_us[0].add((t_control - t_read) * 1e6)
                 self.tick_parts_us[1].add((t_send - t_control) * 1e6)
                 self.tick_parts_us[2].add((t_sent - t_send) * 1e6)
-                self._note(result, core.decide())
+                decision = core.decide()
+                if decision is not None and decision.done and self.done_at is None:
+                    self.done_at = now
+                self._note(result, decision)
                 self.ticks += 1
                 if now >= next_summary:
                     self.write_summary()
