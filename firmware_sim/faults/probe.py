@@ -2,6 +2,7 @@
 or with the peer tracker's settings changed for the run, and the CAN counter check under replays.
 
     python -m firmware_sim.faults.probe --bundle B --pub P --row latency-50 --seeds 4 --only peer
+    python -m firmware_sim.faults.probe --bundle B --pub P --row loss-30 --only firmware,command
     python -m firmware_sim.faults.probe --bundle B --pub P --row loss-30 --tracker accel_sigma_mps2=18
     python -m firmware_sim.faults.probe --replay-check
 
@@ -28,13 +29,13 @@ PATHS = ("peer", "firmware", "command")
 
 
 class OnePathWire(FaultWire):
-    """The row's fault on one path only: the peers' states, the firmware's reports, or the runtime's commands."""
+    """The row's fault on some paths only: the peers' states, the firmware's reports, the runtime's commands."""
 
-    path = "peer"
+    paths: frozenset[str] = frozenset({"peer"})
 
     def _carry(self, to: int, stream: tuple[int, int], msg: Message, now: float, crossings: int) -> None:
         kind = "command" if to < 0 else "firmware" if stream[0] == FIRMWARE else "peer"
-        if kind == self.path:
+        if kind in self.paths:
             super()._carry(to, stream, msg, now, crossings)
             return
         row, self.row = self.row, BY_NAME["baseline"]
@@ -72,7 +73,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--pub", type=Path)
     p.add_argument("--row", choices=sorted(BY_NAME), default="loss-30")
     p.add_argument("--seeds", type=int, default=6)
-    p.add_argument("--only", choices=PATHS, help="the fault on this path only")
+    p.add_argument("--only", metavar="PATH,...", help=f"the fault on these paths only (of {', '.join(PATHS)})")
     p.add_argument("--tracker", metavar="FIELD=VALUE,...", help="PeerTrackerConfig fields for every runtime")
     p.add_argument("--replay-check", action="store_true", help="only the CAN counter check under replays")
     args = p.parse_args(argv)
@@ -81,6 +82,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args.bundle is None or args.pub is None:
         p.error("--bundle and --pub are needed for a row")
+    only = frozenset(x.strip() for x in args.only.split(",")) if args.only else None
+    if only is not None and not only <= set(PATHS):
+        p.error(f"--only: paths are {', '.join(PATHS)}, got {args.only!r}")
     import onboard.estimation.filters as est
     from firmware_sim.lockstep import bundle_actors
     from onboard.contract.site import load_site
@@ -97,7 +101,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     actors = bundle_actors(args.bundle, site, args.pub)
     row: FaultRow = BY_NAME[args.row]
     runs = []
-    wire_class = type("OnePath", (OnePathWire,), {"path": args.only}) if args.only else FaultWire
+    wire_class = type("SomePaths", (OnePathWire,), {"paths": only}) if only else FaultWire
     for seed in range(args.seeds):
         runs.append(run_row_lockstep(site, actors, row, seed, wire_class=wire_class))
     print(json.dumps({"row": row.name, "only": args.only, "tracker": args.tracker,
