@@ -4,11 +4,11 @@
 VENV ?= .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.coophaul-installed
-# what a truck gets: the runtime alone (its extra, no torch), reinstalled when a packaged file changes
+# what a truck gets: the runtime alone (packaging/onboard: onboard/ only, no torch), reinstalled when one of its files changes
 ONBOARD_VENV ?= .venv-onboard
 ONBOARD_STAMP := $(ONBOARD_VENV)/.coophaul-installed
-ONBOARD_FILES := pyproject.toml $(shell find onboard tools trainer firmware_sim -type f \( -name '*.py' -o -name '*.yaml' \
-	-o -name '*.dbc' -o -name '*.xml' \))
+ONBOARD_FILES := packaging/onboard/pyproject.toml $(shell find onboard -type f \( -name '*.py' -o -name '*.yaml' \
+	-o -name '*.dbc' \))
 OUT ?= out
 # ROS 2 stays on 127.0.0.1: the CLI and the tests select tools/monitor/fastdds_loopback.xml (tools/monitor/ros_env.py)
 

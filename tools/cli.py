@@ -61,7 +61,7 @@ def _unavailable(sub: argparse._SubParsersAction, name: str, missing: str | None
 def _missing(module: str | None, command: str) -> CoophaulError:
     extra = EXTRAS.get(command, "train")
     return CoophaulError(f"needs the package {module!r}, which this install lacks: pip install "
-                         f"'coophaul[{extra}]' (an onboard-only install runs `onboard`, `flash` and `keys`)")
+                         f"'coophaul[{extra}]' (a coophaul[onboard] install runs `onboard`, `flash` and `keys`)")
 
 
 OUR_PACKAGES = ("onboard", "trainer", "firmware_sim", "tools", "tests")

@@ -2,7 +2,8 @@
 # Set up a virtual environment with everything coophaul needs (idempotent).
 #   tools/setup.sh [VENV_DIR]                 default: .venv
 #   tools/setup.sh --onboard [VENV_DIR]       default: .venv-onboard: what a truck gets, the runtime alone
-#                                             (pip install ".[onboard]", not editable, no torch), pure Python
+#                                             (packaging/onboard: onboard/ only, not editable, no torch), pure Python
+#   tools/setup.sh --onboard-wheel [DIR]      default: dist: that install as a wheel, to copy to a truck
 # torch is pinned to 2.13.0 (the CPU build); installing it first keeps pip from
 # resolving a newer, multi-GB CUDA build for any package that asks for torch.
 # A new venv is made with $PYTHON if set, else python3.11 where there is one (the ROS 2 wheels are cp311
@@ -16,15 +17,24 @@ elif python3.11 -c "" >/dev/null 2>&1; then  # (a pyenv shim of a version not se
 else
   py=python3
 fi
-if [ "${1:-}" = "--onboard" ]; then
-  venv="${2:-.venv-onboard}"
-  [ -x "$venv/bin/python" ] || "$py" -m venv "$venv"
-  # built from a copy of the packaged files, so that setuptools' build/ scratch (here, in the copy) never ships a
-  # file since deleted from the tree, and a build/ of the user's own is left alone
+if [ "${1:-}" = "--onboard" ] || [ "${1:-}" = "--onboard-wheel" ]; then
+  # built from a copy of onboard/ and its own project file, so that the truck gets the runtime and nothing else
+  # of this tree, setuptools' build/ scratch (in the copy) never ships a file since deleted, and a build/ of the
+  # user's own is left alone
   src="$(mktemp -d)"
   trap 'rm -rf "$src"' EXIT
-  cp -r pyproject.toml README.md onboard tools trainer firmware_sim "$src"/
-  "$venv/bin/python" -m pip install --quiet "$src[onboard]"  # (reinstalled every time: a local directory)
+  cp -r packaging/onboard/pyproject.toml onboard "$src"/
+  find "$src" -name __pycache__ -prune -exec rm -rf {} +
+  if [ "$1" = "--onboard-wheel" ]; then
+    out="${2:-dist}"
+    mkdir -p "$out"
+    "$py" -m pip wheel --quiet --no-deps --wheel-dir "$out" "$src"
+    echo "coophaul: the truck's wheel is in $out (pip install it on the truck)"
+    exit 0
+  fi
+  venv="${2:-.venv-onboard}"
+  [ -x "$venv/bin/python" ] || "$py" -m venv "$venv"
+  "$venv/bin/python" -m pip install --quiet "$src"  # (reinstalled every time: a local directory)
   echo "coophaul: onboard-only environment ready in $venv"
   exit 0
 fi

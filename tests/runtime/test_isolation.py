@@ -132,18 +132,17 @@ def test_the_runtime_runs_in_an_onboard_only_install(root: Path, tmp_path: Path,
     where = subprocess.run([python, "-c", "import onboard; print(onboard.__file__)"],
                            capture_output=True, text=True, env=env, cwd="/").stdout.strip()
     assert Path(where).parent.parent.name == "site-packages"  # the installed copy, not this checkout's
-    # the `coophaul` command there lists every command, and one that needs a missing extra says which in one line
-    coophaul = str(Path(python).with_name("coophaul"))
-    listed = subprocess.run([coophaul, "--help"], capture_output=True, text=True, env=env, cwd="/")
-    assert listed.returncode == 0 and "onboard" in listed.stdout and "not in this install" in listed.stdout
-    train = subprocess.run([coophaul, "train", "--config", "maximum-fee0"], capture_output=True, text=True, env=env,
-                           cwd="/")
-    assert train.returncode == 2 and "pip install 'coophaul[train]'" in train.stderr
-    assert len(train.stderr.strip().splitlines()) == 1, train.stderr
-    # and a truck flashes itself there (no rich: plain progress lines)
+    # the truck's install is the runtime alone: no trainer, simulator, tools (fuzzers, benches) or tests
+    shipped = subprocess.run([python, "-c", "import importlib.util as u; print([m for m in ('tools', 'trainer', "
+                              "'firmware_sim', 'tests') if u.find_spec(m)])"], capture_output=True, text=True, env=env,
+                             cwd="/")
+    assert shipped.returncode == 0 and shipped.stdout.strip() == "[]", shipped.stdout + shipped.stderr
+    # and a truck installs a bundle itself, as `coophaul flash` has it do over ssh
     bundle, _, pub = greedy_bundle
-    flashed = subprocess.run([coophaul, "flash", str(bundle), "--target", str(tmp_path / "root2"), "--truck", "0",
-                              "--pub", str(pub), "--site", "default"], capture_output=True, text=True, env=env, cwd="/")
+    site_sha = load_site("default").sha256
+    flashed = subprocess.run([python, "-m", "onboard.bundle", "install", str(bundle), "--root", str(tmp_path / "root2"),
+                              "--truck", "0", "--pub", str(pub), "--site-sha256", site_sha, "--provision-pub"],
+                             capture_output=True, text=True, env=env, cwd="/")
     assert flashed.returncode == 0, flashed.stderr
     assert (tmp_path / "root2" / "current").is_symlink() and (tmp_path / "root2" / "signing.pub").is_file()
 

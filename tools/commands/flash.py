@@ -109,7 +109,8 @@ def register(sub: argparse._SubParsersAction) -> None:
                    help=f"also install this MAVLink signing key (`coophaul keys fleet`) as ROOT/{FLEET_KEY_NAME}, "
                    "mode 0600: the key the runtime signs with over --link mavlink (replaces another key there)")
     p.add_argument("--remote-python", metavar="CMD",
-                   help="ssh only: the Python on the truck that has coophaul[onboard] (default python3)")
+                   help="ssh only: the Python on the truck that has the truck's install, coophaul-onboard "
+                   "(tools/setup.sh --onboard-wheel DIR builds its wheel; default python3)")
     p.add_argument("--remote-pub", metavar="PATH",
                    help="ssh only: verify on the truck with this key file already there (default: send --pub "
                    "along with the bundle)")
@@ -217,8 +218,9 @@ def _install_failed(exc: FlashError, python: str) -> FlashError:
     """The remote install's error, with what to do where the truck's Python lacks (this) coophaul."""
     msg = str(exc)
     if ("No module named" in msg and "onboard" in msg) or msg.endswith("not found"):
-        return FlashError(f"{msg} ({python} on the truck has no coophaul: pip install 'coophaul[onboard]' there, "
-                          "or pass --remote-python CMD, e.g. --remote-python /opt/coophaul/venv/bin/python)")
+        return FlashError(f"{msg} ({python} on the truck has no coophaul runtime: pip install the wheel of "
+                          "`tools/setup.sh --onboard-wheel DIR` there, or pass --remote-python CMD, e.g. "
+                          "--remote-python /opt/coophaul/venv/bin/python)")
     if "unrecognized arguments" in msg:
         return FlashError(f"{msg} (the truck's coophaul is older than this one; upgrade it there)")
     return exc
