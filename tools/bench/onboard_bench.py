@@ -75,12 +75,16 @@ def decision_latency(site: str, model: Path, decisions: int = 10_000, seed: int 
     """Time ``decisions`` ticks and decisions back to back (and ``paced`` more, one control period apart) in a
     fresh interpreter that loads only the onboard runtime (:mod:`tools.bench.decision_latency`); returns its JSON.
     That is this checkout's code, or, with ``python``, the code of that interpreter's own install (a truck's)."""
-    cmd = [python or sys.executable, "-m", "tools.bench.decision_latency", "--model", str(model), "--site", site,
-           "--decisions", str(decisions), "--seed", str(seed), "--paced", str(paced), "--bytecodes", str(bytecodes)]
+    args = ["--model", str(model), "--site", site, "--decisions", str(decisions), "--seed", str(seed), "--paced",
+            str(paced), "--bytecodes", str(bytecodes)]
+    cmd = [sys.executable, "-m", "tools.bench.decision_latency", *args]
     env, cwd = None, REPO
-    if python is not None:  # outside the checkout, which `python -m` would put first on the path
+    if python is not None:
+        # A truck's install holds onboard/ alone: the script runs by its path (it imports only onboard), outside the
+        # checkout, which would otherwise come first on the path.
         from firmware_sim.sil import installed_env
 
+        cmd = [python, str(Path(__file__).with_name("decision_latency.py")), *args]
         env, cwd = installed_env(), model.parent
     done = subprocess.run(cmd, capture_output=True, text=True, cwd=cwd, env=env, check=False)
     if done.returncode != 0:
