@@ -28,12 +28,28 @@ def check_dir_path(path: str | os.PathLike, option: str) -> None:
                 raise CoophaulError(f"{option}: {str(p)!r} is not a directory, got {str(path)!r}")
             return
 
-# modules in tools.commands, in --help order; a command whose module is not installed is not offered, and one
-# whose packages are not (an onboard-only install on a truck has no torch, pydantic or rclpy) says so when run
-COMMANDS = ("train", "evaluate", "reproduce", "league", "export", "keys", "site", "sim", "faults", "onboard",
-            "flash", "monitor", "bench")
-# the extra that brings a command's packages (the rest need the train extra's)
+# the modules in tools.commands, in --help order, with their one-line help. Only the command given is imported (the
+# others' modules pull in torch, pydantic, ortools or rclpy): the list in --help is this table. A command whose
+# module is not installed is not offered, and one whose packages are not (an install without the train extra has
+# no torch or pydantic) is listed as such and says so in one line when run.
+COMMANDS = {
+    "train": "train swarms of trucks with MA-DDPG",
+    "evaluate": "score a run's swarms on the test task",
+    "reproduce": "the study's Tables 1-2 and Figures 5-8 with the baselines",
+    "league": "train and test every method on every site of a suite; leaderboard",
+    "export": "export a trained swarm as a signed ONNX bundle",
+    "keys": "create the key pair that signs bundles, or the fleet's MAVLink key",
+    "site": "validate, draw, solve a site map",
+    "sim": "software-in-the-loop: the world, its firmware and one real runtime process per truck",
+    "faults": "fault campaign: loss, latency, dropout, stalls, kills, injection, silence; the safety claim per row",
+    "onboard": "run one truck's onboard runtime",
+    "flash": "verify a bundle and install it on a truck (local dir or ssh)",
+    "monitor": "watch the fleet in ROS 2 (and record it as MCAP)",
+    "bench": "run a benchmark and print its figures",
+}
+# the extra that brings a command's packages (the rest need the train extra's), and the package that shows it there
 EXTRAS = {"monitor": "ros", "keys": "onboard", "onboard": "onboard", "flash": "onboard"}
+EXTRA_PACKAGE = {"train": "torch", "ros": "rclpy", "onboard": "onnxruntime"}
 
 
 def _interrupt(_signum: int, _frame: object) -> None:
@@ -72,7 +88,15 @@ def _ours(exc: ModuleNotFoundError) -> bool:
     return exc.name is None or exc.name.split(".")[0] in OUR_PACKAGES
 
 
-def build_parser() -> argparse.ArgumentParser:
+def invoked_command(argv: list[str]) -> str | None:
+    """The command ``argv`` runs: its first word that is not an option, where that is a command."""
+    first = next((a for a in argv if not a.startswith("-")), None)
+    return first if first in COMMANDS else None
+
+
+def build_parser(only: str | None = None, *, every: bool = True) -> argparse.ArgumentParser:
+    """The ``coophaul`` parser: every command's own parser, or (``every=False``) only ``only``'s, the others listed
+    from :data:`COMMANDS` without importing their modules."""
     parser = argparse.ArgumentParser(
         prog="coophaul",
         description="Autonomous RC dump trucks that learn to cooperate (game-theoretic MA-DDPG), "
@@ -82,8 +106,14 @@ def build_parser() -> argparse.ArgumentParser:
 
     parser.add_argument("--version", action="version", version=f"coophaul {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for name in COMMANDS:
+    for name, text in COMMANDS.items():
         if importlib.util.find_spec(f"tools.commands.{name}") is None:
+            continue
+        if not every and name != only:
+            package = EXTRA_PACKAGE[EXTRAS.get(name, "train")]
+            missing = importlib.util.find_spec(package) is None
+            sub.add_parser(name, help=f"(not in this install: needs {package}, from the "
+                           f"{EXTRAS.get(name, 'train')} extra)" if missing else text, add_help=False)
             continue
         try:
             importlib.import_module(f"tools.commands.{name}").register(sub)
@@ -96,7 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     ros_env.apply(os.environ)  # ROS 2 (the monitor) on 127.0.0.1 only, unless the environment chose otherwise
-    parser = build_parser()
+    argv = sys.argv[1:] if argv is None else argv
+    parser = build_parser(invoked_command(argv), every=False)
     args, unknown = parser.parse_known_args(argv)
     if unknown and not getattr(args, "unavailable", False):
         parser.parse_args(argv)  # argparse's own one-line error for what it does not know
@@ -113,6 +144,9 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print(f"coophaul {args.command}: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # the reader went away (`coophaul site list | head`): nothing more to say
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
 
 
 if __name__ == "__main__":

@@ -10,7 +10,7 @@ from pathlib import Path
 from onboard.control.drive_profile import check_speedup
 from onboard.errors import CoophaulError
 from onboard.runtime.realtime import check_priority
-from tools.cli import stop_on_signals
+from tools.cli import COMMANDS, stop_on_signals
 
 REPO = Path(__file__).resolve().parents[2]
 ONBOARD_VENV = ".venv-onboard"  # the Makefile's: the truck's install that make test and make bench-onboard build
@@ -24,7 +24,7 @@ _DEFAULTS: dict[str, object] = {}
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "bench",
-        help="run a benchmark and print its figures",
+        help=COMMANDS["bench"],
         description="Benchmarks, each measured against its baseline in the same run. env: agent-steps/s of the "
         "vectorized environment at B = 1, 64, 1024, 4096 against the PettingZoo wrapper stepping one environment "
         "at a time. train: seconds per training iteration for 1 and 64 batched swarms, and one swarm trained to "

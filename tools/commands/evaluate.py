@@ -7,12 +7,13 @@ import json
 from pathlib import Path
 
 from onboard.errors import CoophaulError
+from tools.cli import COMMANDS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "evaluate",
-        help="score a run's swarms on the test task",
+        help=COMMANDS["evaluate"],
         description="Run each swarm's actors greedily on the test task (200-step limit, the site's fixed start) "
         "plus seeded random starts, and compare with the exact optimum. --backend onnx scores an exported "
         "bundle through onnxruntime instead of the torch actors; the bundle is refused if its files do not "

@@ -7,12 +7,13 @@ import json
 from pathlib import Path
 
 from onboard.errors import CoophaulError
+from tools.cli import COMMANDS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "export",
-        help="export a trained swarm as a signed ONNX bundle",
+        help=COMMANDS["export"],
         # --key is required, but checked in cmd_export so that a missing one says how to make a key pair
         usage="%(prog)s [-h] --out BUNDLE --key KEYFILE [--swarm auto|INDEX] [--json] RUN_DIR",
         description="Export one swarm of a training run: truck_<id>.onnx per truck (input obs "

@@ -11,7 +11,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from tools.cli import check_dir_path, stop_on_signals
+from tools.cli import COMMANDS, check_dir_path, stop_on_signals
 
 QUICK_SEEDS = 3
 
@@ -21,7 +21,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "faults",
-        help="fault campaign: loss, latency, dropout, stalls, kills, injection, silence; the safety claim per row",
+        help=COMMANDS["faults"],
         description="Run a grid of faults over the fleet and write its table to DIR (faults.md, faults.json, "
         "faults.png; each run as it ends to DIR/runs.jsonl, so a stopped campaign resumes where it left off). Each "
         "row runs in lockstep (one process on a simulated clock, deterministic by seed: firmware_sim.lockstep) over "

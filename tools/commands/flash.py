@@ -34,7 +34,7 @@ from onboard.contract.observation import actor_io
 from onboard.contract.site import load_site
 from onboard.errors import CoophaulError
 from onboard.links.mavlink_keys import save_key
-from tools.cli import check_dir_path
+from tools.cli import COMMANDS, check_dir_path
 
 SSH_TIMEOUT_S = 300  # one ssh/scp step; a bundle is a few hundred KB
 CONNECT_S = 30
@@ -82,7 +82,7 @@ class SshTarget:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "flash",
-        help="verify a bundle and install it on a truck (local dir or ssh)",
+        help=COMMANDS["flash"],
         description="Verify BUNDLE for one truck and site, then install it under the target root: "
         "ROOT/bundles/<id>/ and an atomically switched ROOT/current symlink (ROOT/previous keeps the "
         "last version for rollback). An interrupted flash leaves the previous version active. "

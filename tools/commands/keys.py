@@ -23,6 +23,7 @@ from cryptography.hazmat.primitives.asymmetric.ed25519 import Ed25519PrivateKey
 from onboard.bundle import FLEET_KEY_NAME, PUB_NAME, key_id
 from onboard.errors import CoophaulError
 from onboard.links.mavlink_keys import generate_key, save_key
+from tools.cli import COMMANDS
 
 PRIVATE = "signing.key"
 PUBLIC = PUB_NAME  # the name `coophaul flash --pub` installs it under, the runtime's default
@@ -122,7 +123,7 @@ def load_signing_key(path: str | os.PathLike) -> Ed25519PrivateKey:
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "keys",
-        help="create the key pair that signs bundles, or the fleet's MAVLink key",
+        help=COMMANDS["keys"],
         description="Bundle signing keys. `keys new` writes signing.key (private, mode 0600: keep it on the "
         "exporting machine) and signing.pub (`coophaul flash --pub` verifies bundles with it and puts it on "
         "the truck as ROOT/signing.pub). `keys fleet` writes fleet.key (mode 0600), the MAVLink 2 signing key "

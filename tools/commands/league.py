@@ -7,7 +7,7 @@ import json
 import sys
 from pathlib import Path
 
-from tools.cli import check_dir_path
+from tools.cli import COMMANDS, check_dir_path
 from tools.commands.reproduce import select_setups
 from tools.commands.train import check_dask_address, parse_overrides
 
@@ -17,7 +17,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "league",
-        help="train and test every method on every site of a suite; leaderboard",
+        help=COMMANDS["league"],
         description="Trains the study's four setups, independent DDPG and centralised MADDPG (--swarms swarms "
         "each) on every site of the suite, runs the rules and random, and sets them against the optimum or "
         "its bounds (recorded, or solved here): LEADERBOARD.md, league.json and leaderboard.png in --out, "

@@ -16,7 +16,7 @@ from typing import Any
 from onboard.contract.messages import MONITOR_ESTOP_SOURCE
 from onboard.errors import CoophaulError
 from onboard.runtime.config import LINK_NAMES, check_link_options, check_max_seconds
-from tools.cli import check_dir_path
+from tools.cli import COMMANDS, check_dir_path
 
 ROS_MISSING = ("the ROS 2 monitor needs rclpy and the message packages, tf2_msgs among them: bash tools/setup.sh "
                "installs them (ROS 2 Jazzy wheels, Python 3.11; tf2_msgs is built, which needs cmake and a C++ "
@@ -26,7 +26,7 @@ ROS_MISSING = ("the ROS 2 monitor needs rclpy and the message packages, tf2_msgs
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "monitor",
-        help="watch the fleet in ROS 2 (and record it as MCAP)",
+        help=COMMANDS["monitor"],
         description="A ground station on its own link that hears every truck's broadcast state and publishes "
         "it to ROS 2: /truck_<id>/odom (nav_msgs/Odometry), /truck_<id>/pose (geometry_msgs/PoseStamped), "
         "/truck_<id>/action (std_msgs/String, when it changes), /site/markers (visualization_msgs/MarkerArray), "

@@ -4,13 +4,15 @@ from __future__ import annotations
 
 import argparse
 
+from tools.cli import COMMANDS
+
 
 def register(sub: argparse._SubParsersAction) -> None:
     from onboard.runtime.config import add_arguments
 
     p = sub.add_parser(
         "onboard",
-        help="run one truck's onboard runtime",
+        help=COMMANDS["onboard"],
         description="The onboard runtime of one truck: verifies and loads ROOT/current (refusing, with one line, "
         "a bundle whose signature or hashes fail or that is meant for another truck, site or observation "
         "layout), then runs its own ONNX actor at one decision per decision step, a Kalman-filtered pose, "

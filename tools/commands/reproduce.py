@@ -7,14 +7,14 @@ import json
 import sys
 from pathlib import Path
 
-from tools.cli import check_dir_path
+from tools.cli import COMMANDS, check_dir_path
 from tools.commands.train import check_dask_address, is_run, parse_overrides
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "reproduce",
-        help="the study's Tables 1-2 and Figures 5-8 with the baselines",
+        help=COMMANDS["reproduce"],
         description="Train N swarms of each of the study's setups (expectation vs maximum belief at fee 0.6; "
         "fee 0 vs fee 1 with the maximum belief) and the learned baselines (independent DDPG, centralised MADDPG) "
         "on the default site, test them, and write DIR/REPORT.md, report.json and PNG figures next to the "

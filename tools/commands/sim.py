@@ -9,7 +9,7 @@ import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from tools.cli import stop_on_signals
+from tools.cli import COMMANDS, stop_on_signals
 
 if TYPE_CHECKING:
     from onboard.contract.site import Site
@@ -20,7 +20,7 @@ TIMEOUT_STEPS = 540  # the default --timeout, in decision steps (a finished test
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "sim",
-        help="software-in-the-loop: the world, its firmware and one real runtime process per truck",
+        help=COMMANDS["sim"],
         description="Install BUNDLE into a bundle root per truck, start the simulated world and every truck's "
         "firmware (python -m firmware_sim) and one onboard runtime process per truck (python -m onboard.runtime), "
         "connected over CAN (the slcan hub: a software bus of ptys) or signed MAVLink 2 on 127.0.0.1, and run "

@@ -9,12 +9,13 @@ from pathlib import Path
 
 from onboard.contract.site import SHIPPED, load_site
 from onboard.errors import CoophaulError
+from tools.cli import COMMANDS
 
 
 def register(sub: argparse._SubParsersAction) -> None:
     p = sub.add_parser(
         "site",
-        help="validate, draw, solve a site map",
+        help=COMMANDS["site"],
         description="Work with site maps. SITE is a shipped site name "
         f"({', '.join(SHIPPED)}) or a path to a YAML site map.",
     )

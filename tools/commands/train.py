@@ -12,7 +12,7 @@ from urllib.parse import urlsplit
 import yaml
 
 from onboard.errors import CoophaulError
-from tools.cli import check_dir_path
+from tools.cli import COMMANDS, check_dir_path
 
 
 def parse_overrides(pairs: list[str]) -> dict:
@@ -84,7 +84,7 @@ def register(sub: argparse._SubParsersAction) -> None:
 
     p = sub.add_parser(
         "train",
-        help="train swarms of trucks with MA-DDPG",
+        help=COMMANDS["train"],
         description="Train N independent swarms (one per seed) in the same tensors. Writes RUN_DIR/run.json, "
         "metrics.csv (a row per swarm per test evaluation), checkpoint.pt (atomic; --resume continues it), "
         "actors.pt and results.json. A RUN_DIR that already holds a run is refused unless --resume continues it "
