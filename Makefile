@@ -49,8 +49,12 @@ lint: $(STAMP)
 	$(BIN)/ruff check .
 
 # the onboard-only install runs the runtime too (tests/runtime/test_isolation.py)
+# the suite in PYTEST_WORKERS processes (pytest-xdist), a test file to each in turn: the files that start the fleet
+# (hubs, worlds, runtimes) keep their module fixtures and ports to themselves
+PYTEST_WORKERS ?= 2
 test: $(STAMP) $(ONBOARD_STAMP) lint
-	COOPHAUL_ONBOARD_PYTHON=$(abspath $(ONBOARD_VENV))/bin/python $(BIN)/python -m pytest -q
+	COOPHAUL_ONBOARD_PYTHON=$(abspath $(ONBOARD_VENV))/bin/python $(BIN)/python -m pytest -q -n $(PYTEST_WORKERS) \
+		--dist loadfile
 
 bench: $(STAMP)
 	$(BIN)/coophaul bench env
