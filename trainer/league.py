@@ -144,13 +144,17 @@ def plot_leaderboard(report: dict, path: Path) -> None:
         hi = [(site["rows"][n]["median_ci95"][1] or med[i]) - med[i] for i, n in enumerate(names)]
         colors = ["tab:green" if n == site["winner"] else "tab:blue" for n in names]
         ax.barh(names, med, xerr=[lo, hi], color=colors)
+        for i, n in enumerate(names):  # how many finished: a median of few finishers is worth less
+            row = site["rows"][n]
+            ax.annotate(f"{row['finished']}/{row['swarms']}", (0, i), xytext=(3, 0), textcoords="offset points",
+                        va="center", fontsize=7, color="white" if row["finished"] else "black")
         ax.axvline(site["upper_bound"], color="k", ls="--", label="optimum / upper bound")
         if site["lower_bound"] != site["upper_bound"]:
             ax.axvline(site["lower_bound"], color="grey", ls=":", label="lower bound")
         if site["best_rule_steps"]:
             ax.axvline(site["best_rule_steps"], color="tab:red", ls="-.", label="best rule")
         ax.set_title(site["name"])
-        ax.set_xlabel("median test steps (finishing swarms)")
+        ax.set_xlabel("median test steps of finishers (on the bar: finished)", fontsize=8)
         ax.invert_yaxis()
     axes[0][0].legend(fontsize=7)
     fig.tight_layout()
