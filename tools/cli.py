@@ -94,9 +94,9 @@ def invoked_command(argv: list[str]) -> str | None:
     return first if first in COMMANDS else None
 
 
-def build_parser(only: str | None = None, *, every: bool = True) -> argparse.ArgumentParser:
-    """The ``coophaul`` parser: every command's own parser, or (``every=False``) only ``only``'s, the others listed
-    from :data:`COMMANDS` without importing their modules."""
+def build_parser(command: str | None) -> argparse.ArgumentParser:
+    """The ``coophaul`` parser: ``command``'s own parser, the other commands listed from :data:`COMMANDS` without
+    importing their modules."""
     parser = argparse.ArgumentParser(
         prog="coophaul",
         description="Autonomous RC dump trucks that learn to cooperate (game-theoretic MA-DDPG), "
@@ -109,11 +109,12 @@ def build_parser(only: str | None = None, *, every: bool = True) -> argparse.Arg
     for name, text in COMMANDS.items():
         if importlib.util.find_spec(f"tools.commands.{name}") is None:
             continue
-        if not every and name != only:
+        if name != command:
             package = EXTRA_PACKAGE[EXTRAS.get(name, "train")]
-            missing = importlib.util.find_spec(package) is None
-            sub.add_parser(name, help=f"(not in this install: needs {package}, from the "
-                           f"{EXTRAS.get(name, 'train')} extra)" if missing else text, add_help=False)
+            if importlib.util.find_spec(package) is None:
+                _unavailable(sub, name, package)
+            else:
+                sub.add_parser(name, help=text, add_help=False)
             continue
         try:
             importlib.import_module(f"tools.commands.{name}").register(sub)
@@ -127,7 +128,7 @@ def build_parser(only: str | None = None, *, every: bool = True) -> argparse.Arg
 def main(argv: list[str] | None = None) -> int:
     ros_env.apply(os.environ)  # ROS 2 (the monitor) on 127.0.0.1 only, unless the environment chose otherwise
     argv = sys.argv[1:] if argv is None else argv
-    parser = build_parser(invoked_command(argv), every=False)
+    parser = build_parser(invoked_command(argv))
     args, unknown = parser.parse_known_args(argv)
     if unknown and not getattr(args, "unavailable", False):
         parser.parse_args(argv)  # argparse's own one-line error for what it does not know
