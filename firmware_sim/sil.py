@@ -613,7 +613,6 @@ class Sil:
             "runtimes": [{"truck": i, "decisions": s.get("decisions"),
                           "delivered": s.get("delivered"),
                           "jitter_ms": s.get("jitter_ms"), "decision_us": s.get("decision_us"),
-                          "decision_split_us": s.get("decision_split_us"),
                           "tick_us": s.get("tick_us"), "tick_parts_us": s.get("tick_parts_us"),
                           "loop_policy": s.get("loop_policy"),
                           "rss_mb": s.get("rss_mb"), "peak_rss_mb": s.get("peak_rss_mb"),

@@ -42,11 +42,3 @@ def action_names(site: Site) -> list[str]:
     return ["wait"] + [f"exit_{k}" for k in range(site.graph.max_degree)]
 
 
-def describe_exits(site: Site, cell: int) -> dict[str, str]:
-    """What each action does from ``cell``: action name -> destination cell name."""
-    g = site.graph
-    out = {"wait": g.cell_name(site, cell)}
-    for k, nb in enumerate(g.neighbors[cell]):
-        if nb >= 0:
-            out[f"exit_{k}"] = g.cell_name(site, int(nb))
-    return out

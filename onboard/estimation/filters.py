@@ -240,9 +240,6 @@ class PoseFilter:
         p = self.ekf.P
         return _max_sigma_2x2(float(p[0, 0]), float(p[0, 1]), float(p[1, 1]))
 
-    def heading_sigma(self) -> float:
-        return math.sqrt(float(self.ekf.P[2, 2])) if self.initialized else math.inf
-
     def is_confident(self, max_sigma_m: float) -> bool:
         """Whether the position is known to within ``max_sigma_m`` (1-sigma, worst axis)."""
         return self.position_sigma() <= max_sigma_m

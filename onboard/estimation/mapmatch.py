@@ -122,10 +122,6 @@ class MapMatcher:
         self._buckets = [tuple((int(k), cells[k], z0[k], dzc[k], dz[k]) for k in np.flatnonzero(row)) for row in near]
 
     @property
-    def n_segments(self) -> int:
-        return int(self._seg_cell.shape[0])
-
-    @property
     def cell(self) -> int:
         """The cell of the last :meth:`match` (``OFF_MAP`` before the first)."""
         return self._cell

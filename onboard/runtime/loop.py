@@ -356,7 +356,6 @@ class RuntimeLoop:
                                                                   strict=True)},
             "decision_us": core.decision_us.summary(1.0, 1),  # after the send
             # where it went: on the CPU or off it (preempted, blocked, host); decisions over budget by cause
-            "decision_split_us": core.decision_split.summary() if core.decision_split is not None else None,
             "loop_policy": loop_policy(),  # the loop thread's scheduler (--rt-priority)
             "rss_mb": round(mem["rss"], 1),
             "peak_rss_mb": round(mem["peak"], 1),

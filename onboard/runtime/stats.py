@@ -8,9 +8,7 @@ from __future__ import annotations
 
 import gc
 import math
-import resource
 import sys
-import time
 from collections import deque
 from collections.abc import Iterable
 
@@ -85,77 +83,6 @@ class Samples:
 
 
 # where a slow decision's time went, by what kept it longest (DecisionSplit.over_budget)
-SPLIT_CAUSES = ("on_cpu", "preempted", "blocked", "host")
-DECISION_BUDGET_US = 5000.0  # the decision p99 target: decisions slower than this are sorted by cause
-
-# this thread's context switches (Linux, BSD); getrusage holds the interpreter's lock, unlike a read of /proc
-_RUSAGE_WHO: int | None = getattr(resource, "RUSAGE_THREAD", None)
-
-
-class DecisionSplit:
-    """Where the wall time of each decision went: on this thread's CPU (``time.thread_time``), or off it
-    (the rest). Off the CPU, the thread's own context switches say why: *preempted* (involuntary switches:
-    runnable, another task held the CPU), *blocked* (voluntary: it waited, on the interpreter's lock for
-    one, which another thread of the process held), or *host* (off the CPU with no switch at all: the
-    vCPU itself was taken away by the hypervisor, which the guest sees as steal). Marked just outside the
-    timed window, by the thread that decides, with calls that keep the interpreter's lock (a read of
-    /proc would let another thread take it there).
-
-    ``on_cpu_us`` and ``off_cpu_us`` keep each decision's parts; decisions over ``budget_us`` are counted by
-    the cause that kept them longest (``over_budget``): on the CPU if most of their time was, else the
-    switches' (blocked if it waited at all; where switches are not counted, ``switches_counted`` false,
-    every slow decision off the CPU reads as host). A slow decision's cause, without a profiler on the truck."""
-
-    def __init__(self, capacity: int = 1 << 14, budget_us: float = DECISION_BUDGET_US) -> None:
-        self.on_cpu_us = Samples(capacity)
-        self.off_cpu_us = Samples(capacity)
-        self.budget_us = budget_us
-        self.over_budget = dict.fromkeys(SPLIT_CAUSES, 0)
-        self.switches = {"involuntary": 0, "voluntary": 0}  # during the decisions, all of them
-        self.page_faults = {"all": 0, "over_budget": 0}  # during them (the kernel's time for one is on_cpu)
-
-    @staticmethod
-    def mark() -> tuple[int, int, int, int]:
-        """This thread's counters now: its CPU time (ns), its voluntary and involuntary context switches and its
-        page faults so far (-1 each of the last three where the platform does not count them per thread). The
-        wall time is the caller's own timing of the decision (:meth:`add`'s ``wall_us``)."""
-        if _RUSAGE_WHO is None:
-            return time.thread_time_ns(), -1, -1, -1
-        ru = resource.getrusage(_RUSAGE_WHO)
-        return time.thread_time_ns(), ru.ru_nvcsw, ru.ru_nivcsw, ru.ru_minflt + ru.ru_majflt
-
-    def add(self, start: tuple[int, int, int, int], end: tuple[int, int, int, int], wall_us: float) -> None:
-        """One decision, from the marks either side of it and its own timed wall time."""
-        cpu = min(wall_us, (end[0] - start[0]) * 1e-3)
-        off = wall_us - cpu
-        self.on_cpu_us.add(cpu)
-        self.off_cpu_us.add(off)
-        voluntary, involuntary, faults = end[1] - start[1], end[2] - start[2], end[3] - start[3]
-        slow = wall_us > self.budget_us
-        if start[1] >= 0:
-            self.switches["voluntary"] += voluntary
-            self.switches["involuntary"] += involuntary
-            self.page_faults["all"] += faults
-            if slow:
-                self.page_faults["over_budget"] += faults
-        if slow:
-            if cpu >= off:
-                cause = "on_cpu"
-            elif voluntary > 0:
-                cause = "blocked"
-            elif involuntary > 0:
-                cause = "preempted"
-            else:
-                cause = "host"
-            self.over_budget[cause] += 1
-
-    def summary(self) -> dict[str, object]:
-        return {"on_cpu": self.on_cpu_us.summary(1.0, 1), "off_cpu": self.off_cpu_us.summary(1.0, 1),
-                "switches": dict(self.switches), "page_faults": dict(self.page_faults),
-                "switches_counted": _RUSAGE_WHO is not None, "budget_us": self.budget_us,
-                "over_budget": dict(self.over_budget)}
-
-
 class VetoLog:
     """Veto reasons seen by the loop: episodes (a reason becoming active), ticks vetoed, and a change log.
 

@@ -25,7 +25,7 @@ from onboard.control.safety import SafetyConfig
 from onboard.decider.decider import Actor, Decider
 from onboard.decider.decision import Decision, DecisionRequest
 from onboard.decider.task_belief import TaskBelief
-from onboard.runtime.stats import DecisionSplit, Samples
+from onboard.runtime.stats import Samples
 
 __all__ = ["Actor", "TickResult", "TruckRuntime"]
 
@@ -42,7 +42,6 @@ class TruckRuntime:
         self.controller = Controller(site, truck, self.profile, self.decider.task, expected_peers=expected_peers,
                                      safety_config=safety_config)
         self.decision_us = Samples()
-        self.decision_split: DecisionSplit | None = DecisionSplit()  # where each decision's time went
         self._request: DecisionRequest | None = None
 
     def on_message(self, msg: Message, now: float) -> bool:
@@ -60,14 +59,9 @@ class TruckRuntime:
         request, self._request = self._request, None
         if request is None:
             return None
-        split = self.decision_split
-        before = DecisionSplit.mark() if split is not None else None
         t0 = time.perf_counter()
         decision = self.decider.decide(request)
-        wall_us = (time.perf_counter() - t0) * 1e6
-        self.decision_us.add(wall_us)
-        if split is not None and before is not None:
-            split.add(before, DecisionSplit.mark(), wall_us)
+        self.decision_us.add((time.perf_counter() - t0) * 1e6)
         self.controller.answer(decision)
         return decision
 

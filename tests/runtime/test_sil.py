@@ -58,13 +58,7 @@ def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[
         assert rt["tick_us"]["n"] > rt["decision_us"]["n"] > 0, rt
         assert {k: v["n"] for k, v in rt["tick_parts_us"].items()} == dict.fromkeys(("read", "control", "send"),
                                                                                   rt["tick_us"]["n"]), rt
-        # where each decision's time went, every decision split; the slow ones sorted by the part that took most
         assert rt["loop_policy"].startswith("fifo") == _may_use_fifo(), rt  # real-time by default where it may
-        split = rt["decision_split_us"]
-        assert split["switches_counted"] is True
-        assert split["on_cpu"]["n"] == split["off_cpu"]["n"] == rt["decision_us"]["n"]
-        assert 0 < split["on_cpu"]["p50"] <= rt["decision_us"]["p50"], split
-        assert sum(split["over_budget"].values()) <= rt["decision_us"]["n"]
     stats = result["link_stats"]
     assert all(v["delivered"] > 100 for s in stats["runtimes"].values() for v in s.values())
     assert stats["firmware"] and all(v["delivered"] > 100 for v in stats["firmware"].values())

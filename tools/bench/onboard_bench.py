@@ -118,7 +118,7 @@ def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Pr
                        "in_loop_tick_parts_us": r.get("tick_parts_us"),
                        "rss_mb": r["rss_mb"],
                        "peak_rss_mb": r["peak_rss_mb"], "rss_parts_mb": r.get("rss_parts_mb"),
-                       "in_loop_decide_us": r["decision_us"], "in_loop_split_us": r.get("decision_split_us"),
+                       "in_loop_decide_us": r["decision_us"],
                        "loop_policy": r.get("loop_policy")} for r in rts],
         "p99_ms": max((r["jitter_ms"] or {}).get("p99", math.nan) for r in rts),
         "rss_mb": max(r["peak_rss_mb"] or math.nan for r in rts),
