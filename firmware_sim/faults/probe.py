@@ -47,14 +47,14 @@ class OnePathWire(FaultWire):
 
 def replay_check(frames: int = 10_000, replays_per_frame: int = 9, seed: int = 0) -> dict[str, int]:
     """One CAN id's genuine frames, each followed by replays of its last 64, through the receiver's counter check."""
-    from onboard.links.can_codec import DEFAULT_MAX_COUNTER_DELTA
+    from onboard.links.can_codec import COUNTER_MODULO, DEFAULT_MAX_COUNTER_DELTA
     from onboard.links.e2e import SequenceCheck
     from onboard.links.errors import LinkDecodeError
 
-    rng, check, seen = random.Random(seed), SequenceCheck(16, DEFAULT_MAX_COUNTER_DELTA), []
+    rng, check, seen = random.Random(seed), SequenceCheck(COUNTER_MODULO, DEFAULT_MAX_COUNTER_DELTA), []
     out = {"genuine_accepted": 0, "genuine_refused": 0, "replays_accepted": 0, "replays_refused": 0}
     for k in range(frames):
-        t, counter = 0.1 * k, (k + 1) % 16
+        t, counter = 0.1 * k, (k + 1) % COUNTER_MODULO
         for value, kind in [(counter, "genuine"), *((None, "replays") for _ in range(replays_per_frame))]:
             c = counter if value is not None else rng.choice(seen)
             try:

@@ -31,7 +31,7 @@ from onboard.links.can_schema import MAX_TRUCK, CanSchema, FrameSpec, load_schem
 from onboard.links.e2e import SequenceCheck, e2e_crc
 from onboard.links.errors import LinkDecodeError, LinkEncodeError, Reason
 
-COUNTER_MODULO = 16
+COUNTER_MODULO = 256
 DEFAULT_MAX_COUNTER_DELTA = 3  # up to two frames of one id may be lost in a row
 
 # DBC frame -> ((dataclass field, DBC signal, python type), ...). The truck is in the id, not here.
@@ -190,7 +190,7 @@ class CanDecoder:
         if data[0] != e2e_crc(spec.data_id | truck, data[1:]):
             raise LinkDecodeError(Reason.BAD_CRC, f"{spec.name} 0x{arbitration_id:X}")
         now = self._clock()
-        counter = data[1] & 0x0F
+        counter = data[1]
         self.sequence.check(arbitration_id, counter, now, spec.stale_after_s)
         if timestamp is not None and now - timestamp > spec.stale_after_s:
             raise LinkDecodeError(Reason.STALE, f"{spec.name} {now - timestamp:.3f} s old")

@@ -96,7 +96,7 @@ class CanSchema:
         if data_id & TRUCK_MASK or not 0 <= data_id <= 0xFFFF:
             raise LinkInitError(f"{where}: E2EDataID 0x{data_id:X} must be 16-bit with a zero low nibble")
         signals = {s.name: s for s in m.signals}
-        for name, start, length in (("CRC", 0, 8), ("Counter", 8, 4)):
+        for name, start, length in (("CRC", 0, 8), ("Counter", 8, 8)):
             s = signals.get(name)
             if s is None or s.start != start or s.length != length or s.byte_order != "little_endian":
                 raise LinkInitError(f"{where}: signal {name} must be {start}|{length}@1+")

@@ -2,9 +2,9 @@
 
 AUTOSAR E2E profile 1 style: the CRC covers the frame's data id (so a frame put on
 the wrong identifier fails) and the counter lets a receiver tell loss (a gap),
-repetition (no step) and a restarted sender apart. The same :class:`SequenceCheck`
-judges CAN's 4-bit counters and MAVLink's 8-bit sequence numbers, so both links
-count ``replay`` and ``counter_jump`` by one rule.
+repetition (no step), a replay (behind the last) and a restarted sender apart. The
+same :class:`SequenceCheck` judges CAN's counters and MAVLink's sequence numbers (8-bit
+both), so both links count ``replay`` and ``counter_jump`` by one rule.
 """
 
 from __future__ import annotations
@@ -48,12 +48,15 @@ def e2e_crc(data_id: int, body: bytes | bytearray) -> int:
 
 
 class SequenceCheck:
-    """Per-stream rolling-counter check: reject repeats and jumps, resync after a jump or a silence.
+    """Per-stream rolling-counter check: reject repeats, replays and jumps, resync after a jump or a silence.
 
     ``max_delta`` is the largest accepted step (1 = no frame may be lost); ``None``
-    turns the jump check off (repeats are still replays). A stream silent for longer
-    than ``reset_after_s`` starts afresh, so a restarted sender is accepted at once.
-    After a jump the receiver resyncs to the new counter, so one fault costs one frame.
+    turns the jump check off (repeats are still replays). A counter behind the last (a
+    step of half the modulo or more) is a replay of an older frame: refused, and the
+    stream's count stays where it was, so replays cannot take a stream over. A stream
+    silent for longer than ``reset_after_s`` starts afresh, so a restarted sender is
+    accepted at once. After a forward jump the receiver resyncs to the new counter, so
+    one fault costs one frame.
     """
 
     __slots__ = ("_last", "max_delta", "modulo")
@@ -78,6 +81,8 @@ class SequenceCheck:
             delta = (counter - last[0]) % self.modulo
             if delta == 0 and repeat_is_replay:
                 raise LinkDecodeError(Reason.REPLAY, f"counter {counter} repeated")
+            if 2 * delta >= self.modulo and repeat_is_replay:
+                raise LinkDecodeError(Reason.REPLAY, f"counter {counter} behind {last[0]}")
             if delta == 0 or (self.max_delta is not None and delta > self.max_delta):
                 self._last[key] = (counter, now)
                 raise LinkDecodeError(Reason.COUNTER_JUMP, f"counter {last[0]} -> {counter}")

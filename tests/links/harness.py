@@ -50,6 +50,9 @@ SAMPLES: dict[type, Message] = {
 }
 
 
+HEADING_TOL_RAD = math.pi / 1024  # half a step of CAN's 10-bit heading
+
+
 def assert_same_message(sent: Message, got: Message | None, tol: float = 2e-3) -> None:
     """Equal up to the wire's resolution: floats within ``tol`` (angles modulo 2 pi), the rest exact."""
     assert got is not None, f"nothing received for {sent}"
@@ -58,9 +61,11 @@ def assert_same_message(sent: Message, got: Message | None, tol: float = 2e-3) -
         a, b = getattr(sent, f.name), getattr(got, f.name)
         if isinstance(a, float) and not isinstance(a, bool):
             d = abs(a - b)
+            limit = tol
             if f.name == "heading_rad":
                 d = abs((a - b + math.pi) % (2 * math.pi) - math.pi)
-            assert d <= tol, f"{type(sent).__name__}.{f.name}: sent {a}, got {b}"
+                limit = max(tol, HEADING_TOL_RAD)
+            assert d <= limit, f"{type(sent).__name__}.{f.name}: sent {a}, got {b}"
         else:
             assert a == b and type(a) is type(b), f"{type(sent).__name__}.{f.name}: sent {a!r}, got {b!r}"
 

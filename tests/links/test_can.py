@@ -138,7 +138,7 @@ def test_counter_wraps_and_restarted_sender_resyncs() -> None:
     clock = Clock()
     enc, dec = CanEncoder(SCHEMA), CanDecoder(SCHEMA, wall_clock=clock)
     cmd = SAMPLES[DriveCommand]
-    for _ in range(40):  # wraps 15 -> 0 twice
+    for _ in range(600):  # wraps 255 -> 0 twice
         clock.t += 0.02
         assert dec.decode(*enc.encode(cmd)[0], clock.t) is not None
     fresh = CanEncoder(SCHEMA)  # counters restart at 0: a jump if it came at once...
@@ -161,6 +161,11 @@ def test_sequence_check_rules() -> None:
         seq.check("a", 7, 0.0, 1.0)
     assert e.value.reason is Reason.COUNTER_JUMP
     seq.check("a", 8, 0.0, 1.0)  # resynced to 7
+    for behind in (6, 1, 0):  # older frames (a step of half the modulo or more): replays, and the count stays
+        with pytest.raises(LinkDecodeError) as e:
+            seq.check("a", behind, 0.0, 1.0)
+        assert e.value.reason is Reason.REPLAY
+    seq.check("a", 9, 0.0, 1.0)
     seq.check("b", 0, 0.0, 1.0)  # streams are independent
     with pytest.raises(ValueError):
         SequenceCheck(16, 16)
