@@ -155,8 +155,9 @@ def run_lockstep(site: Site, actors: Sequence[Actor], *, seed: int = 0, speedup:
             drained[i] = now
         for i in running:
             res = cores[i].control(now)
-            if wire.command(i, res.drive, now):
-                fws[i].on_message(res.drive, now)
+            for _ in range(res.drive_copies):
+                if wire.command(i, res.drive, now):
+                    fws[i].on_message(res.drive, now)
             if res.arm is not None and wire.command(i, res.arm, now):
                 fws[i].on_message(res.arm, now)
             if res.state is not None:

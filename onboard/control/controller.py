@@ -53,6 +53,9 @@ AHEAD_EXTRA_UNITS = 0.1  # the next move is decided this far before the braking 
 CARRY_MAX_TURN_RAD = math.radians(50.0)  # a next move turning less than this is driven into without braking
 HELD_RECHECK_STEPS = 0.25  # a held move is decided again once its cell clears, this many steps after the last
 ARM_PERIOD_S = period_s(ArmCommand)
+# A command the safety layer made slower than the last one goes out this many times in its tick, so that one lost
+# frame does not leave the drive on the last, faster command for another tick (a loss of p loses all with p^3).
+SLOWED_COPIES = 3
 # A state broadcast goes out at its 10 Hz, and at once (at most one a tick) when what the peers extrapolate
 # from the last one has gone wrong: the speed has changed by this fraction of nominal, or the move has.
 STATE_SPEED_CHANGE_FRACTION = 0.2
@@ -72,6 +75,7 @@ class TickResult:
     request: DecisionRequest | None  # a decision is due: for the Decider, after the send
     behaviour: str  # the behaviour that drove this tick (onboard.control.behaviours)
     proposed: DriveCommand  # what it proposed, before the safety layer
+    drive_copies: int = 1  # how many times to send ``drive`` (SLOWED_COPIES when the safety layer slowed it)
     answer: Decision | None = None  # the Decider's answer to the request, once taken (TruckRuntime.tick)
 
     @property
@@ -93,6 +97,7 @@ class Controller:
         if not 0 <= truck < site.n_trucks:
             raise CoophaulError(f"--truck: {truck} is not a truck of site {site.name!r} (0..{site.n_trucks - 1})")
         self.site, self.truck, self.profile = site, truck, profile
+        self._last_drive: DriveCommand | None = None
         self.task = task  # the Decider's task belief, read here (in service, loaded, delivered)
         s = site.scale_m
         # a silent firmware's drive brakes as this truck brakes
@@ -243,8 +248,12 @@ class Controller:
                 self._blocked_since = now
         else:
             self._blocked_since = None
-        return TickResult(decision.command, decision, arm, self._state_due(now, x, y, h), request, winner.name,
-                          proposed)
+        drive, last = decision.command, self._last_drive
+        self._last_drive = drive
+        slowed = (drive != proposed and last is not None and last.enable
+                  and (not drive.enable or abs(drive.speed_mps) < abs(last.speed_mps) - 0.01))
+        return TickResult(drive, decision, arm, self._state_due(now, x, y, h), request, winner.name,
+                          proposed, SLOWED_COPIES if slowed else 1)
 
     def _apply(self, d: Decision) -> None:
         """Drive the decision from now on, from the pose it was taken at; one taken ahead, from the arrival."""

@@ -287,11 +287,13 @@ class RuntimeLoop:
 
     def _send(self, result: TickResult) -> None:
         fw = self.links.firmware
-        for msg, link in ((result.arm, fw), (result.drive, fw), (result.state, self.links.peers)):
+        for msg, link, copies in ((result.arm, fw, 1), (result.drive, fw, result.drive_copies),
+                                  (result.state, self.links.peers, 1)):
             if msg is None:
                 continue
             try:
-                link.send(msg)
+                for _ in range(copies):
+                    link.send(msg)
             except CoophaulError as exc:  # a busy bus: the firmware watchdog brakes if this goes on
                 self.send_errors += 1
                 if self.send_errors <= 5:

@@ -528,3 +528,29 @@ def test_a_move_held_on_an_unchanging_observation_is_a_standstill_and_a_draw_bre
             break
     assert core.counts()["holds"] >= 5 and core.decider.standstill.draws >= 1
     assert core.controller.move_to not in (j2, ex)  # drawn: the other exit, taken
+
+
+def test_a_command_the_safety_layer_slows_goes_out_several_times_and_only_then() -> None:
+    """One lost frame must not leave the drive on its last, faster command: the tick the safety layer brakes a
+    moving truck sends its command SLOWED_COPIES times; driving on, and braking on, it sends one."""
+    from onboard.contract.messages import EStop
+    from onboard.control.controller import SLOWED_COPIES
+
+    j2, ex = NODE["J2"], NODE["L"]
+    to = 1 + [int(c) for c in G.neighbors[j2]].index(ex)
+    core = TruckRuntime(SITE, 0, _Always(to), DriveProfile(SITE), expected_peers=())
+    t = _operating_at(core, j2, 0.0, 5.0)
+    x, y = (float(v) for v in G.cell_xy[j2] * SITE.scale_m)
+    core.force_decision()
+    copies = []
+    for _ in range(10):
+        t += 0.02
+        core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
+        core.on_message(PositionFix(0, x, y, 0.02), t)
+        r = core.tick(t)
+        copies.append(r.drive_copies)
+    assert r.drive.enable and r.drive.speed_mps > 0.0 and set(copies) == {1}, (r.drive, copies)
+    core.on_message(EStop(source=9, engaged=True), t)
+    braked, braking = core.tick(t + 0.02), core.tick(t + 0.04)
+    assert not braked.drive.enable and braked.drive_copies == SLOWED_COPIES
+    assert not braking.drive.enable and braking.drive_copies == 1
