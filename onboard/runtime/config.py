@@ -100,8 +100,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    "speed, 2 s a decision step on the default site; coophaul sim uses 6); must match the firmware")
     p.add_argument("--control-hz", type=float, default=50.0, metavar="HZ", help="control loop rate (default 50)")
     p.add_argument("--spin-ms", type=float, default=2.0, metavar="MS",
-                   help="the end of each control period spent polling the clock instead of asleep, so that ticks "
-                   "wake on time (default 2, a tenth of a core at 50 Hz; 0 sleeps only)")
+                   help="the end of each control period spent awake, reading the links (so the tick finds little "
+                   "left to decode) and polling the clock, so that ticks wake on time (default 2, a tenth of a core "
+                   "at 50 Hz; 0 sleeps only)")
     p.add_argument("--rt-priority", type=int, default=DEFAULT_RT_PRIORITY, metavar="N",
                    help=f"run the loop's thread at SCHED_FIFO priority N (1-99; default {DEFAULT_RT_PRIORITY}; 0: the "
                    "normal scheduler), so that no task that wakes up takes the CPU from a tick; it needs root, "

@@ -10,7 +10,9 @@ Two layers, so that the control logic can be tested and benchmarked without a wi
   may (:mod:`onboard.runtime.realtime`), logs vetoes, writes a summary.
 
 Each tick reads the links, computes the command and sends it; the decision due at that tick is taken after
-the send, and drives from the next tick on, so a decision never delays a command.
+the send, and drives from the next tick on, so a decision never delays a command. The loop wakes ``--spin-ms``
+before each tick and reads its links until just before it, so what came in meanwhile is decoded and fused
+outside the tick, and the tick's own read finds only the last fraction of a millisecond's messages.
 
 There is no central node: each runtime broadcasts its own :class:`~onboard.contract.messages.TruckState`
 at its rate and listens to its peers'. An e-stop from any node latches in the safety layer; on
@@ -44,7 +46,7 @@ from onboard.errors import CoophaulError
 from onboard.links.signature_watch import SignatureWatch
 from onboard.runtime.config import DONE_LINGER_S, RuntimeConfig, add_arguments, config_from_args
 from onboard.runtime.link_health import LinkHealth
-from onboard.runtime.pacing import sleep_until
+from onboard.runtime.pacing import release_gil, sleep_until
 from onboard.runtime.realtime import loop_policy, use_fifo
 from onboard.runtime.stats import (
     Samples,
@@ -57,6 +59,8 @@ from onboard.runtime.truck import TruckRuntime
 
 if TYPE_CHECKING:
     from onboard.bundle import PublicKeyLike
+
+READ_AHEAD_MARGIN_S = 0.0003  # the links' read ahead of a tick stops this long before it: about one datagram's decode
 
 # --------------------------------------------------------------------------- bundle and links
 
@@ -184,6 +188,7 @@ class RuntimeLoop:
         self.backdated = 0  # messages fed at an earlier time than their drain's (a backlog)
         self.max_backdate_s = 0.0
         self.catch_ups = 0  # drains after a stall that read on until the links were quiet
+        self.read_ahead = 0  # messages read and fed in the window before a tick (_read_ahead), not in it
         self._t_drain = -math.inf
         self._stop = False
         self.done_at: float | None = None  # when the Decider first found the task done (--until-done stops after)
@@ -243,7 +248,8 @@ class RuntimeLoop:
                 next_tick += period
                 wait = next_tick - time.monotonic()
                 if wait > 0:
-                    sleep_until(next_tick, spin_s)
+                    self._read_ahead(next_tick, spin_s)
+                    sleep_until(next_tick)
                     self.jitter_s.add(time.monotonic() - next_tick)
                 else:
                     self.overruns += 1
@@ -254,6 +260,25 @@ class RuntimeLoop:
             self._shutdown()
         return self.signatures.finish()  # 1 where a sender was heard and none of its frames verified
 
+    def _read_ahead(self, deadline: float, window_s: float) -> None:
+        """Asleep until ``window_s`` before the tick at ``deadline``, then read the links one message at a time and
+        feed what comes in, until :data:`READ_AHEAD_MARGIN_S` before the tick (one datagram's decode) so the tick
+        starts on time; nothing after a stall of the process."""
+        wait = deadline - time.monotonic()
+        if wait > window_s:
+            time.sleep(wait - window_s)
+        if after_stall(time.monotonic() - self._t_drain, 1.0 / self.config.control_hz):
+            return  # a stall: the tick's drain reads the backlog whole and spreads it over its span
+        links = (self.links.firmware,) if self.links.shared else (self.links.firmware, self.links.peers)
+        end = deadline - READ_AHEAD_MARGIN_S
+        while (now := time.monotonic()) < end:
+            batches = [[] if (msg := link.recv(0.0)) is None else [msg] for link in links]
+            if any(batches):
+                self._feed(batches, now)
+                self.read_ahead += sum(map(len, batches))
+            else:
+                release_gil()
+
     def _drain(self, now: float) -> float:
         """Read every link, then feed what came in the order (and at the times) it was sent; returns
         the time of the drain (later than ``now`` when it had to read a backlog to its end).
@@ -261,7 +286,6 @@ class RuntimeLoop:
         A backlog (after a stall of this process) is spread back over the span its streams show
         (:mod:`onboard.contract.arrival`), so old fixes and odometry are not taken for new ones. For that the
         drain must see all of it: after a stall it reads on until the links are quiet."""
-        core = self.core
         links = (self.links.firmware,) if self.links.shared else (self.links.firmware, self.links.peers)
         if after_stall(now - self._t_drain, 1.0 / self.config.control_hz):
             t_read = time.monotonic()
@@ -270,6 +294,13 @@ class RuntimeLoop:
             now += time.monotonic() - t_read  # what came in while it read is of now, not of the stall
         else:
             batches = [link.recv_queued(self.RECV_BUDGET) for link in links]
+        self._feed(batches, now)
+        return now
+
+    def _feed(self, batches: list[list[Message]], now: float) -> None:
+        """Give the links' ``batches``, read at ``now``, to the runtime in the order (and at the times) they were
+        sent (:func:`onboard.contract.arrival.in_send_order`)."""
+        core = self.core
         since, self._t_drain = self._t_drain, now
         for t, k, msg in in_send_order(batches, now, since):
             if t < now:
@@ -357,7 +388,6 @@ class RuntimeLoop:
             "tick_parts_us": {k: v.summary(1.0, 1) for k, v in zip(("read", "control", "send"), self.tick_parts_us,
                                                                   strict=True)},
             "decision_us": core.decision_us.summary(1.0, 1),  # after the send
-            # where it went: on the CPU or off it (preempted, blocked, host); decisions over budget by cause
             "loop_policy": loop_policy(),  # the loop thread's scheduler (--rt-priority)
             "rss_mb": round(mem["rss"], 1),
             "peak_rss_mb": round(mem["peak"], 1),
@@ -366,7 +396,7 @@ class RuntimeLoop:
             "send_errors": self.send_errors,
             "relayed_estops": self.relayed_estops,
             "backlog": {"backdated": self.backdated, "max_backdate_ms": round(self.max_backdate_s * 1e3, 1),
-                        "catch_ups": self.catch_ups},
+                        "catch_ups": self.catch_ups, "read_ahead": self.read_ahead},
             "link_stats": self.links.stats(),
             "forbidden_modules": forbidden_modules_loaded(),
         }

@@ -23,10 +23,10 @@ def sleep_until(deadline: float, spin_s: float = 0.0) -> None:
     if wait > spin_s:
         time.sleep(wait - spin_s)
     while clock() < deadline:
-        _release_gil()
+        release_gil()
 
 
-def _release_gil() -> None:
+def release_gil() -> None:
     """Let another thread of this process run if one waits for the interpreter; not a yield of the CPU (a
     zero-timeout ``select`` on nothing returns at once, with the GIL released around the call)."""
     select.select((), (), (), 0.0)

@@ -54,6 +54,7 @@ def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[
         parts = rt["rss_parts_mb"]  # its own memory, and shared libraries' pages
         assert parts["anon"] > 10 and parts["file"] > 10 and abs(parts["anon"] + parts["file"] - rt["rss_mb"]) < 5
         assert rt["send_errors"] == 0
+        assert rt["backlog"]["read_ahead"] > 0  # messages read and fused in the window before a tick, not in it
         # every tick timed from reading the links to the command sent, the decisions after it
         assert rt["tick_us"]["n"] > rt["decision_us"]["n"] > 0, rt
         assert {k: v["n"] for k, v in rt["tick_parts_us"].items()} == dict.fromkeys(("read", "control", "send"),
