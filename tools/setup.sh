@@ -87,6 +87,7 @@ if ! "$venv/bin/python" -c 'import sys; sys.exit(sys.version_info[:2] != (3, 11)
        "its tests are left out (PYTHON=python3.11 tools/setup.sh NEW_VENV includes them)" >&2
 fi
 installer "$venv"
+[ -n "$uv" ] || "$venv/bin/python" -m pip install --quiet --upgrade pip
 # TORCH_INDEX_URL=https://download.pytorch.org/whl/cpu takes the CPU build where the default index has only CUDA's
 install "torch==2.13.0" ${TORCH_INDEX_URL:+--index-url "$TORCH_INDEX_URL"}
 install -e ".[$extras]"

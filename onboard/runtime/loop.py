@@ -59,6 +59,7 @@ from onboard.runtime.truck import TruckRuntime
 
 if TYPE_CHECKING:
     from onboard.bundle import PublicKeyLike
+    from onboard.links.base import Link
 
 READ_AHEAD_MARGIN_S = 0.0003  # the links' read ahead of a tick stops this long before it: about one datagram's decode
 
@@ -260,6 +261,10 @@ class RuntimeLoop:
             self._shutdown()
         return self.signatures.finish()  # 1 where a sender was heard and none of its frames verified
 
+    def _inputs(self) -> tuple[Link, ...]:
+        """The links to read: the firmware's, and the peers' where that is a link of its own (MAVLink)."""
+        return (self.links.firmware,) if self.links.shared else (self.links.firmware, self.links.peers)
+
     def _read_ahead(self, deadline: float, window_s: float) -> None:
         """Asleep until ``window_s`` before the tick at ``deadline``, then read the links one message at a time and
         feed what comes in, until :data:`READ_AHEAD_MARGIN_S` before the tick (one datagram's decode) so the tick
@@ -269,7 +274,7 @@ class RuntimeLoop:
             time.sleep(wait - window_s)
         if after_stall(time.monotonic() - self._t_drain, 1.0 / self.config.control_hz):
             return  # a stall: the tick's drain reads the backlog whole and spreads it over its span
-        links = (self.links.firmware,) if self.links.shared else (self.links.firmware, self.links.peers)
+        links = self._inputs()
         end = deadline - READ_AHEAD_MARGIN_S
         while (now := time.monotonic()) < end:
             batches = [[] if (msg := link.recv(0.0)) is None else [msg] for link in links]
@@ -286,7 +291,7 @@ class RuntimeLoop:
         A backlog (after a stall of this process) is spread back over the span its streams show
         (:mod:`onboard.contract.arrival`), so old fixes and odometry are not taken for new ones. For that the
         drain must see all of it: after a stall it reads on until the links are quiet."""
-        links = (self.links.firmware,) if self.links.shared else (self.links.firmware, self.links.peers)
+        links = self._inputs()
         if after_stall(now - self._t_drain, 1.0 / self.config.control_hz):
             t_read = time.monotonic()
             batches = [link.recv_backlog(self.RECV_BUDGET, BACKLOG_QUIET_S, BACKLOG_MAX_S) for link in links]
