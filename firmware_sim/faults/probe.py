@@ -4,10 +4,14 @@ or with the peer tracker's settings changed for the run, and the CAN counter che
     python -m firmware_sim.faults.probe --bundle B --pub P --row latency-50 --seeds 4 --only peer
     python -m firmware_sim.faults.probe --bundle B --pub P --row loss-30 --only firmware,command
     python -m firmware_sim.faults.probe --bundle B --pub P --row loss-30 --tracker accel_sigma_mps2=18
+    python -m firmware_sim.faults.probe --bundle B --pub P --row latency-150 --safety reaction_s=0.36
+    python -m firmware_sim.faults.probe --bundle B --pub P --row latency-150 --speedup 1 --timeout 720
     python -m firmware_sim.faults.probe --replay-check
 
-``--tracker`` replaces :class:`onboard.estimation.filters.PeerTrackerConfig` fields in every runtime of the run
-(a what-if, never a setting the runtime offers). Prints one JSON line per row.
+``--tracker`` replaces :class:`onboard.estimation.filters.PeerTrackerConfig` fields in every runtime of the run,
+``--safety`` :class:`onboard.control.safety.SafetyConfig` fields (what-ifs, never settings the runtime offers);
+``--speedup`` runs the row at another drive speed-up (1: the RC truck's own speeds and accelerations, with the
+row's delays unchanged in seconds). Prints one JSON line per row.
 """
 
 from __future__ import annotations
@@ -19,11 +23,13 @@ import random
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
 from firmware_sim.faults.lockstep_faults import FaultWire, run_row_lockstep
 from firmware_sim.faults.rows import BY_NAME, FaultRow
 from firmware_sim.lockstep import FIRMWARE
 from onboard.contract.messages import Message
+from onboard.contract.site import Site
 
 PATHS = ("peer", "firmware", "command")
 
@@ -75,6 +81,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     p.add_argument("--seeds", type=int, default=6)
     p.add_argument("--only", metavar="PATH,...", help=f"the fault on these paths only (of {', '.join(PATHS)})")
     p.add_argument("--tracker", metavar="FIELD=VALUE,...", help="PeerTrackerConfig fields for every runtime")
+    p.add_argument("--safety", metavar="FIELD=VALUE,...", help="SafetyConfig fields for every runtime")
+    p.add_argument("--speedup", type=float, default=6.0, help="drive profile speed-up (default 6)")
+    p.add_argument("--timeout", type=float, default=120.0, help="simulated seconds a run may take (default 120)")
     p.add_argument("--replay-check", action="store_true", help="only the CAN counter check under replays")
     args = p.parse_args(argv)
     if args.replay_check:
@@ -97,14 +106,27 @@ def main(argv: Sequence[str] | None = None) -> int:
             plain(self, own_truck, dataclasses.replace(config or est.PeerTrackerConfig(), **changes))
 
         est.PeerTracker.__init__ = changed  # type: ignore[method-assign]
+    if args.safety:
+        import onboard.control.safety as saf
+
+        fields = {k: float(v) for k, v in (kv.split("=") for kv in args.safety.split(","))}
+        plain_layer = saf.SafetyLayer.__init__
+
+        def layer(self: saf.SafetyLayer, site: Site, truck: int, config: saf.SafetyConfig | None = None,
+                  *rest: Any, **kw: Any) -> None:
+            plain_layer(self, site, truck, dataclasses.replace(config or saf.SafetyConfig(), **fields), *rest, **kw)
+
+        saf.SafetyLayer.__init__ = layer  # type: ignore[method-assign]
     site = load_site("default")
     actors = bundle_actors(args.bundle, site, args.pub)
     row: FaultRow = BY_NAME[args.row]
     runs = []
     wire_class = type("SomePaths", (OnePathWire,), {"paths": only}) if only else FaultWire
     for seed in range(args.seeds):
-        runs.append(run_row_lockstep(site, actors, row, seed, wire_class=wire_class))
+        runs.append(run_row_lockstep(site, actors, row, seed, wire_class=wire_class, speedup=args.speedup,
+                                     timeout_s=args.timeout))
     print(json.dumps({"row": row.name, "only": args.only, "tracker": args.tracker,
+                      "safety": args.safety, "speedup": args.speedup,
                       "finished": sum(r.finished for r in runs), "runs": len(runs),
                       "collisions": [r.collisions for r in runs], "min_distance_m": [r.min_distance_m for r in runs],
                       "brake_s": [r.brake_s for r in runs], "drive_on_m": [r.drive_on_m for r in runs],
