@@ -106,3 +106,20 @@ def test_the_command_writes_its_table_and_resumes(greedy_bundle: tuple[Path, Pat
     assert other.returncode == 2 and "--fresh" in other.stderr and "Traceback" not in other.stderr
     bad = run_python([*args[:9], "--rows", "nope"], timeout=120)
     assert bad.returncode == 2 and "--rows: unknown row 'nope'" in bad.stderr and "Traceback" not in bad.stderr
+
+
+def test_a_sil_run_that_does_not_finish_keeps_its_logs(greedy_bundle: tuple[Path, Path, Path],
+                                                       tmp_path: Path) -> None:
+    """The baseline must finish; given 10 s it cannot, so the campaign keeps that run's logs (and only them)."""
+    bundle, _, pub = greedy_bundle
+    out = tmp_path / "faults"
+    done = run_python(["-m", "tools", "faults", "--bundle", str(bundle), "--pub", str(pub), "--out", str(out),
+                       "--rows", "baseline", "--seeds", "1", "--sil-seeds", "1", "--sil-timeout", "10", "--json"],
+                      timeout=300)
+    rows = {r["mode"]: r for r in json.loads(done.stdout)["rows"]}
+    assert rows["lockstep"]["finished"] == 1 and rows["sil"]["finished"] == 0, rows
+    kept = out / "sil-logs" / "baseline-seed0"
+    assert "kept the logs of baseline-seed0" in done.stderr
+    names = {p.name for p in kept.iterdir()}
+    assert {"world.log", "hub.log", "truck_0.log", "truck_1.log", "truck_0.json"} <= names, names
+    assert all(p.is_file() and p.suffix in {".log", ".json", ".jsonl", ".txt"} for p in kept.iterdir()), names

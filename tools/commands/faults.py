@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import platform
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -14,6 +16,8 @@ from typing import Any
 from tools.cli import COMMANDS, check_dir_path, stop_on_signals
 
 QUICK_SEEDS = 3
+SIL_LOGS = "sil-logs"  # DIR/sil-logs/ROW-seedN: the logs of a SIL run that misbehaved (_misbehaved)
+KEPT_SUFFIXES = frozenset({".log", ".json", ".jsonl", ".txt"})
 
 
 def register(sub: argparse._SubParsersAction) -> None:
@@ -31,6 +35,8 @@ def register(sub: argparse._SubParsersAction) -> None:
         "runs finished, loads delivered against loads each truck counted, collisions, minimum separation, the time "
         "from the fault to the brakes and the recovery after it; and the targets (0 collisions, 0 lost loads, every "
         "run finishes at or below 30 %% loss and 150 ms latency, brakes within 0.5 s of a peer's death head-on). "
+        f"A SIL run that collides, loses or double-counts a load, or does not finish where its row must, keeps its "
+        f"logs in DIR/{SIL_LOGS}/ROW-seedN. "
         f"Rows: {', '.join(BY_NAME)}. Exit 0 when no run of any row collided, lost or double-counted a load; 1 "
         "otherwise.",
     )
@@ -106,15 +112,28 @@ def cmd_faults(args: argparse.Namespace) -> int:
                                     timeout_s=args.lockstep_timeout)
         from firmware_sim.faults.sil_faults import run_row_sil
 
+        work = args.out / SIL_LOGS / f"{row.name}-seed{seed}"
+        shutil.rmtree(work, ignore_errors=True)  # a resumed campaign runs this one again
         config = SilConfig(bundle=args.bundle, site=args.site, link=args.link, pub=args.pub,
-                           timeout_s=args.sil_timeout, speedup=args.speedup)
-        return run_row_sil(config, row, seed)
+                           timeout_s=args.sil_timeout, speedup=args.speedup, workdir=work)
+        try:
+            run = run_row_sil(config, row, seed)
+        except BaseException:
+            _keep_logs(work)
+            raise
+        if _misbehaved(row, run):
+            _keep_logs(work)
+        else:
+            shutil.rmtree(work, ignore_errors=True)
+        return run
 
     meta: dict[str, Any] = {"machine": f"{platform.machine()}, {os.cpu_count()} cores",
                             "loadavg_start": [round(v, 2) for v in os.getloadavg()],
                             "started": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
     runs = _with_progress(lambda progress: run_campaign(plan, args.out, one, fresh=args.fresh, progress=progress))
     meta["loadavg_end"] = [round(v, 2) for v in os.getloadavg()]
+    with contextlib.suppress(OSError):
+        (args.out / SIL_LOGS).rmdir()  # only when no run's logs were kept
     report = write_report(plan, runs, args.out, meta)
     t = report["targets"]
     print(json.dumps(report) if args.json else (args.out / "faults.md").read_text())
@@ -123,6 +142,25 @@ def cmd_faults(args: argparse.Namespace) -> int:
         f"{k}: {'n/a' if v['met'] is None else 'met' if v['met'] else 'MISSED'}" for k, v in t.items())
         + f"; table in {args.out / 'faults.md'}", file=sys.stderr, flush=True)
     return 0 if safe else 1
+
+
+def _misbehaved(row: Any, run: Any) -> bool:
+    """A SIL run whose logs are worth keeping: it collided, lost or double-counted a load, or did not finish
+    where its row says every run must."""
+    return bool(run.collisions or run.lost or run.double or (row.target_finish and not run.finished))
+
+
+def _keep_logs(work: Path) -> None:
+    """Keep what a SIL run's directory says of it (its processes' logs, the runtimes' summaries), not the
+    bundles installed for it or its keys."""
+    if not work.is_dir():
+        return
+    for path in work.iterdir():
+        if path.is_dir() and not path.is_symlink():
+            shutil.rmtree(path, ignore_errors=True)  # the trucks' installed bundles
+        elif path.suffix not in KEPT_SUFFIXES:
+            path.unlink()
+    print(f"coophaul faults: kept the logs of {work.name} in {work}", file=sys.stderr, flush=True)
 
 
 def _with_progress(body: Any) -> Any:
