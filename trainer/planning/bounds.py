@@ -8,6 +8,7 @@ its horizon, and the hardness test of the hard-site suite (the best rule needs a
 from __future__ import annotations
 
 from collections.abc import Callable
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -15,8 +16,10 @@ from onboard.contract.site import Site, load_site
 from trainer.baselines.report import POLICIES, RULES
 from trainer.env.task import TaskConfig
 from trainer.env.vector import VectorEnv
-from trainer.planning.cpsat import Progress, plan_cpsat
 from trainer.planning.optimal import lower_bound, solve
+
+if TYPE_CHECKING:
+    from trainer.planning.cpsat import Progress
 
 HARD_RATIO = 1.15
 
@@ -73,6 +76,8 @@ def site_limit(
     else:
         say(f"CP-SAT, {time_limit_s:g} s")
         floor = lower_bound(VectorEnv(config, batch=1))
+        from trainer.planning.cpsat import plan_cpsat  # OR-Tools only where exact search gave up
+
         result = plan_cpsat(config, hint=hint, time_limit_s=time_limit_s, workers=workers, floor=floor,
                             progress=progress)
         out.update(result.as_json())
