@@ -4,8 +4,11 @@ The seeds are split into groups; each group is one batched :class:`SwarmTrainer`
 run on a worker, writing ``OUT/groups/<k>/``. When all are done the groups are
 merged into one ordinary run directory (actors concatenated, metrics
 appended), so ``evaluate`` and ``export`` see no difference. ``local`` starts a
-``LocalCluster(host="127.0.0.1", dashboard_address=None)``: nothing listens or
-sends beyond loopback. (Not Ray: at start-up it queries cloud metadata services.)
+``LocalCluster`` on 127.0.0.1 with no dashboard: nothing listens or sends beyond
+loopback. (Not Ray: at start-up it queries cloud metadata services.) Its scheduler
+serves HTTP (health and metrics routes) whatever the dashboard setting, on 8787
+unless told otherwise; it is given a free loopback port, so that two local
+clusters do not contend for 8787.
 """
 
 from __future__ import annotations
@@ -38,8 +41,8 @@ def _client(address: str) -> Any:  # a dask.distributed.Client
     except ImportError:
         raise CoophaulError("--dask: needs the dask extra (pip install 'coophaul[dask]')") from None
     if address == "local":
-        cluster = LocalCluster(host="127.0.0.1", dashboard_address=None, n_workers=2, threads_per_worker=1,
-                               processes=True)
+        cluster = LocalCluster(host="127.0.0.1", dashboard_address="127.0.0.1:0", scheduler_kwargs={"dashboard": False},
+                               n_workers=2, threads_per_worker=1, processes=True)
         client = Client(cluster)
         addresses = [client.scheduler.address, *client.scheduler_info()["workers"]]
         if not all(a.startswith("tcp://127.0.0.1:") for a in addresses):  # the loopback-only promise, checked

@@ -43,3 +43,17 @@ def test_train_dask_local_shows_progress_and_shuts_down_quietly(tmp_path: Path) 
     assert all(line.startswith("coophaul train: ") for line in lines), lines  # no distributed warnings
     quiet = subprocess.run([*cmd, "--resume", "--quiet"], capture_output=True, text=True, timeout=300)
     assert quiet.returncode == 0 and quiet.stderr == "", quiet.stderr
+
+
+def test_a_local_cluster_listens_on_loopback_only_and_leaves_8787_free() -> None:
+    """The scheduler's HTTP server (health and metrics) comes up whatever the dashboard setting; it must take a
+    free loopback port, not 8787, where a second local cluster would clash with the first."""
+    from trainer.distributed import _client, _close
+
+    client = _client("local")
+    try:
+        http = client.cluster.scheduler.http_server
+        where = (http.address, http.port)
+    finally:
+        _close(client)
+    assert where[0] == "127.0.0.1" and where[1] not in (0, 8787), where
