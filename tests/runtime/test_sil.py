@@ -73,6 +73,11 @@ def _vetoes(sil: Sil, truck: int) -> list[str]:
     return (sil.summary(truck) or {}).get("active_vetoes", [])
 
 
+def _state(sil: Sil) -> str:
+    """What a failed step of the e-stop test saw: the world's trucks, each runtime's vetoes, and where the logs are."""
+    return f"world {_world(sil)}; vetoes {[_vetoes(sil, i) for i in range(sil.n)]}; logs in {sil.dir}"
+
+
 @pytest.mark.parametrize("link", LINKS)
 def test_estop_stops_every_truck_and_a_dead_peer_stops_the_other(greedy_bundle: tuple[Path, Path, Path], link: str,
                                                                   tmp_path: Path) -> None:
@@ -89,20 +94,20 @@ def test_estop_stops_every_truck_and_a_dead_peer_stops_the_other(greedy_bundle: 
         assert stopped, (_world(sil), [_vetoes(sil, i) for i in range(sil.n)])
         odo = [t["odometer_m"] for t in _world(sil)]
         time.sleep(1.0)
-        assert [t["odometer_m"] for t in _world(sil)] == pytest.approx(odo, abs=0.01)  # and they stay put
+        assert [t["odometer_m"] for t in _world(sil)] == pytest.approx(odo, abs=0.01), _state(sil)  # they stay put
 
         sil.estop(False)
         assert sil.wait_until(lambda: any(t["odometer_m"] > o + 0.5 for t, o in zip(_world(sil), odo, strict=True)),
-                              10.0, "released")
+                              10.0, "released"), _state(sil)
 
         sil.kill_truck(1)
         assert sil.wait_until(lambda: "peer_stale" in _vetoes(sil, 0) and _world(sil)[0]["speed_mps"] == 0.0
-                              and _world(sil)[1]["speed_mps"] == 0.0, 5.0, "truck 1 killed")
-        assert _world(sil)[1]["watchdog_trips"] >= 1  # its firmware braked on its own
+                              and _world(sil)[1]["speed_mps"] == 0.0, 5.0, "truck 1 killed"), _state(sil)
+        assert _world(sil)[1]["watchdog_trips"] >= 1, _state(sil)  # its firmware braked on its own
         moved = _world(sil)[0]["odometer_m"]
         time.sleep(1.0)
-        assert _world(sil)[0]["odometer_m"] == pytest.approx(moved, abs=0.01)
-        assert "peer_stale" in (sil.summary(0) or {})["vetoes"]
+        assert _world(sil)[0]["odometer_m"] == pytest.approx(moved, abs=0.01), _state(sil)
+        assert "peer_stale" in (sil.summary(0) or {}).get("vetoes", {}), _state(sil)
 
 
 @pytest.mark.parametrize("link", LINKS)
