@@ -47,6 +47,7 @@ if TYPE_CHECKING:
 MAKE_WAY_EXTRA_M = 0.2  # a waiting truck makes way for a moving peer closer than min separation + this
 MAKE_WAY_LOOK_M = 0.15  # ... as long as the point this far along its way out is still on the road
 RETURN_UNTIL_UNITS = 0.5  # a truck that left the map drives back until this close to a flow line
+STANDOFF_VETOES = frozenset({Veto.MIN_SEPARATION, Veto.PEER_STALE})  # a standoff goes on under these (StandoffEscape)
 
 
 @dataclass(slots=True)
@@ -114,7 +115,10 @@ class RoadReturn(Behaviour):
 class StandoffEscape(Behaviour):
     """A move the safety layer vetoed for minimum separation alone for
     :data:`~onboard.control.standoff.ESCAPE_AFTER_STEPS`
-    decision steps backs out of the standoff, until the nearest peer is ``ESCAPE_EXTRA_M`` past the separation."""
+    decision steps backs out of the standoff, until the nearest peer is ``ESCAPE_EXTRA_M`` past the separation.
+    A close peer that goes stale meanwhile (lost messages) holds the standoff where it is, neither over nor begun
+    again: under loss a peer is stale for a few periods every second or so, more often than a step at the RC
+    truck's own speed, and a standoff that began anew each time would never be backed out of."""
 
     name = "standoff-escape"
 
@@ -135,6 +139,8 @@ class StandoffEscape(Behaviour):
             return None
         ctl = self.ctl
         close = close_peers(ctx.own, ctx.peers, ctl.truck, self._clear_m)
+        if not close and self.escaping and close_peers(ctx.own, ctx.peers, ctl.truck, self._clear_m, stale=True):
+            return None  # the peer it backs away from is stale for now: braked for it meanwhile, and on after
         cmd = escape_command(ctl.truck, ctx.own, close, ctl.safety, ctl.matcher, ctl.follower.config,
                              ctl.follower.geometry, ctl.hold_limit_m) if close else None
         if cmd is None:
@@ -150,10 +156,13 @@ class StandoffEscape(Behaviour):
         self.vetoed_since = None
 
     def watch(self, now: float, decision: SafetyDecision) -> None:
-        """The move's own command and what the safety layer made of it (:class:`Move` reports it)."""
-        if decision.reasons != (Veto.MIN_SEPARATION,):
+        """The move's own command and what the safety layer made of it (:class:`Move` reports it). The standoff
+        lasts from a veto for minimum separation alone until the move goes, or is vetoed for something else; a
+        peer that is stale for a moment (a message or two lost) ends nothing, as its gap is still to be opened."""
+        reasons = decision.reasons
+        if not reasons or not STANDOFF_VETOES.issuperset(reasons):
             self.vetoed_since = None
-        elif self.vetoed_since is None:
+        elif self.vetoed_since is None and reasons == (Veto.MIN_SEPARATION,):
             self.vetoed_since = now
 
 

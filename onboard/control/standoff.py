@@ -49,9 +49,10 @@ def slow_arcs(truck: int, config: FollowerConfig, geometry: TruckGeometry) -> li
             for direction in (1.0, -1.0) for steer in (0.0, geometry.max_steer_rad, -geometry.max_steer_rad)]
 
 
-def close_peers(own: OwnState, peers: Sequence[PeerEstimate], truck: int, within_m: float) -> list[PeerEstimate]:
-    """The fresh peers nearer than ``within_m``."""
-    return [p for p in peers if not p.stale and p.truck != truck
+def close_peers(own: OwnState, peers: Sequence[PeerEstimate], truck: int, within_m: float,
+                stale: bool = False) -> list[PeerEstimate]:
+    """The fresh peers nearer than ``within_m`` (``stale``: the stale ones, where last heard of)."""
+    return [p for p in peers if p.stale == stale and p.truck != truck
             and math.hypot(own.x_m - p.x_m, own.y_m - p.y_m) < within_m]
 
 

@@ -297,10 +297,13 @@ def test_a_waiting_truck_makes_way_for_a_peer_that_wants_to_move_and_only_then()
 
 
 
-def test_a_move_vetoed_for_minimum_separation_backs_out_of_the_standoff_after_a_step() -> None:
+@pytest.mark.parametrize("lossy", [False, True], ids=["every-state", "states-lost"])
+def test_a_move_vetoed_for_minimum_separation_backs_out_of_the_standoff_after_a_step(lossy: bool) -> None:
     """Truck 0 at J1 sets off down the road to J3; a peer stands 0.45 m ahead on it, itself on a move.
     For one decision step the safety layer brakes truck 0; then it backs out — slowly, in reverse, on
-    an arc the layer lets through."""
+    an arc the layer lets through. ``lossy``: three of every six of the peer's states are lost, so it is stale
+    for a tick or more every 0.6 s (a 0.4 s silence, past the 0.3 s the layer allows a close peer), as under 30 %
+    loss: the standoff still ends within two steps (at the RC truck's 2 s step it used to begin anew each time)."""
     j1 = NODE["J1"]
     j13 = next(c for c in range(G.n_cells) if G.cell_name(SITE, c) == "J1-J3@1")  # first cell towards J3
     to = lambda a, b: 1 + [int(c) for c in G.neighbors[a]].index(b)  # noqa: E731
@@ -314,16 +317,20 @@ def test_a_move_vetoed_for_minimum_separation_backs_out_of_the_standoff_after_a_
     t = _operating_at(core, j1, h, 5.0)
     core.force_decision()
     steps = int(core.step_s / 0.02)
-    vetoed, backing = 0, []
+    vetoed, backing, stale = 0, [], 0
     for i in range(2 * steps):
         t += 0.02
-        if i % 5 == 0:
+        if i % 5 == 0 and not (lossy and (i // 5) % 6 in (1, 2, 3)):
             core.controller.peers.on_state(peer, t)
         gap = 0.45 - 0.02 * sum(backing)  # where it would be had it backed out at the commanded speed
         core.on_message(FirmwareStatus(0, True, False, 0.0, 0.0, 7.4), t)
         core.on_message(PositionFix(0, x - (gap - 0.45) * math.cos(h), y - (gap - 0.45) * math.sin(h), 0.02), t)
         r = core.tick(t)
-        if r.decision.vetoed:
+        if r.decision.vetoed and lossy:
+            assert set(r.decision.reasons) <= {"min_separation", "peer_stale"}, r.decision.reasons
+            stale += "peer_stale" in r.decision.reasons
+            vetoed += not backing
+        elif r.decision.vetoed:
             assert not backing and r.decision.reasons == ("min_separation",)
             vetoed += 1
         elif core.counts()["behaviour_ticks"]["standoff-escape"] and r.drive.speed_mps != 0.0:
@@ -331,6 +338,7 @@ def test_a_move_vetoed_for_minimum_separation_backs_out_of_the_standoff_after_a_
             assert abs(r.drive.speed_mps) <= 0.25 * core.controller.follower.config.nominal_speed_mps + 1e-9
             backing.append(r.drive.speed_mps)
     assert vetoed >= steps - 1 and backing and core.counts()["standoff_escapes"] >= 1
+    assert (stale > 10) == lossy  # the lost states did make the peer stale, again and again
 
 
 @pytest.mark.parametrize("junction, mover, waiter", [
