@@ -164,7 +164,7 @@ def test_shipped_site_hashes_are_unchanged() -> None:
     assert {name: load_site(name).sha256[:16] for name in SHIPPED} == {
         "default": "7e8e89258bb76e16", "three-trucks": "4daa031791e2cad5", "two-bottlenecks": "43eb04e77b41ed96",
         "queue-3": "ee2ba5d64a32ac88", "queue-4": "3d55d9bbf2ebe3da", "reroute-3": "1c9d2bf6a6db876d",
-        "bottlenecks-4": "afa52fe36e661609", "large-pit-8": "5a0b3769c509ea69", "queue-8": "19dac57da832fb4a"}
+        "bottlenecks-4": "812f68ff70a21443", "large-pit-8": "5a0b3769c509ea69", "queue-8": "19dac57da832fb4a"}
 
 
 def test_cli_validate_not_yaml(tmp_path) -> None:

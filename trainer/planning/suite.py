@@ -20,7 +20,7 @@ from trainer.planning.bounds import HARD_RATIO, rule_steps
 from trainer.planning.cpsat import replay
 
 # the shipped sites proven hard (coophaul site list shows the others)
-HARD_SUITE = ("queue-3", "queue-4", "reroute-3", "queue-8")
+HARD_SUITE = ("queue-3", "queue-4", "reroute-3", "bottlenecks-4", "queue-8")
 LIMITS = Path(__file__).with_name("limits.json")
 RECORD_FIELDS = ("method", "lower_bound", "upper_bound", "gap", "exact", "seconds", "workers", "plan")
 
