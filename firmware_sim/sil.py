@@ -17,6 +17,7 @@ Everything binds to 127.0.0.1 or is a pty; nothing leaves the machine.
 
 from __future__ import annotations
 
+import collections
 import contextlib
 import dataclasses
 import functools
@@ -55,6 +56,7 @@ REPO = Path(__file__).resolve().parents[1]
 OPERATOR_SOURCE = OPERATOR_ESTOP_SOURCE  # the e-stop source of the SIL's ground station
 START_TIMEOUT_S = 60.0
 STOP_TIMEOUT_S = 8.0
+WORLD_TAIL, WORLD_TAIL_LINES = "world_tail.jsonl", 240  # the world's last status lines (2 min at its 2 Hz), kept
 
 
 class SilError(CoophaulError):
@@ -233,6 +235,7 @@ class Sil:
         self.dir.mkdir(parents=True, exist_ok=True)
         self.hub: subprocess.Popen[bytes] | None = None
         self.world: subprocess.Popen[bytes] | None = None
+        self._world_tail: collections.deque[bytes] = collections.deque(maxlen=WORLD_TAIL_LINES)
         self.runtimes: list[subprocess.Popen[bytes] | None] = []
         self.port_offset = 0
         self.signature = ""
@@ -372,6 +375,7 @@ class Sil:
     def _read_world(self) -> None:
         assert self.world is not None and self.world.stdout is not None
         for raw in self.world.stdout:
+            self._world_tail.append(raw)
             try:
                 line = json.loads(raw)
             except ValueError:
@@ -570,6 +574,9 @@ class Sil:
         self._logs.clear()
         if self._own_dir:
             shutil.rmtree(self.dir, ignore_errors=True)
+        elif self._world_tail:
+            with contextlib.suppress(OSError):  # ground truth at the end, for whoever reads a kept run
+                (self.dir / WORLD_TAIL).write_bytes(b"".join(self._world_tail))
 
     def result(self) -> dict[str, Any]:
         final = self.world_final or self.world_status

@@ -121,5 +121,5 @@ def test_a_sil_run_that_does_not_finish_keeps_its_logs(greedy_bundle: tuple[Path
     kept = out / "sil-logs" / "baseline-seed0"
     assert "kept the logs of baseline-seed0" in done.stderr
     names = {p.name for p in kept.iterdir()}
-    assert {"world.log", "hub.log", "truck_0.log", "truck_1.log", "truck_0.json"} <= names, names
+    assert {"world.log", "world_tail.jsonl", "hub.log", "truck_0.log", "truck_1.log", "truck_0.json"} <= names, names
     assert all(p.is_file() and p.suffix in {".log", ".json", ".jsonl", ".txt"} for p in kept.iterdir()), names

@@ -151,8 +151,8 @@ def _misbehaved(row: Any, run: Any) -> bool:
 
 
 def _keep_logs(work: Path) -> None:
-    """Keep what a SIL run's directory says of it (its processes' logs, the runtimes' summaries), not the
-    bundles installed for it or its keys."""
+    """Keep what a SIL run's directory says of it (its processes' logs, the runtimes' summaries, the world's last
+    status lines), not the bundles installed for it or its keys."""
     if not work.is_dir():
         return
     for path in work.iterdir():
