@@ -41,7 +41,10 @@ that is too long to wait: a silent peer's track is trusted only for as long as t
 minimum separation, the uncertainties, our braking distance and the reaction, takes to close at the closing
 speed of the two trucks — and never less than ``peer_silence_floor_s`` (a few message periods, so that a
 lost message or two does not stop a truck). A peer that dies as the two drive at each other is so braked
-for in a few periods instead of ten (:func:`silent_peer_limit_s`).
+for in a few periods instead of ten (:func:`silent_peer_limit_s`). A silence judged too long stays so until
+the peer is heard again: the limit moves with our own command and the peer's predicted track, and a dead
+peer's track drives on, so without the latch a truck braked for a silent peer would drive off again when its
+policy turned away or the track coasted off, with nothing new heard.
 
 Own position is stale when the filter is unsure, when no fix has been accepted
 lately, or when the truck has driven too far on odometry alone.
@@ -154,6 +157,9 @@ class SafetyConfig:
     time; None: the runtime fills in its drive profile's ``max_accel_mps2``, else the RC truck's default."""
 
 
+SAME_SILENCE_S = 1e-6  # two checks whose peer was last heard this close together judge one silence
+
+
 def silent_peer_limit_s(slack_m: float, closing_mps: float, floor_s: float, cap_s: float) -> float:
     """How long a peer may be silent before it counts as stale: the time ``slack_m`` (the gap less everything the
     separation check takes off it) lasts at ``closing_mps``, within ``[floor_s, cap_s]``; ``cap_s`` when the two
@@ -252,6 +258,7 @@ class SafetyLayer:
         self._estop_sources: set[int] = set()
         self._fw: FirmwareStatus | None = None
         self._fw_time = -math.inf
+        self._silenced: dict[int, float] = {}  # peer -> when it was last heard, for a silence judged too long
 
     # ---------------------------------------------------------------- inputs
 
@@ -297,7 +304,7 @@ class SafetyLayer:
             reasons.append(Veto.OFF_MAP)
         fresh = [p for p in peers if not p.stale and p.truck != self.truck]
         if (not {p.truck for p in fresh}.issuperset(self.expected_peers)  # one never heard from, or stale
-                or any(p.age_s > self._silence_limit_s(own, p, proposed) for p in fresh)):
+                or any([self._silent_too_long(now, own, p, proposed) for p in fresh])):  # each peer's latch set
             reasons.append(Veto.PEER_STALE)
         if abs(proposed.speed_mps) > self._slow_mps and self._in_slow_zone(own, fresh):
             # capped first, so that the separation is judged on the command that would be sent
@@ -364,6 +371,17 @@ class SafetyLayer:
         ours = max(0.0, -own.speed_mps * away, -v_reach * away)
         theirs = max(0.0, peer.vx_mps * ux + peer.vy_mps * uy)
         return ours, theirs
+
+    def _silent_too_long(self, now: float, own: OwnState, peer: PeerEstimate, proposed: DriveCommand) -> bool:
+        """Whether ``peer``'s silence is past its limit now, or was in an earlier check of the same silence."""
+        heard = now - peer.age_s
+        latched = self._silenced.get(peer.truck)
+        if latched is not None and abs(latched - heard) <= SAME_SILENCE_S:
+            return True
+        if peer.age_s > self._silence_limit_s(own, peer, proposed):
+            self._silenced[peer.truck] = heard
+            return True
+        return False
 
     def _silence_limit_s(self, own: OwnState, peer: PeerEstimate, proposed: DriveCommand) -> float:
         """How long ``peer`` may be silent before it counts as stale, as the two of us close on each other."""

@@ -386,6 +386,25 @@ class TestSilentPeerHeadOn:
         w.tracker.on_state(w.peer_msg, w.now)  # heard again
         assert Veto.PEER_STALE not in w.decide().reasons
 
+    def test_a_silence_judged_too_long_stays_so_until_the_peer_is_heard(self) -> None:
+        """Braked for a peer that went silent as we closed on it, we stay braked when our policy turns away (the
+        limit for not closing is the ten periods) and however its track coasts: nothing new was heard."""
+        w = World()
+        w.own = replace(w.own, speed_mps=0.5)
+        w.proposed = replace(w.proposed, speed_mps=0.5, steer_rad=0.0)
+        w.peer_state(NODE["J1"], at=(w.own.x_m + 1.0, w.own.y_m))
+        w.advance(0.35, peer=False)
+        assert Veto.PEER_STALE in w.decide().reasons
+        w.own = replace(w.own, speed_mps=0.0)
+        back = replace(w.proposed, speed_mps=-0.5)
+        peer = w.tracker.estimate(PEER, w.now)
+        assert peer is not None and w.layer._silence_limit_s(w.own, peer, back) > peer.age_s  # unlatched, it'd go
+        for _ in range(5):
+            assert Veto.PEER_STALE in w.decide(back).reasons
+            w.advance(0.1, peer=False)
+        w.tracker.on_state(w.peer_msg, w.now)  # heard again
+        assert Veto.PEER_STALE not in w.decide(back).reasons
+
     def test_a_peer_going_away_or_far_off_waits_the_ten_periods(self) -> None:
         away = self.world(-3.3, math.pi)  # behind us, going the other way
         far = self.world(40.0, math.pi)  # head-on but 40 m off: 8 s at the closing speed
