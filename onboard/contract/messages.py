@@ -33,6 +33,18 @@ class TruckState:
 
 
 @dataclass(unsafe_hash=True, slots=True)
+class TruckPose(TruckState):
+    """A truck's new pose before the rest of its broadcast: a link that carries a ``TruckState`` in parts
+    (CAN: a pose frame, then a task frame) hands on the pose part at once, so a lost second part still
+    moves the peer's track.
+
+    Only ``x_m``, ``y_m`` and ``heading_rad`` are new; the other fields are those of the sender's last
+    whole ``TruckState``. A receiver fuses the position alone, and where the whole state with this pose
+    follows, its speed alone. No node sends one.
+    """
+
+
+@dataclass(unsafe_hash=True, slots=True)
 class FirmwareStatus:
     """Low-level firmware -> runtime: heartbeat plus wheel odometry."""
 
@@ -101,7 +113,8 @@ KINDS: tuple[type, ...] = tuple(RATES)
 
 
 def period_s(kind: type) -> float:
-    return 1.0 / RATES[kind]
+    """The nominal period of a kind of :data:`KINDS`; a ``TruckPose``, a part of each ``TruckState``, has its."""
+    return 1.0 / RATES[TruckState if kind is TruckPose else kind]
 
 
 def stale_after_s(kind: type) -> float:

@@ -29,7 +29,10 @@ Peers — :class:`PeerTracker`, one small linear filterpy ``KalmanFilter`` per
 peer (constant velocity, ``[x, y, vx, vy]``) fed by broadcast
 :class:`~onboard.contract.messages.TruckState`; between messages it predicts, so a late
 or lost message widens the peer's covariance, and the peer turns stale after
-:func:`~onboard.contract.messages.stale_after_s` of ``TruckState``.
+:func:`~onboard.contract.messages.stale_after_s` of ``TruckState``. A
+:class:`~onboard.contract.messages.TruckPose` (a state's pose part, handed on before the rest) updates
+the position alone, and the whole state that follows it with the same pose updates the velocity alone,
+so one broadcast is fused once whether it came whole, in parts, or only in part.
 
 Nothing reads a clock: every method takes ``now`` (seconds, any monotonic base).
 """
@@ -47,8 +50,9 @@ from onboard.estimation.filterpy_lazy import defer_filterpy_extras
 defer_filterpy_extras()  # before filterpy: keeps scipy.stats and scipy.ndimage (~43 MB) out of the runtime
 
 from filterpy.kalman import ExtendedKalmanFilter, KalmanFilter  # noqa: E402
+from filterpy.kalman import update as kalman_update  # noqa: E402
 
-from onboard.contract.messages import FirmwareStatus, PositionFix, TruckState, stale_after_s  # noqa: E402
+from onboard.contract.messages import FirmwareStatus, PositionFix, TruckPose, TruckState, stale_after_s  # noqa: E402
 
 
 def wrap_angle(a: float) -> float:
@@ -398,12 +402,17 @@ class PeerEstimate:
 
 
 class _Peer:
-    __slots__ = ("kf", "state", "t")
+    __slots__ = ("kf", "part", "state", "t")
 
     def __init__(self, kf: KalmanFilter, state: TruckState, t: float) -> None:
         self.kf = kf
         self.state = state
         self.t = t
+        self.part: tuple[float, float, float] | None = None  # the pose of a TruckPose whose rest has not come
+
+
+# Which parts of the track's measurement ``[x, y, vx, vy]`` a message carries.
+_ALL, _POSITION, _VELOCITY = (0, 1, 2, 3), (0, 1), (2, 3)
 
 
 class PeerTracker:
@@ -415,7 +424,8 @@ class PeerTracker:
         c = self.config
         self._R = np.diag((c.position_sigma_m**2,) * 2 + (c.speed_sigma_mps**2,) * 2)
         self._peers: dict[int, _Peer] = {}
-        self._reset_gate = chi2_quantile(c.reset_probability, 4)
+        self._reset_gate = {4: chi2_quantile(c.reset_probability, 4), 2: chi2_quantile(c.reset_probability, 2)}
+        self._parts = {rows: (np.eye(4)[list(rows)], self._R[np.ix_(rows, rows)]) for rows in (_POSITION, _VELOCITY)}
         self.messages = 0
         self.resets = 0
 
@@ -437,10 +447,25 @@ class PeerTracker:
         Q[2, 2] = Q[3, 3] = q * dt
         return Q
 
-    def _start(self, kf: KalmanFilter, z: np.ndarray) -> None:
-        """Place the track on one broadcast, with its noise as covariance."""
-        kf.x = z.copy()
+    def _start(self, kf: KalmanFilter, z: np.ndarray, rows: tuple[int, ...] = _ALL) -> None:
+        """Place the track on one broadcast (its ``rows`` of it), with its noise as covariance."""
+        x = kf.x.copy() if rows != _ALL else z.copy()
+        x[list(rows)] = z[list(rows)]
+        kf.x = x
         kf.P = self._R.copy()
+
+    def _fuse(self, kf: KalmanFilter, z: np.ndarray, rows: tuple[int, ...]) -> float:
+        """Kalman update on the ``rows`` of ``z``; returns the squared Mahalanobis distance of the innovation."""
+        if rows == _ALL:
+            kf.update(z)
+            return float(kf.mahalanobis**2)
+        H, R = self._parts[rows]
+        zz = z[list(rows)]
+        y = zz - H @ kf.x
+        S = H @ kf.P @ H.T + R
+        d2 = float((y.T @ np.linalg.solve(S, y))[0, 0])
+        kf.x, kf.P = kalman_update(kf.x, kf.P, zz, R, H)
+        return d2
 
     def on_state(self, msg: TruckState, now: float) -> None:
         """Fuse one broadcast (its own and ``now`` < last message time are ignored)."""
@@ -450,7 +475,11 @@ class PeerTracker:
         z = (msg.x_m, msg.y_m, v * math.cos(h), v * math.sin(h))
         peer = self._peers.get(msg.truck)
         zc = np.array(z).reshape(4, 1)
+        pose = (msg.x_m, msg.y_m, msg.heading_rad)
+        part = type(msg) is TruckPose
         if peer is None:
+            if part:
+                return  # a track starts on a whole state, velocity included
             kf = KalmanFilter(dim_x=4, dim_z=4)
             kf.H = np.eye(4)
             kf.R = self._R.copy()
@@ -461,13 +490,14 @@ class PeerTracker:
         dt = now - peer.t
         if dt < 0.0:
             return  # older than what we have: no timestamp to place it by
+        rows = _POSITION if part else _VELOCITY if peer.part == pose else _ALL
         kf = peer.kf
         if dt > 0.0:
             kf.predict(F=self._F_of(dt), Q=self._Q_of(dt))
-        kf.update(zc)
-        if kf.mahalanobis ** 2 > self._reset_gate:
-            self._start(kf, zc)
+        if self._fuse(kf, zc, rows) > self._reset_gate[len(rows)]:
+            self._start(kf, zc, rows)
             self.resets += 1
+        peer.part = pose if part else None
         peer.state = msg
         peer.t = now
         self.messages += 1

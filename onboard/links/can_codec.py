@@ -2,9 +2,12 @@
 
 :class:`CanEncoder` turns a message into ``(arbitration_id, data)`` frames, filling
 in the rolling counter and the CRC. :class:`CanDecoder` checks one received frame
-(id, DLC, CRC, counter, age) and returns the message it completes, ``None`` for a
-first half, or raises :class:`~onboard.links.errors.LinkDecodeError` with the
-reason. Both are pure apart from their counter state, so the fuzzer and the
+(id, DLC, CRC, counter, age) and returns the message it completes or raises
+:class:`~onboard.links.errors.LinkDecodeError` with the reason. A ``TruckState`` takes two
+frames; its pose frame alone gives a :class:`~onboard.contract.messages.TruckPose` (the new
+pose, the rest from the sender's last whole state), so a lost task frame costs the peer's
+track nothing but the speed; ``None`` where no whole state from that truck is recent enough.
+Both are pure apart from their counter state, so the fuzzer and the
 tests drive them without a bus.
 """
 
@@ -23,7 +26,9 @@ from onboard.contract.messages import (
     FirmwareStatus,
     Message,
     PositionFix,
+    TruckPose,
     TruckState,
+    stale_after_s,
     truck_of,
 )
 from onboard.links.base import Clock
@@ -165,6 +170,8 @@ class CanDecoder:
         self.sequence = SequenceCheck(COUNTER_MODULO, max_counter_delta)
         self._clock = wall_clock
         self._poses: dict[int, _PoseHalf] = {}
+        self._tasks: dict[int, tuple[float, dict[str, object]]] = {}  # truck -> (when, its last task half's fields)
+        self._task_fresh_s = stale_after_s(TruckState)
 
     def decode(
         self,
@@ -195,19 +202,24 @@ class CanDecoder:
         if timestamp is not None and now - timestamp > spec.stale_after_s:
             raise LinkDecodeError(Reason.STALE, f"{spec.name} {now - timestamp:.3f} s old")
         values = spec.dbc.decode(bytes(data), decode_choices=False, scaling=True)
-        return self._assemble(spec, truck, counter, values)
+        return self._assemble(spec, truck, counter, values, now)
 
-    def _assemble(self, spec: FrameSpec, truck: int, counter: int, values: dict) -> Message | None:
+    def _assemble(self, spec: FrameSpec, truck: int, counter: int, values: dict, now: float) -> Message | None:
         name = spec.name
         if name == "TruckStatePose":
             self._poses[truck] = _PoseHalf(counter, values)
-            return None
+            task = self._tasks.get(truck)
+            if task is None or now - task[0] > self._task_fresh_s:
+                return None  # no recent task part to go with it: the whole state waits for its own
+            return TruckPose(truck=truck, **_fields(name, values), **task[1])
         if name == "TruckStateTask":
+            task = _fields(name, values)
+            self._tasks[truck] = (now, task)  # checked like any frame: a later pose half may go with it
             pose = self._poses.pop(truck, None)
             if pose is None or pose.counter != counter:
                 raise LinkDecodeError(Reason.INCOMPLETE, f"TruckState of truck {truck}: pose half missing")
             fields = _fields("TruckStatePose", pose.values)
-            fields.update(_fields(name, values))
+            fields.update(task)
             return TruckState(truck=truck, **fields)
         fields = _fields(name, values)
         if spec.kind is EStop:

@@ -14,14 +14,14 @@ import cantools
 import pytest
 from crccheck.crc import Crc8SaeJ1850
 
-from onboard.contract.messages import RATES, DriveCommand, EStop, TruckState, period_s, stale_after_s
+from onboard.contract.messages import RATES, DriveCommand, EStop, TruckPose, TruckState, period_s, stale_after_s
 from onboard.links.can_codec import LAYOUT, CanDecoder, CanEncoder
 from onboard.links.can_link import CanLink
 from onboard.links.can_schema import DBC_PATH, FRAME_KINDS, CanSchema, load_schema
 from onboard.links.e2e import SequenceCheck, crc8_j1850, e2e_crc
 from onboard.links.errors import LinkDecodeError, LinkEncodeError, LinkInitError, Reason
 
-from .harness import SAMPLES, assert_same_message
+from .harness import HEADING_TOL_RAD, SAMPLES, assert_same_message
 
 SCHEMA = load_schema()
 
@@ -130,8 +130,30 @@ def test_truck_state_task_half_alone_is_incomplete() -> None:
         dec.decode(*task)
     assert e.value.reason is Reason.INCOMPLETE
     (pose2, task2) = enc.encode(SAMPLES[TruckState])
-    assert dec.decode(*pose2) is None
+    assert type(dec.decode(*pose2)) is TruckPose  # the checked task half it heard goes with the next pose
     assert_same_message(SAMPLES[TruckState], dec.decode(*task2))
+
+
+def test_a_pose_frame_alone_is_a_truck_pose_with_the_last_task() -> None:
+    """The pose half of a broadcast whose task half is lost still moves the peer: the new pose, the rest from
+    the last whole state. Before any whole state, and once the last is older than its staleness, it waits."""
+    clock = Clock()
+    enc, dec = CanEncoder(SCHEMA), CanDecoder(SCHEMA, wall_clock=clock)
+    first = TruckState(2, 1.0, 2.0, 0.5, 0.4, 7, True, False, 1, 3)
+    pose, task = enc.encode(first)
+    assert dec.decode(*pose) is None  # nothing heard from truck 2 yet
+    assert type(dec.decode(*task)) is TruckState
+    clock.t += 0.1
+    moved = dataclasses.replace(first, x_m=1.04, y_m=2.02, heading_rad=0.6, speed_mps=0.0, cell=8, action=1)
+    pose, _lost = enc.encode(moved)
+    got = dec.decode(*pose)
+    assert type(got) is TruckPose and isinstance(got, TruckState)
+    assert (got.x_m, got.y_m, got.heading_rad) == pytest.approx((1.04, 2.02, 0.6), abs=HEADING_TOL_RAD)
+    assert (got.speed_mps, got.cell, got.action, got.loaded, got.delivered) == pytest.approx((0.4, 7, 3, True, 1))
+    clock.t += stale_after_s(TruckState) + 0.01
+    pose, task = enc.encode(moved)
+    assert dec.decode(*pose) is None  # the last task half is stale: the whole state must come
+    assert_same_message(moved, dec.decode(*task))
 
 
 def test_counter_wraps_and_restarted_sender_resyncs() -> None:

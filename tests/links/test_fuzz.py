@@ -106,7 +106,7 @@ def test_can_valid_crc_but_mutated_payload_decodes_or_is_rejected(seed: int, fli
     except LinkDecodeError as err:
         assert err.reason in (Reason.REPLAY, Reason.COUNTER_JUMP, Reason.INCOMPLETE)
         return
-    assert msg is None or type(msg) is spec.kind
+    assert msg is None or isinstance(msg, spec.kind)  # a TruckState's pose frame may give its TruckPose part
 
 
 def _mav_pair(seed: int) -> tuple[MavlinkEncoder, MavlinkDecoder, bytes]:

@@ -10,7 +10,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from onboard.contract.messages import PositionFix, TruckState, stale_after_s
+from onboard.contract.messages import PositionFix, TruckPose, TruckState, stale_after_s
 from onboard.estimation.filters import PeerTracker, PoseFilter, PoseFilterConfig, chi2_quantile, wrap_angle
 
 DT = 0.02  # 50 Hz control / odometry
@@ -334,3 +334,36 @@ def test_peer_filter_matches_filterpy_generic_predict_and_update() -> None:
             np.testing.assert_allclose(getattr(kf, name), getattr(ref, name), rtol=1e-8, atol=1e-12)
         truth[2:] += rng.normal(0, 0.05, size=2)  # the peer changes its velocity a little
     assert tr.resets == 0
+
+
+def test_a_broadcast_fused_in_parts_is_the_broadcast_fused_whole() -> None:
+    """A TruckPose (position alone) then its whole state (velocity alone) give the track that the whole
+    state alone gives: one broadcast is fused once. A pose without its rest moves the track and keeps it
+    fresh; a standing truck's identical poses are each fused. A track starts on a whole state."""
+    rng = np.random.default_rng(5)
+    whole, parts, poses = PeerTracker(own_truck=0), PeerTracker(own_truck=0), PeerTracker(own_truck=0)
+    t, x = 0.0, 0.0
+    for k in range(30):
+        t += 0.1
+        x += 0.05
+        msg = state(1, x + float(rng.normal(0, 0.03)), 1.0, heading=0.1, speed=0.5 + float(rng.normal(0, 0.05)))
+        pose = TruckPose(*(getattr(msg, f) for f in TruckState.__slots__))
+        whole.on_state(msg, t)
+        parts.on_state(pose, t)  # the first is ignored: a track starts on a whole state
+        parts.on_state(msg, t)
+        poses.on_state(msg if k == 0 else pose, t)
+        np.testing.assert_allclose(parts._peers[1].kf.x, whole._peers[1].kf.x, rtol=1e-9, atol=1e-12)
+        np.testing.assert_allclose(parts._peers[1].kf.P, whole._peers[1].kf.P, rtol=1e-9, atol=1e-15)
+    est = poses.estimate(1, t)
+    assert est is not None and not est.stale and est.x_m == pytest.approx(x, abs=0.1)
+    assert est.vx_mps == pytest.approx(0.5, abs=0.25)  # the velocity from 3 cm-noisy positions alone
+    still = PeerTracker(own_truck=0)
+    for k in range(10):
+        m = state(1, 3.0, 1.0)
+        still.on_state(m if k == 0 else TruckPose(*(getattr(m, f) for f in TruckState.__slots__)), 0.1 * k)
+    first_sigma = PeerTracker(own_truck=0)
+    first_sigma.on_state(state(1, 3.0, 1.0), 0.0)
+    e_still, e_first = still.estimate(1, 0.9), first_sigma.estimate(1, 0.0)
+    assert e_still is not None and e_first is not None
+    assert e_still.position_sigma_m < e_first.position_sigma_m  # nine more position fixes, none skipped
+    assert parts.resets == whole.resets == poses.resets == still.resets == 0
