@@ -55,7 +55,7 @@ def addressed_to(role: Role, truck: int | None, kind: type, subject: int) -> boo
     if role is Role.MONITOR or kind is EStop:
         return True
     if role is Role.RUNTIME:
-        if kind is TruckState:
+        if issubclass(kind, TruckState):  # a TruckPose too: the part of a peer's state that came
             return subject != truck
         return subject == truck and kind in (FirmwareStatus, PositionFix)
     return subject == truck and kind in (DriveCommand, ArmCommand)

@@ -4,9 +4,12 @@
 in the rolling counter and the CRC. :class:`CanDecoder` checks one received frame
 (id, DLC, CRC, counter, age) and returns the message it completes or raises
 :class:`~onboard.links.errors.LinkDecodeError` with the reason. A ``TruckState`` takes two
-frames; its pose frame alone gives a :class:`~onboard.contract.messages.TruckPose` (the new
-pose, the rest from the sender's last whole state), so a lost task frame costs the peer's
-track nothing but the speed; ``None`` where no whole state from that truck is recent enough.
+frames sharing a counter, its task half sent first: the pose half completes it. A pose half
+whose task half was lost gives a :class:`~onboard.contract.messages.TruckPose` (the new pose,
+the rest from the sender's last task half, if that is under 10 periods old), so the loss
+costs the peer's track nothing but the speed, and each broadcast is delivered once. Where the
+bus reorders the halves (a controller that sends by priority: the pose id is the lower), the
+pose half is a ``TruckPose`` and the task half that follows completes the whole state.
 Both are pure apart from their counter state, so the fuzzer and the
 tests drive them without a bus.
 """
@@ -63,14 +66,15 @@ LAYOUT: dict[str, tuple[tuple[str, str, type], ...]] = {
     ),
 }
 
-# The frames of each kind, in send order (a TruckState's pose half goes first and has the lower id).
+# The frames of each kind, in send order (a TruckState's task half goes first, so its pose half, the lower id,
+# completes it or stands alone as a TruckPose).
 FRAMES_OF: dict[type, tuple[str, ...]] = {
     EStop: ("EStop",),
     DriveCommand: ("DriveCommand",),
     ArmCommand: ("ArmCommand",),
     FirmwareStatus: ("FirmwareStatus",),
     PositionFix: ("PositionFix",),
-    TruckState: ("TruckStatePose", "TruckStateTask"),
+    TruckState: ("TruckStateTask", "TruckStatePose"),
 }
 
 
@@ -149,6 +153,14 @@ class _PoseHalf:
     values: dict[str, float | int]
 
 
+@dataclass(frozen=True, slots=True)
+class _TaskHalf:
+    counter: int
+    fields: dict[str, object]
+    at: float  # when it was received
+    paired: bool  # whether its pose half came
+
+
 class CanDecoder:
     """Checks and decodes received frames; one per receiving node (it holds counter state).
 
@@ -169,8 +181,8 @@ class CanDecoder:
         self.schema = schema or load_schema()
         self.sequence = SequenceCheck(COUNTER_MODULO, max_counter_delta)
         self._clock = wall_clock
-        self._poses: dict[int, _PoseHalf] = {}
-        self._tasks: dict[int, tuple[float, dict[str, object]]] = {}  # truck -> (when, its last task half's fields)
+        self._poses: dict[int, _PoseHalf] = {}  # a pose half delivered as a TruckPose, until its task half comes
+        self._tasks: dict[int, _TaskHalf] = {}  # each truck's last checked task half
         self._task_fresh_s = stale_after_s(TruckState)
 
     def decode(
@@ -206,25 +218,33 @@ class CanDecoder:
 
     def _assemble(self, spec: FrameSpec, truck: int, counter: int, values: dict, now: float) -> Message | None:
         name = spec.name
-        if name == "TruckStatePose":
-            self._poses[truck] = _PoseHalf(counter, values)
-            task = self._tasks.get(truck)
-            if task is None or now - task[0] > self._task_fresh_s:
-                return None  # no recent task part to go with it: the whole state waits for its own
-            return TruckPose(truck=truck, **_fields(name, values), **task[1])
         if name == "TruckStateTask":
-            task = _fields(name, values)
-            self._tasks[truck] = (now, task)  # checked like any frame: a later pose half may go with it
+            last = self._tasks.get(truck)
+            self._tasks[truck] = _TaskHalf(counter, _fields(name, values), now, False)
             pose = self._poses.pop(truck, None)
-            if pose is None or pose.counter != counter:
+            if pose is not None and pose.counter == counter:  # reordered: its pose half came first
+                return self._whole(truck, pose.values, counter)
+            if last is not None and not last.paired:
                 raise LinkDecodeError(Reason.INCOMPLETE, f"TruckState of truck {truck}: pose half missing")
-            fields = _fields("TruckStatePose", pose.values)
-            fields.update(task)
-            return TruckState(truck=truck, **fields)
+            return None  # its pose half completes it
+        if name == "TruckStatePose":
+            task = self._tasks.get(truck)
+            if task is not None and task.counter == counter and not task.paired:
+                return self._whole(truck, values, counter)
+            self._poses[truck] = _PoseHalf(counter, values)
+            if task is None or now - task.at > self._task_fresh_s:
+                return None  # no recent task part to go with it: the whole state waits for its own
+            return TruckPose(truck=truck, **_fields(name, values), **task.fields)
         fields = _fields(name, values)
         if spec.kind is EStop:
             return EStop(source=truck, **fields)
         return spec.kind(truck=truck, **fields)
+
+    def _whole(self, truck: int, pose_values: dict, counter: int) -> TruckState:
+        """The state of a task half and the pose half with its counter; the task half is now paired."""
+        task = self._tasks[truck]
+        self._tasks[truck] = _TaskHalf(counter, task.fields, task.at, True)
+        return TruckState(truck=truck, **_fields("TruckStatePose", pose_values), **task.fields)
 
 
 def _fields(name: str, values: dict) -> dict[str, object]:

@@ -15,6 +15,7 @@ import pytest
 from crccheck.crc import Crc8SaeJ1850
 
 from onboard.contract.messages import RATES, DriveCommand, EStop, TruckPose, TruckState, period_s, stale_after_s
+from onboard.links.base import Role
 from onboard.links.can_codec import LAYOUT, CanDecoder, CanEncoder
 from onboard.links.can_link import CanLink
 from onboard.links.can_schema import DBC_PATH, FRAME_KINDS, CanSchema, load_schema
@@ -124,36 +125,73 @@ def test_heading_wraps_and_round_trips() -> None:
 
 
 def test_truck_state_task_half_alone_is_incomplete() -> None:
+    """A task half waits for its pose half; one never completed is counted when the next arrives."""
     enc, dec = CanEncoder(SCHEMA), CanDecoder(SCHEMA)
-    (_pose, task) = enc.encode(SAMPLES[TruckState])
+    (task, _pose) = enc.encode(SAMPLES[TruckState])
+    assert dec.decode(*task) is None
+    (task2, pose2) = enc.encode(SAMPLES[TruckState])
     with pytest.raises(LinkDecodeError) as e:
-        dec.decode(*task)
+        dec.decode(*task2)
     assert e.value.reason is Reason.INCOMPLETE
-    (pose2, task2) = enc.encode(SAMPLES[TruckState])
-    assert type(dec.decode(*pose2)) is TruckPose  # the checked task half it heard goes with the next pose
-    assert_same_message(SAMPLES[TruckState], dec.decode(*task2))
+    assert_same_message(SAMPLES[TruckState], dec.decode(*pose2))  # the new task half was kept for its pose
 
 
 def test_a_pose_frame_alone_is_a_truck_pose_with_the_last_task() -> None:
     """The pose half of a broadcast whose task half is lost still moves the peer: the new pose, the rest from
-    the last whole state. Before any whole state, and once the last is older than its staleness, it waits."""
+    the last task half. Before any task half, and once the last is older than its staleness, it waits."""
     clock = Clock()
     enc, dec = CanEncoder(SCHEMA), CanDecoder(SCHEMA, wall_clock=clock)
     first = TruckState(2, 1.0, 2.0, 0.5, 0.4, 7, True, False, 1, 3)
-    pose, task = enc.encode(first)
-    assert dec.decode(*pose) is None  # nothing heard from truck 2 yet
-    assert type(dec.decode(*task)) is TruckState
-    clock.t += 0.1
     moved = dataclasses.replace(first, x_m=1.04, y_m=2.02, heading_rad=0.6, speed_mps=0.0, cell=8, action=1)
-    pose, _lost = enc.encode(moved)
+    _lost, pose = enc.encode(first)
+    assert dec.decode(*pose) is None  # nothing heard from truck 2 yet
+    task, pose = enc.encode(first)
+    assert dec.decode(*task) is None and type(dec.decode(*pose)) is TruckState
+    clock.t += 0.1
+    _lost, pose = enc.encode(moved)
     got = dec.decode(*pose)
     assert type(got) is TruckPose and isinstance(got, TruckState)
     assert (got.x_m, got.y_m, got.heading_rad) == pytest.approx((1.04, 2.02, 0.6), abs=HEADING_TOL_RAD)
     assert (got.speed_mps, got.cell, got.action, got.loaded, got.delivered) == pytest.approx((0.4, 7, 3, True, 1))
     clock.t += stale_after_s(TruckState) + 0.01
-    pose, task = enc.encode(moved)
+    _lost, pose = enc.encode(moved)
     assert dec.decode(*pose) is None  # the last task half is stale: the whole state must come
+    task, pose = enc.encode(moved)
+    assert dec.decode(*task) is None
+    assert_same_message(moved, dec.decode(*pose))
+
+
+def test_halves_reordered_on_the_bus_give_the_pose_then_the_whole_state() -> None:
+    """A controller that sends by priority puts the pose half (the lower id) first: it moves the track at once
+    and the task half completes the state."""
+    enc, dec = CanEncoder(SCHEMA), CanDecoder(SCHEMA)
+    first = TruckState(2, 1.0, 2.0, 0.5, 0.4, 7, True, False, 1, 3)
+    assert [type(dec.decode(*f)) for f in enc.encode(first)] == [type(None), TruckState]
+    moved = dataclasses.replace(first, x_m=1.5, cell=8)
+    task, pose = enc.encode(moved)
+    got = dec.decode(*pose)
+    assert type(got) is TruckPose and got.x_m == pytest.approx(1.5, abs=0.01) and got.cell == 7
     assert_same_message(moved, dec.decode(*task))
+
+
+def test_a_runtime_link_delivers_a_peers_lone_pose_frame_and_the_whole_state_after() -> None:
+    """Over a real (virtual) bus: a peer's runtime gets the pose half whose task half was lost, and a monitor,
+    which draws whole states, gets it too but tells it apart by its type."""
+    channel = f"pose-half-{os.getpid()}"
+    enc = CanEncoder(SCHEMA)
+    first = TruckState(2, 1.0, 2.0, 0.5, 0.4, 7, True, False, 1, 3)
+    moved = dataclasses.replace(first, x_m=1.5)
+    with can.Bus(interface="virtual", channel=channel) as sender, \
+            CanLink.open("virtual", channel, truck=0) as runtime, \
+            CanLink.open("virtual", channel, truck=None, role=Role.MONITOR) as monitor:
+        for arb, data in enc.encode(first) + enc.encode(moved)[1:]:  # the second state's task half is lost
+            sender.send(can.Message(arbitration_id=arb, data=data, is_extended_id=False))
+        for link in (runtime, monitor):
+            whole, part = link.recv(2.0), link.recv(2.0)
+            assert type(whole) is TruckState and type(part) is TruckPose
+            assert part.x_m == pytest.approx(1.5, abs=0.01) and part.action == 3
+            assert link.recv(0.2) is None  # each broadcast once
+        assert runtime.stats.ignored == 0
 
 
 def test_counter_wraps_and_restarted_sender_resyncs() -> None:

@@ -149,7 +149,7 @@ class FleetMonitor:
             except CoophaulError as exc:
                 self.link_error = str(exc)
                 return
-            if isinstance(msg, TruckState):
+            if type(msg) is TruckState:  # whole states: a TruckPose's speed and task are the last whole one's
                 self.on_state(msg, self.clock())
 
     def summary(self) -> dict[str, Any]:
