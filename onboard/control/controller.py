@@ -100,8 +100,9 @@ class Controller:
         self._last_drive: DriveCommand | None = None
         self.task = task  # the Decider's task belief, read here (in service, loaded, delivered)
         s = site.scale_m
-        # a silent firmware's drive brakes as this truck brakes
-        self.pose = PoseFilter(PoseFilterConfig(coast_brake_mps2=profile.geometry.max_brake_mps2))
+        # a silent firmware's drive brakes, and a held odometry speed may change, as this truck's profile does
+        self.pose = PoseFilter(PoseFilterConfig(coast_brake_mps2=profile.geometry.max_brake_mps2,
+                                                odo_hold_accel_mps2=profile.geometry.max_accel_mps2))
         self.peers = PeerTracker(truck)
         self.matcher = MapMatcher(site, off_map_m=OFF_MAP_UNITS * s)
         self.follower = profile.make_follower(truck)

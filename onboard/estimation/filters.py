@@ -100,6 +100,11 @@ class PoseFilterConfig:
     """Wheel-speed noise per odometry sample (slip, encoder quantisation)."""
     odo_yaw_rate_sigma_rps: float = 0.05
     """Yaw-rate noise per odometry sample (gyro noise)."""
+    odo_hold_accel_mps2: float = 1.0
+    """How fast the speed may change while an odometry sample is held until the next (the truck's acceleration;
+    the runtime gives its drive profile's): a held sample's speed is doubted by this times its age, so lost
+    samples, and a truck that accelerates hard, widen the covariance instead of leaving the filter sure of a
+    speed it no longer has."""
     q_xy_m2ps: float = 0.03**2
     """Position random walk (m²/s) on top of odometry: wheel slip, uneven ground. It is why
     the covariance keeps growing while fixes are missing, even at a standstill."""
@@ -295,7 +300,8 @@ class PoseFilter:
             ch, sh = math.cos(hm), math.sin(hm)
             f = (-v * sh * dt, 0.0, v * ch * dt, 0.0, 0.0)
             # Q = G M G^T + random walk, G = d f / d(v, w), M = diag(odometry variances).
-            sv2 = c.odo_speed_sigma_mps**2
+            held = 0.5 * (self._t + now) - self._t_odo  # the sample's mean age over the step
+            sv2 = c.odo_speed_sigma_mps**2 + (c.odo_hold_accel_mps2 * max(held, 0.0)) ** 2
             sw2 = c.odo_yaw_rate_sigma_rps**2
             gvx, gvy = ch * dt, sh * dt
             gwx, gwy, gwh = -0.5 * v * sh * dt * dt, 0.5 * v * ch * dt * dt, dt

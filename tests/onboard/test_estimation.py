@@ -205,6 +205,22 @@ def test_lost_odometry_coasts_with_growing_noise() -> None:
     assert abs(1.5 - coast.pose[0]) < 2 * coast.position_sigma()
 
 
+def test_a_held_odometry_sample_is_doubted_by_the_speed_the_truck_could_have_gained() -> None:
+    """Between samples the last wheel speed is held; after lost samples, and for a truck that accelerates hard,
+    the speed doubt is the sample's noise plus its mean age over the step times the acceleration."""
+    def speed_var(accel: float, step_s: float) -> float:
+        pf = PoseFilter(PoseFilterConfig(odo_hold_accel_mps2=accel))
+        pf.reset(0.0, 0.0, 0.0, speed_mps=1.0)
+        pf.on_odometry(1.0, 0.0, 0.0)
+        pf.predict(step_s)
+        return float(pf.ekf.P[3, 3])
+
+    noise = PoseFilterConfig().odo_speed_sigma_mps ** 2
+    assert speed_var(1.0, DT) == pytest.approx(noise + (1.0 * DT / 2) ** 2)
+    assert speed_var(36.0, 3 * DT) == pytest.approx(noise + (36.0 * 3 * DT / 2) ** 2)  # two samples lost, speed-up 6
+    assert speed_var(0.0, 3 * DT) == pytest.approx(noise)
+
+
 @settings(max_examples=40, deadline=None)
 @given(
     st.lists(
