@@ -455,7 +455,7 @@ class PeerTracker:
 
     def _start(self, kf: KalmanFilter, z: np.ndarray, rows: tuple[int, ...] = _ALL) -> None:
         """Place the track on one broadcast (its ``rows`` of it), with its noise as covariance."""
-        x = kf.x.copy() if rows != _ALL else z.copy()
+        x = kf.x.copy()
         x[list(rows)] = z[list(rows)]
         kf.x = x
         kf.P = self._R.copy()
@@ -467,7 +467,7 @@ class PeerTracker:
             return float(kf.mahalanobis**2)
         H, R = self._parts[rows]
         zz = z[list(rows)]
-        y = zz - H @ kf.x
+        y = zz - H @ kf.x  # the distance by hand: update(return_all=True) would import scipy.stats for its likelihood
         S = H @ kf.P @ H.T + R
         d2 = float((y.T @ np.linalg.solve(S, y))[0, 0])
         kf.x, kf.P = kalman_update(kf.x, kf.P, zz, R, H)

@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import math
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import cantools.database
 
@@ -181,7 +181,7 @@ class CanDecoder:
         self.schema = schema or load_schema()
         self.sequence = SequenceCheck(COUNTER_MODULO, max_counter_delta)
         self._clock = wall_clock
-        self._poses: dict[int, _PoseHalf] = {}  # a pose half delivered as a TruckPose, until its task half comes
+        self._poses: dict[int, _PoseHalf] = {}  # a pose half no task half completed (yet: the bus may reorder)
         self._tasks: dict[int, _TaskHalf] = {}  # each truck's last checked task half
         self._task_fresh_s = stale_after_s(TruckState)
 
@@ -223,14 +223,14 @@ class CanDecoder:
             self._tasks[truck] = _TaskHalf(counter, _fields(name, values), now, False)
             pose = self._poses.pop(truck, None)
             if pose is not None and pose.counter == counter:  # reordered: its pose half came first
-                return self._whole(truck, pose.values, counter)
+                return self._whole(truck, pose.values)
             if last is not None and not last.paired:
                 raise LinkDecodeError(Reason.INCOMPLETE, f"TruckState of truck {truck}: pose half missing")
             return None  # its pose half completes it
         if name == "TruckStatePose":
             task = self._tasks.get(truck)
             if task is not None and task.counter == counter and not task.paired:
-                return self._whole(truck, values, counter)
+                return self._whole(truck, values)
             self._poses[truck] = _PoseHalf(counter, values)
             if task is None or now - task.at > self._task_fresh_s:
                 return None  # no recent task part to go with it: the whole state waits for its own
@@ -240,10 +240,10 @@ class CanDecoder:
             return EStop(source=truck, **fields)
         return spec.kind(truck=truck, **fields)
 
-    def _whole(self, truck: int, pose_values: dict, counter: int) -> TruckState:
-        """The state of a task half and the pose half with its counter; the task half is now paired."""
+    def _whole(self, truck: int, pose_values: dict) -> TruckState:
+        """The state of the last task half and the pose half with its counter; the task half is now paired."""
         task = self._tasks[truck]
-        self._tasks[truck] = _TaskHalf(counter, task.fields, task.at, True)
+        self._tasks[truck] = replace(task, paired=True)
         return TruckState(truck=truck, **_fields("TruckStatePose", pose_values), **task.fields)
 
 
