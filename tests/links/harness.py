@@ -172,6 +172,13 @@ class Harness:
         """Units carrying ``n`` frames on identifiers the schema does not know."""
         raise NotImplementedError
 
+    def queued(self, rx: Link, timeout: float = 2.0) -> bool:
+        """Wait until a unit sent to ``rx`` waits on its side, stamped on arrival, unread by ``recv``.
+
+        A sent unit may sit in the sender's kernel or the hub for a while on a loaded machine; a test of
+        what the receiver does with an old unit starts its clock once the unit has reached the receiver."""
+        raise NotImplementedError
+
 
 # (sender role, sender truck, receiver role, receiver truck) for each kind on CAN.
 _CAN_PAIRS: dict[type, tuple[Role, int, Role, int]] = {
@@ -218,6 +225,15 @@ class CanHarness(Harness):
             can.Message(arbitration_id=u.arbitration_id ^ 0x3, data=u.data, is_extended_id=False)  # type: ignore[attr-defined]
             for u in self.wire(tx, msg)
         ]
+
+    def queued(self, rx: Link, timeout: float = 2.0) -> bool:
+        assert isinstance(rx, CanLink)
+        end = time.monotonic() + timeout
+        while not rx._rx._q:  # the reader thread stamps each frame as it queues it
+            if time.monotonic() > end:
+                return False
+            time.sleep(0.002)
+        return True
 
     def skip(self, tx: Link, n: int) -> None:
         assert isinstance(tx, CanLink)
@@ -286,6 +302,11 @@ class MavlinkHarness(Harness):
         forger = MavlinkEncoder(sysid=tx.encoder.sysid, compid=tx.encoder.mav.srcComponent, key=OTHER_KEY)
         forger.mav.seq = tx.encoder.mav.seq
         return [forger.encode(msg)]
+
+    def queued(self, rx: Link, timeout: float = 2.0) -> bool:
+        assert isinstance(rx, MavlinkLink)
+        readable, _, _ = select.select([rx._sock], [], [], timeout)  # the kernel stamped it as it queued it
+        return bool(readable)
 
     def skip(self, tx: Link, n: int) -> None:
         assert isinstance(tx, MavlinkLink)

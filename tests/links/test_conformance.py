@@ -151,6 +151,7 @@ class LinkConformance:
     def test_stale_message_rejected(self) -> None:
         tx, rx = self.h.pair(DriveCommand)
         tx.send(CMD)
+        assert self.h.queued(rx)
         time.sleep(stale_after_s(DriveCommand) + 0.15)  # the frame waits on the receiver's side
         assert rx.recv(0.5) is None
         assert rx.stats.rejected[Reason.STALE] == 1
