@@ -170,6 +170,9 @@ def braked(v: float, brake_mps2: float, dt: float) -> float:
 _H_FIX = np.array(((1.0, 0.0, 0.0, 0.0), (0.0, 1.0, 0.0, 0.0)))
 
 
+_EYE2, _EYE4 = np.eye(2), np.eye(4)  # read only: copied or scaled where used
+
+
 def _h_jacobian(_x: np.ndarray) -> np.ndarray:
     return _H_FIX
 
@@ -310,7 +313,7 @@ class PoseFilter:
                                                             0.0))
         ekf = self.ekf
         F = ekf.F
-        F[:] = np.eye(4)
+        F[:] = _EYE4
         F[0, 2], F[0, 3], F[1, 2], F[1, 3], F[3, 3] = f
         ekf.Q = q
         ekf.predict(u=(self._odo_speed, self._odo_yaw_rate, dt, c.coast_brake_mps2 if coast else None))
@@ -350,7 +353,7 @@ class PoseFilter:
                 self._reinitialise(fix, sigma, now)
                 return True
             return False
-        ekf.update(np.array(((fix.x_m,), (fix.y_m,))), _h_jacobian, _h_fix, R=np.eye(2) * r)
+        ekf.update(np.array(((fix.x_m,), (fix.y_m,))), _h_jacobian, _h_fix, R=_EYE2 * r)
         ekf.x[2, 0] = wrap_angle(float(ekf.x[2, 0]))
         ekf.P = 0.5 * (ekf.P + ekf.P.T)
         self._state = tuple(ekf.x[:, 0].tolist())
@@ -440,7 +443,7 @@ class PeerTracker:
 
     def _F_of(self, dt: float) -> np.ndarray:
         """The constant-velocity state step over ``dt`` seconds."""
-        F = np.eye(4)
+        F = _EYE4.copy()
         F[0, 2] = F[1, 3] = dt
         return F
 

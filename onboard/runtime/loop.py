@@ -9,8 +9,9 @@ Two layers, so that the control logic can be tested and benchmarked without a wi
   layout), opens the links, runs the loop on a monotonic schedule at real-time priority where it
   may (:mod:`onboard.runtime.realtime`), logs vetoes, writes a summary.
 
-Each tick reads the links, computes the command and sends it; the decision due at that tick is taken after
-the send, and drives from the next tick on, so a decision never delays a command. The loop wakes ``--spin-ms``
+Each tick reads the links, computes the command and sends it; the state broadcast to the peers and the
+decision due at that tick follow the send, the decision driving from the next tick on, so neither delays a
+command. The loop wakes ``--spin-ms``
 before each tick and reads its links until just before it, so what came in meanwhile is decoded and fused
 outside the tick, and the tick's own read finds only the last fraction of a millisecond's messages.
 
@@ -182,6 +183,7 @@ class RuntimeLoop:
         self.jitter_s = Samples()
         self.tick_us = Samples()  # read the links .. command sent, the decision not included
         self.tick_parts_us = (Samples(1 << 14), Samples(1 << 14), Samples(1 << 14))  # of it: links read, control, sends
+        self.broadcast_us = Samples(1 << 14)  # the state sent to the peers, after the command (not in tick_us)
         self.overruns = 0
         self.ticks = 0
         self.send_errors = 0
@@ -233,6 +235,9 @@ class RuntimeLoop:
                 self.tick_parts_us[0].add((t_control - t_read) * 1e6)
                 self.tick_parts_us[1].add((t_send - t_control) * 1e6)
                 self.tick_parts_us[2].add((t_sent - t_send) * 1e6)
+                if result.state is not None:  # the peers' copy of this tick's pose follows the command
+                    self._broadcast(result.state)
+                    self.broadcast_us.add((time.perf_counter() - t_sent) * 1e6)
                 decision = core.decide()
                 if decision is not None and decision.done and self.done_at is None:
                     self.done_at = now
@@ -322,18 +327,24 @@ class RuntimeLoop:
             self.relayed_estops += 1
 
     def _send(self, result: TickResult) -> None:
+        """The tick's own output to the firmware: arm, then the drive command (in copies when slowed)."""
         fw = self.links.firmware
-        for msg, link, copies in ((result.arm, fw, 1), (result.drive, fw, result.drive_copies),
-                                  (result.state, self.links.peers, 1)):
-            if msg is None:
-                continue
-            try:
-                for _ in range(copies):
-                    link.send(msg)
-            except CoophaulError as exc:  # a busy bus: the firmware watchdog brakes if this goes on
-                self.send_errors += 1
-                if self.send_errors <= 5:
-                    _log(f"onboard truck {self.config.truck}: send failed: {exc}")
+        for msg, copies in ((result.arm, 1), (result.drive, result.drive_copies)):
+            if msg is not None:
+                self._send_to(fw, msg, copies)
+
+    def _broadcast(self, state: Message) -> None:
+        """This truck's state to the peers (and the monitor), once the firmware has its command."""
+        self._send_to(self.links.peers, state, 1)
+
+    def _send_to(self, link: Link, msg: Message, copies: int) -> None:
+        try:
+            for _ in range(copies):
+                link.send(msg)
+        except CoophaulError as exc:  # a busy bus: the firmware watchdog brakes if this goes on
+            self.send_errors += 1
+            if self.send_errors <= 5:
+                _log(f"onboard truck {self.config.truck}: send failed: {exc}")
 
     def _note(self, result: TickResult, decision: Decision | None) -> None:
         truck, dec, wall = self.core.truck, self.core.decider, time.time()
@@ -392,6 +403,7 @@ class RuntimeLoop:
             "tick_us": self.tick_us.summary(1.0, 1),  # read the links .. command sent
             "tick_parts_us": {k: v.summary(1.0, 1) for k, v in zip(("read", "control", "send"), self.tick_parts_us,
                                                                   strict=True)},
+            "broadcast_us": self.broadcast_us.summary(1.0, 1),  # the state to the peers, after the command
             "decision_us": core.decision_us.summary(1.0, 1),  # after the send
             "loop_policy": loop_policy(),  # the loop thread's scheduler (--rt-priority)
             "rss_mb": round(mem["rss"], 1),

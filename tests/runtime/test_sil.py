@@ -59,6 +59,7 @@ def test_two_trucks_finish_the_test_task_with_no_collision(greedy_bundle: tuple[
         assert rt["tick_us"]["n"] > rt["decision_us"]["n"] > 0, rt
         assert {k: v["n"] for k, v in rt["tick_parts_us"].items()} == dict.fromkeys(("read", "control", "send"),
                                                                                   rt["tick_us"]["n"]), rt
+        assert 0 < rt["broadcast_us"]["n"] < rt["tick_us"]["n"], rt  # a state every few ticks, after the command
         assert rt["loop_policy"].startswith("fifo") == _may_use_fifo(), rt  # real-time by default where it may
     stats = result["link_stats"]
     assert all(v["delivered"] > 100 for s in stats["runtimes"].values() for v in s.values())

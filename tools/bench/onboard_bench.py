@@ -116,6 +116,7 @@ def loop_jitter(bundle: Path, pub: Path, seconds: float, link: str, progress: Pr
         "measured_s": round(measured, 1),
         "per_truck": [{"truck": r["truck"], "jitter_ms": r["jitter_ms"], "in_loop_tick_us": r.get("tick_us"),
                        "in_loop_tick_parts_us": r.get("tick_parts_us"),
+                       "in_loop_broadcast_us": r.get("broadcast_us"),
                        "rss_mb": r["rss_mb"],
                        "peak_rss_mb": r["peak_rss_mb"], "rss_parts_mb": r.get("rss_parts_mb"),
                        "in_loop_decide_us": r["decision_us"],
