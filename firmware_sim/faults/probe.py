@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import inspect
 import json
 import random
 import sys
@@ -29,7 +30,6 @@ from firmware_sim.faults.lockstep_faults import FaultWire, run_row_lockstep
 from firmware_sim.faults.rows import BY_NAME, FaultRow
 from firmware_sim.lockstep import FIRMWARE
 from onboard.contract.messages import Message
-from onboard.contract.site import Site
 
 PATHS = ("peer", "firmware", "command")
 
@@ -73,6 +73,28 @@ def replay_check(frames: int = 10_000, replays_per_frame: int = 9, seed: int = 0
     return out
 
 
+
+def _fields(text: str) -> dict[str, float]:
+    """``FIELD=VALUE,...`` as a dict of floats."""
+    return {k.strip(): float(v) for k, v in (kv.split("=", 1) for kv in text.split(","))}
+
+
+def _override_config(cls: type, config_cls: type, param: str, changes: dict[str, float]) -> None:
+    """Make every ``cls(...)`` of this process take its ``param`` config (or the default one) with ``changes``:
+    a what-if for the whole run, from outside the runtime's code."""
+    plain = cls.__init__  # type: ignore[misc]
+    names = list(inspect.signature(plain).parameters)
+    at = names.index(param) - 1  # its place among the positional arguments after self
+
+    def changed(self: object, *args: Any, **kw: Any) -> None:
+        if len(args) > at:
+            args = (*args[:at], dataclasses.replace(args[at] or config_cls(), **changes), *args[at + 1:])
+        else:
+            kw[param] = dataclasses.replace(kw.get(param) or config_cls(), **changes)
+        plain(self, *args, **kw)
+
+    cls.__init__ = changed  # type: ignore[misc]
+
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m firmware_sim.faults.probe", description=__doc__.split("\n\n")[0])
     p.add_argument("--bundle", type=Path)
@@ -99,24 +121,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     from onboard.contract.site import load_site
 
     if args.tracker:
-        changes = {k: float(v) for k, v in (kv.split("=") for kv in args.tracker.split(","))}
-        plain = est.PeerTracker.__init__
-
-        def changed(self: est.PeerTracker, own_truck: int, config: est.PeerTrackerConfig | None = None) -> None:
-            plain(self, own_truck, dataclasses.replace(config or est.PeerTrackerConfig(), **changes))
-
-        est.PeerTracker.__init__ = changed  # type: ignore[method-assign]
+        _override_config(est.PeerTracker, est.PeerTrackerConfig, "config", _fields(args.tracker))
     if args.safety:
         import onboard.control.safety as saf
 
-        fields = {k: float(v) for k, v in (kv.split("=") for kv in args.safety.split(","))}
-        plain_layer = saf.SafetyLayer.__init__
-
-        def layer(self: saf.SafetyLayer, site: Site, truck: int, config: saf.SafetyConfig | None = None,
-                  *rest: Any, **kw: Any) -> None:
-            plain_layer(self, site, truck, dataclasses.replace(config or saf.SafetyConfig(), **fields), *rest, **kw)
-
-        saf.SafetyLayer.__init__ = layer  # type: ignore[method-assign]
+        _override_config(saf.SafetyLayer, saf.SafetyConfig, "config", _fields(args.safety))
     site = load_site("default")
     actors = bundle_actors(args.bundle, site, args.pub)
     row: FaultRow = BY_NAME[args.row]
