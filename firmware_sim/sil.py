@@ -622,6 +622,7 @@ class Sil:
                           "jitter_ms": s.get("jitter_ms"), "decision_us": s.get("decision_us"),
                           "tick_us": s.get("tick_us"), "tick_parts_us": s.get("tick_parts_us"),
                           "broadcast_us": s.get("broadcast_us"),
+                          "loop_round_trip_ms": s.get("loop_round_trip_ms"),
                           "loop_policy": s.get("loop_policy"),
                           "rss_mb": s.get("rss_mb"), "peak_rss_mb": s.get("peak_rss_mb"),
                           "rss_parts_mb": s.get("rss_parts_mb"), "startup_vetoes": s.get("startup_vetoes"),

@@ -3,8 +3,9 @@
 Messages go in through :meth:`Controller.on_message`. :meth:`Controller.tick` applies the decision the Decider
 answered since the last tick, predicts the pose filter, map-matches, asks the behaviour table
 (:mod:`onboard.control.behaviours`) for this tick's command, runs it through the safety layer and says what
-to send. When a decision is due it also hands out a :class:`~onboard.decider.decision.DecisionRequest`,
-which the Decider answers after the command has gone out.
+to send. Where its own loop is slow (:mod:`onboard.control.delay`), the behaviours and the safety layer see the
+pose the commands in flight will have reached, not the filter's. When a decision is due it also hands out a
+:class:`~onboard.decider.decision.DecisionRequest`, which the Decider answers after the command has gone out.
 
 A decision is due (DESIGN.md: one per decision step, the time to cover one map unit at nominal speed) on
 arriving at the target cell; every step while waiting (and while in service at the excavator or the fill
@@ -34,6 +35,7 @@ from onboard.contract.messages import (
 )
 from onboard.contract.site import Site
 from onboard.control.behaviours import BEHAVIOURS, Behaviour, HoldSpot, TickContext
+from onboard.control.delay import CommandHistory, LoopDelayEstimator
 from onboard.control.drive_profile import DriveProfile
 from onboard.control.pursuit import cell_centre_m
 from onboard.control.safety import OwnState, SafetyConfig, SafetyDecision, SafetyLayer
@@ -154,6 +156,11 @@ class Controller:
         self._sent_move = (-1, -1)
         self._state_speed_change = STATE_SPEED_CHANGE_FRACTION * profile.follower.nominal_speed_mps
         self._state_period = period_s(TruckState)
+        self.sent = CommandHistory(profile.geometry)  # the drive commands sent, for the loop-delay compensation
+        # the own loop's round trip beyond the usual (0 on a truck whose firmware answers within its period), as
+        # the wheel speeds show it; the follower and the safety layer work from the pose predicted over it
+        self.loop = LoopDelayEstimator(profile.geometry, period_s(DriveCommand))
+        self.loop_delay_s = 0.0
 
     def behaviour(self, kind: type[B]) -> B:
         """This controller's instance of a behaviour of the table."""
@@ -182,6 +189,7 @@ class Controller:
                 self.fw_status = msg
                 self.fw_armed_seen |= msg.armed
                 self.pose.on_firmware(msg, now)
+                self.loop.on_wheel_speed(now, msg.wheel_speed_mps)
                 self.safety.on_firmware(msg, now)
         elif isinstance(msg, PositionFix):
             if msg.truck == self.truck:
@@ -227,6 +235,12 @@ class Controller:
         if active and not self.follower.waiting:
             self._recheck_hold(h, peers)
         own = OwnState.from_filter(pose, now, self.cell, self.move_from, self.move_to)
+        if self.loop_delay_s > 0.0:  # steer and judge from where the commands in flight will have taken us
+            px, py, ph, pv = self.sent.predict(own.x_m, own.y_m, own.heading_rad, own.speed_mps, now,
+                                               self.loop_delay_s)
+            own = replace(own, x_m=px, y_m=py, heading_rad=ph, speed_mps=pv)
+            lead = 0.5 * self.loop_delay_s  # our command's way down: half the round trip
+            peers = [replace(p, x_m=p.x_m + p.vx_mps * lead, y_m=p.y_m + p.vy_mps * lead) for p in peers]
         ctx = TickContext(now, own, match.distance_m, peers, active, active and not self.follower.waiting,
                           request is not None)
         winner: Behaviour | None = None
@@ -251,6 +265,9 @@ class Controller:
             self._blocked_since = None
         drive, last = decision.command, self._last_drive
         self._last_drive = drive
+        self.sent.add(now, drive)
+        self.loop.on_command(now, drive)
+        self.loop_delay_s = self.loop.delay_s
         slowed = (drive != proposed and last is not None and last.enable
                   and (not drive.enable or abs(drive.speed_mps) < abs(last.speed_mps) - 0.01))
         return TickResult(drive, decision, arm, self._state_due(now, x, y, h), request, winner.name,
