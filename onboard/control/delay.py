@@ -70,12 +70,14 @@ class LoopDelayEstimator:
     For each candidate delay of ``k`` ticks (0 up to ``max_delay_s``) it runs the drive's speed, as the firmware
     slews it, under the command sent ``k`` ticks before; each wheel-speed report adds its squared miss to every
     candidate's error (forgotten over ``memory_s``). The estimate is the candidate that misses least, taken only
-    once the speeds have told the candidates apart (the best under ``contrast`` of the median error): at a steady
-    speed every candidate fits alike and the last estimate stands. A tick only records its command; the
+    once the speeds have told the candidates apart (the best under ``contrast`` of the median error: at a steady
+    speed every candidate fits alike) and where the best explains the reports (its error under ``fit`` of the
+    reports' own energy, and not at the end of the range: wheels that do not follow the commands at all, a truck
+    stuck or held up, fit no delay). Otherwise the last estimate stands. A tick only records its command; the
     candidates catch up when the next report comes, outside the tick's own time."""
 
     def __init__(self, geometry: TruckGeometry, period_s: float, max_delay_s: float = 1.0,
-                 memory_s: float = 20.0, contrast: float = 0.5, judge_every: int = 5) -> None:
+                 memory_s: float = 20.0, contrast: float = 0.5, fit: float = 0.25, judge_every: int = 5) -> None:
         self.period_s = period_s
         self.accel, self.brake = geometry.max_accel_mps2, geometry.max_brake_mps2
         n = round(max_delay_s / period_s) + 1
@@ -86,9 +88,10 @@ class LoopDelayEstimator:
         self._pending: list[tuple[float, float]] = []  # commands recorded since the candidates last caught up
         self._v = np.zeros(n)  # each candidate's model speed
         self._err = np.zeros(n)
+        self._energy = 0.0  # the reports' own sum of squares, forgotten alike
         self._t_tick: float | None = None
         self._t_obs: float | None = None
-        self.memory_s, self.contrast, self.judge_every = memory_s, contrast, judge_every
+        self.memory_s, self.contrast, self.fit, self.judge_every = memory_s, contrast, fit, judge_every
         self.delay_s = 0.0
         self.reports = 0
 
@@ -123,8 +126,10 @@ class LoopDelayEstimator:
         err = self._err
         err *= keep
         err += np.square(self._v - speed_mps)
+        self._energy = self._energy * keep + speed_mps * speed_mps
         self.reports += 1
         if self.reports % self.judge_every == 0:
             best = int(np.argmin(err))
-            if err[best] < self.contrast * float(np.median(err)):
+            e = float(err[best])
+            if best < self._n - 1 and e < self.contrast * float(np.median(err)) and e < self.fit * self._energy:
                 self.delay_s = float(self.delays_s[best])

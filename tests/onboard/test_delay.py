@@ -46,7 +46,7 @@ def test_braking_in_flight_is_replayed() -> None:
 
 
 def _drive(delay_ticks: int, seconds: float, plan: list[tuple[float, float]], noise: float,
-           seed: int = 0) -> LoopDelayEstimator:
+           seed: int = 0, stuck: bool = False) -> LoopDelayEstimator:
     """A truck whose commands reach its drive ``delay_ticks`` late (way down and up together): the estimator sees
     each tick's command and the wheel speed the firmware reports, noisy."""
     rng = random.Random(seed)
@@ -60,7 +60,7 @@ def _drive(delay_ticks: int, seconds: float, plan: list[tuple[float, float]], no
         est.on_command(t, cmd)
         pipe.append(cmd)
         truth = simulate_step(truth, pipe.popleft(), PERIOD, GEO)
-        est.on_wheel_speed(t + 0.5 * PERIOD, truth.speed_mps + rng.gauss(0.0, noise))
+        est.on_wheel_speed(t + 0.5 * PERIOD, (0.0 if stuck else truth.speed_mps) + rng.gauss(0.0, noise))
     return est
 
 
@@ -75,4 +75,9 @@ def test_the_round_trip_is_found_from_how_the_wheels_follow_the_commands(delay_t
 
 def test_a_steady_speed_tells_no_delay_and_the_estimate_stands() -> None:
     est = _drive(30, 10.0, [(math.inf, 0.0)], noise=0.01)  # standing: every candidate fits alike
+    assert est.delay_s == 0.0
+
+
+def test_wheels_that_do_not_follow_the_commands_fit_no_delay() -> None:
+    est = _drive(0, 10.0, STOP_AND_GO, noise=0.01, stuck=True)  # commanded to go, the wheels stand: stuck, or lifted
     assert est.delay_s == 0.0
