@@ -68,26 +68,31 @@ class LoopDelayEstimator:
     """The own loop's round trip ``D``, fitted from the reported wheel speeds against the commands sent.
 
     For each candidate delay of ``k`` ticks (0 up to ``max_delay_s``) it runs the drive's speed, as the firmware
-    slews it, under the command sent ``k`` ticks before; each wheel-speed report adds its squared miss to every
-    candidate's error (forgotten over ``memory_s``). The estimate is the candidate that misses least, taken only
-    once the speeds have told the candidates apart (the best under ``contrast`` of the median error: at a steady
-    speed every candidate fits alike) and where the best explains the reports (its error under ``fit`` of the
-    reports' own energy, and not at the end of the range: wheels that do not follow the commands at all, a truck
-    stuck or held up, fit no delay). Otherwise the last estimate stands. A tick only records its command; the
-    candidates catch up when the next report comes, outside the tick's own time."""
+    slews it, under the command sent ``k`` ticks before, and one candidate a tick ahead of that (a firmware that
+    acts on a command and reports within the same period: a delay under one tick, read as 0). Each wheel-speed
+    report adds its squared miss to every candidate's error (forgotten over ``memory_s``); without the candidate
+    ahead, a prompt truck that backs and fills at a steady rhythm fits a delay of one rhythm's period.
+
+    The estimate is the candidate that misses least, taken only once the speeds have told the candidates apart
+    (the best under ``contrast`` of the median error: at a steady speed every candidate fits alike) and where the
+    best explains the reports (its error under ``fit`` of the reports' own energy, and not at the end of the
+    range: wheels that do not follow the commands at all, a truck stuck or held up, fit no delay). Otherwise the
+    last estimate stands. A tick only records its command; the candidates catch up when the next report comes,
+    outside the tick's own time."""
 
     def __init__(self, geometry: TruckGeometry, period_s: float, max_delay_s: float = 1.0,
                  memory_s: float = 20.0, contrast: float = 0.5, fit: float = 0.25, judge_every: int = 5) -> None:
         self.period_s = period_s
         self.accel, self.brake = geometry.max_accel_mps2, geometry.max_brake_mps2
         n = round(max_delay_s / period_s) + 1
-        self.delays_s = np.arange(n) * period_s
+        self.delays_s = np.arange(-1, n) * period_s  # the candidate a tick ahead first
         self._n = n
         self._ring = np.zeros(2 * n)  # the commanded speeds of the last n ticks, twice over (0 while braking)
         self._i = 0
         self._pending: list[tuple[float, float]] = []  # commands recorded since the candidates last caught up
         self._v = np.zeros(n)  # each candidate's model speed
-        self._err = np.zeros(n)
+        self._err = np.zeros(n + 1)
+        self._last = 0.0  # the last command's speed
         self._energy = 0.0  # the reports' own sum of squares, forgotten alike
         self._t_tick: float | None = None
         self._t_obs: float | None = None
@@ -115,6 +120,7 @@ class LoopDelayEstimator:
             self._t_tick = now
             self._i = i = (self._i + 1) % n
             self._ring[i] = self._ring[i + n] = speed
+            self._last = speed
         self._pending.clear()
 
     def on_wheel_speed(self, now: float, speed_mps: float) -> None:
@@ -123,13 +129,20 @@ class LoopDelayEstimator:
             self._catch_up()
         keep = 1.0 if self._t_obs is None else math.exp(-max(now - self._t_obs, 0.0) / self.memory_s)
         self._t_obs = now
+        v = self._v
+        v0 = float(v[0])  # the candidate a tick ahead: the prompt one, with the last command acting a period more
+        slowing = abs(self._last) < abs(v0) or self._last * v0 < 0.0
+        step = (self.brake if slowing else self.accel) * self.period_s
+        ahead = v0 + min(max(self._last - v0, -step), step)
+        ahead = 0.0 if v0 * ahead < 0.0 else ahead
         err = self._err
         err *= keep
-        err += np.square(self._v - speed_mps)
+        err[0] += (ahead - speed_mps) ** 2
+        err[1:] += np.square(v - speed_mps)
         self._energy = self._energy * keep + speed_mps * speed_mps
         self.reports += 1
         if self.reports % self.judge_every == 0:
             best = int(np.argmin(err))
             e = float(err[best])
-            if best < self._n - 1 and e < self.contrast * float(np.median(err)) and e < self.fit * self._energy:
-                self.delay_s = float(self.delays_s[best])
+            if best < self._n and e < self.contrast * float(np.median(err)) and e < self.fit * self._energy:
+                self.delay_s = max(0.0, float(self.delays_s[best]))
