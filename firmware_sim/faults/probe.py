@@ -73,7 +73,6 @@ def replay_check(frames: int = 10_000, replays_per_frame: int = 9, seed: int = 0
     return out
 
 
-
 def _fields(text: str) -> dict[str, float]:
     """``FIELD=VALUE,...`` as a dict of floats."""
     return {k.strip(): float(v) for k, v in (kv.split("=", 1) for kv in text.split(","))}
@@ -94,6 +93,7 @@ def _override_config(cls: type, config_cls: type, param: str, changes: dict[str,
         plain(self, *args, **kw)
 
     cls.__init__ = changed  # type: ignore[misc]
+
 
 def main(argv: Sequence[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m firmware_sim.faults.probe", description=__doc__.split("\n\n")[0])

@@ -22,7 +22,7 @@ from collections import deque
 import numpy as np
 
 from onboard.contract.messages import DriveCommand
-from onboard.control.pursuit import BicycleState, TruckGeometry, simulate_step
+from onboard.control.pursuit import BicycleState, TruckGeometry, simulate_step, slewed_speed
 
 
 class CommandHistory:
@@ -83,6 +83,7 @@ class LoopDelayEstimator:
     def __init__(self, geometry: TruckGeometry, period_s: float, max_delay_s: float = 1.0,
                  memory_s: float = 20.0, contrast: float = 0.5, fit: float = 0.25, judge_every: int = 5) -> None:
         self.period_s = period_s
+        self.geometry = geometry
         self.accel, self.brake = geometry.max_accel_mps2, geometry.max_brake_mps2
         n = round(max_delay_s / period_s) + 1
         self.delays_s = np.arange(-1, n) * period_s  # the candidate a tick ahead first
@@ -130,11 +131,8 @@ class LoopDelayEstimator:
         keep = 1.0 if self._t_obs is None else math.exp(-max(now - self._t_obs, 0.0) / self.memory_s)
         self._t_obs = now
         v = self._v
-        v0 = float(v[0])  # the candidate a tick ahead: the prompt one, with the last command acting a period more
-        slowing = abs(self._last) < abs(v0) or self._last * v0 < 0.0
-        step = (self.brake if slowing else self.accel) * self.period_s
-        ahead = v0 + min(max(self._last - v0, -step), step)
-        ahead = 0.0 if v0 * ahead < 0.0 else ahead
+        # the candidate a tick ahead: the prompt one, with the last command acting a period more
+        ahead = slewed_speed(float(v[0]), self._last, self.geometry, self.period_s)
         err = self._err
         err *= keep
         err[0] += (ahead - speed_mps) ** 2

@@ -321,6 +321,14 @@ def _slew(value: float, target: float, rate: float, dt: float) -> float:
     return value + min(max(target - value, -step), step)
 
 
+def slewed_speed(v0: float, v_set: float, geometry: TruckGeometry, dt: float) -> float:
+    """The drive's speed ``dt`` after ``v0`` towards ``v_set``: accelerating at ``max_accel_mps2``, slowing at
+    ``max_brake_mps2``, and braking through zero before it reverses."""
+    slowing = abs(v_set) < abs(v0) or v_set * v0 < 0.0
+    v = _slew(v0, v_set, geometry.max_brake_mps2 if slowing else geometry.max_accel_mps2, dt)
+    return 0.0 if v0 * v < 0.0 else v
+
+
 def simulate_step(
     state: BicycleState, cmd: DriveCommand, dt: float, geometry: TruckGeometry | None = None
 ) -> BicycleState:
@@ -337,10 +345,7 @@ def simulate_step(
         steer_set = min(max(cmd.steer_rad, -geo.max_steer_rad), geo.max_steer_rad)
     else:
         v_set, steer_set = 0.0, state.steer_rad
-    slowing = abs(v_set) < abs(v0) or v_set * v0 < 0.0
-    v = _slew(v0, v_set, geo.max_brake_mps2 if slowing else geo.max_accel_mps2, dt)
-    if v0 * v < 0.0:  # braking passes through zero before reversing
-        v = 0.0
+    v = slewed_speed(v0, v_set, geo, dt)
     steer = _slew(state.steer_rad, steer_set, geo.max_steer_rate_rps, dt)
     yaw_rate = v * math.tan(steer) / geo.wheelbase_m
     hm = state.heading_rad + 0.5 * yaw_rate * dt

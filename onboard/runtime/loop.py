@@ -389,9 +389,8 @@ class RuntimeLoop:
             "loaded": task.loaded,
             "in_service": task.in_service,
             "cell": ctl.cell,
-            # the own loop's round trip as the wheel speeds show it, and the part of it the pose is predicted over
+            # the own loop's round trip as the wheel speeds show it: what the pose is predicted over
             "loop_round_trip_ms": round(ctl.loop.delay_s * 1e3, 1),
-            "loop_compensated_ms": round(ctl.loop_delay_s * 1e3, 1),
             "pose": {"x_m": round(x, 3), "y_m": round(y, 3), "heading_rad": round(h, 3), "speed_mps": round(v, 3),
                      "sigma_m": round(ctl.pose.position_sigma(), 4)},
             "fixes": {"accepted": ctl.pose.accepted_fixes, "rejected": ctl.pose.rejected_fixes,
