@@ -74,7 +74,7 @@ if [ "${1:-}" = "--onboard" ] || [ "${1:-}" = "--onboard-wheel" ]; then
   # (reinstalled every time: a local directory)
   if [ -n "$uv" ]; then install --reinstall-package coophaul-onboard "$src"; else install "$src"; fi
   # bytecode compiled here, as pip does and uv does not: a truck that compiles pymavlink's 2 MB dialect at every
-  # start (PYTHONDONTWRITEBYTECODE, or a read-only install) holds some 70 MB more for the rest of its run
+  # start (PYTHONDONTWRITEBYTECODE, or a read-only install) keeps that compile's memory for the rest of its run
   "$venv/bin/python" -m compileall -q -j 0 "$("$venv/bin/python" -c 'import sysconfig; print(sysconfig.get_paths()["purelib"])')" >/dev/null || true
   echo "coophaul: onboard-only environment ready in $venv"
   exit 0
